@@ -1,0 +1,266 @@
+"""Offline trajectory datasets stored as memory-mapped TensorDicts, one folder per split."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
+
+__all__ = ["DatasetError", "OfflineDataset", "write_offline_dataset"]
+
+FORMAT = "anysafe_trl.offline/1"
+METADATA_FILE = "metadata.json"
+
+
+class DatasetError(RuntimeError):
+    """A dataset folder is missing, incomplete, corrupt or not the one that was asked for."""
+
+
+class OfflineDataset:
+    """Episodes of observations on disk, split by episode into disjoint named splits.
+
+    Each split is a memory-mapped :class:`~tensordict.TensorDict` with one row per
+    observation; rows of an episode are contiguous and share an ``"episode"`` id. Nothing
+    is read into memory until it is indexed. Use :meth:`load` to open a folder written by
+    :func:`write_offline_dataset` (for example by
+    :func:`~anysafe_trl.data.collect_dubins_dataset`).
+
+    Args:
+        path: the dataset folder.
+        metadata: the parsed ``metadata.json``.
+        splits: the memory-mapped split tensordicts.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict(episode=torch.tensor([0, 0, 0, 1, 1, 1]), obs=torch.arange(6.0),
+        ...                   batch_size=[6])
+        >>> folder = tempfile.mkdtemp() + "/toy"
+        >>> dataset = write_offline_dataset(folder, {"train": rows}, {"env": "toy"})
+        >>> OfflineDataset.load(folder)["train"]["obs"].tolist()
+        [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        >>> buffer = dataset.replay_buffer("train", batch_size=2, slice_len=3)
+        >>> buffer.sample()["episode"].shape  # two windows of three steps, each in one episode
+        torch.Size([2, 3])
+    """
+
+    def __init__(self, path: Path, metadata: dict[str, Any], splits: dict[str, TensorDictBase]):
+        self.path = path
+        self.metadata = metadata
+        self._splits = splits
+
+    @property
+    def split_names(self) -> list[str]:
+        """Names of the splits, in the order they were written."""
+        return list(self._splits)
+
+    def __getitem__(self, split: str) -> TensorDictBase:
+        if split not in self._splits:
+            raise KeyError(
+                f"Dataset {self.path} has no split {split!r}; it has {self.split_names}."
+            )
+        return self._splits[split]
+
+    def episode_ids(self, split: str) -> list[int]:
+        """The episode ids of a split, as recorded in the metadata."""
+        self[split]
+        return list(self.metadata["splits"][split]["episodes"])
+
+    def replay_buffer(
+        self,
+        split: str,
+        *,
+        batch_size: int,
+        slice_len: int,
+        device: torch.device | str | None = None,
+    ) -> ReplayBuffer:
+        """A replay buffer that samples ``[batch_size, slice_len]`` windows inside episodes.
+
+        Windows come from torchrl's :class:`~torchrl.data.SliceSampler` keyed on
+        ``"episode"``, so no window crosses an episode boundary; episodes shorter than
+        ``slice_len`` are never sampled.
+
+        Args:
+            split: the split to sample from.
+            batch_size: number of windows per sample.
+            slice_len: number of consecutive rows per window.
+            device: device the sampled batch is moved to.
+
+        Returns:
+            A :class:`~torchrl.data.ReplayBuffer` over the memory-mapped split whose
+            ``sample()`` returns a tensordict of shape ``[batch_size, slice_len]``.
+        """
+        if batch_size < 1 or slice_len < 1:
+            raise ValueError(
+                "replay_buffer: batch_size and slice_len must be >= 1, "
+                f"got {batch_size} and {slice_len}."
+            )
+        data = self[split]
+        lengths = torch.unique_consecutive(data["episode"], return_counts=True)[1]
+        if int(lengths.max()) < slice_len:
+            raise ValueError(
+                f"replay_buffer: no episode of split {split!r} in {self.path} has {slice_len} rows "
+                f"(the longest has {int(lengths.max())})."
+            )
+
+        def to_windows(batch: TensorDictBase) -> TensorDictBase:
+            batch = batch.reshape(batch_size, slice_len)
+            return batch if device is None else batch.to(device)
+
+        return ReplayBuffer(
+            storage=TensorStorage(data),
+            sampler=SliceSampler(slice_len=slice_len, traj_key="episode", cache_values=True),
+            batch_size=batch_size * slice_len,
+            transform=to_windows,
+        )
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike, *, expect: Mapping[str, Any] | None = None
+    ) -> OfflineDataset:
+        """Open a dataset folder, checking that it is complete and consistent.
+
+        Args:
+            path: the dataset folder.
+            expect: metadata entries the caller relies on (for example
+                ``{"env_params": {...}}``); any difference raises :class:`DatasetError`.
+
+        Returns:
+            The dataset, with each split memory-mapped.
+
+        Raises:
+            DatasetError: the folder or its metadata is missing, a split is missing, truncated
+                or has a different number of rows than recorded, or ``expect`` differs.
+        """
+        path = Path(path)
+        meta_file = path / METADATA_FILE
+        if not meta_file.is_file():
+            what = "does not exist" if not path.exists() else f"has no {METADATA_FILE}"
+            raise DatasetError(f"Dataset folder {path} {what}: it is not a complete dataset.")
+        try:
+            metadata = json.loads(meta_file.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"Dataset metadata {meta_file} is not valid JSON: {err}.") from err
+        if metadata.get("format") != FORMAT:
+            raise DatasetError(
+                f"Dataset {path} has format {metadata.get('format')!r}; expected {FORMAT!r}."
+            )
+        for key, wanted in (expect or {}).items():
+            found = metadata.get(key)
+            if found != wanted:
+                raise DatasetError(
+                    f"Dataset {path} does not match what was asked for: {key} is {found!r}, "
+                    f"expected {wanted!r}. Collect it again or point to another folder."
+                )
+        splits = {}
+        for name, info in metadata["splits"].items():
+            split_dir = path / name
+            if not split_dir.is_dir():
+                raise DatasetError(f"Dataset {path} is missing the folder of split {name!r}.")
+            # Checked before mapping: tensordict silently zero-extends a short file on load.
+            _check_file_sizes(split_dir, info["files"], name)
+            try:
+                data = TensorDict.load_memmap(split_dir)
+            except Exception as err:
+                raise DatasetError(
+                    f"Split {name!r} of dataset {path} cannot be read (truncated or corrupt): {err}"
+                ) from err
+            if data.batch_size != torch.Size([info["rows"]]):
+                raise DatasetError(
+                    f"Split {name!r} of dataset {path} has {tuple(data.batch_size)} rows; "
+                    f"the metadata records {info['rows']}."
+                )
+            splits[name] = data
+        return cls(path, metadata, splits)
+
+
+def write_offline_dataset(
+    path: str | os.PathLike,
+    splits: Mapping[str, TensorDictBase],
+    metadata: Mapping[str, Any],
+    *,
+    fill: Callable[[str, TensorDictBase], None] | None = None,
+) -> OfflineDataset:
+    """Write splits and metadata to ``path`` atomically.
+
+    Everything is written into a temporary sibling folder that is renamed to ``path`` only
+    when complete, so an interrupted write never leaves a folder that :meth:`OfflineDataset.load`
+    accepts.
+
+    Args:
+        path: destination folder; it must not exist yet.
+        splits: one tensordict per split, with one row per observation and an ``"episode"``
+            entry. Entries may be lazily expanded placeholders that ``fill`` writes.
+        metadata: JSON-serialisable description stored in ``metadata.json``; ``format`` and the
+            per-split ``episodes`` and ``rows`` are added.
+        fill: optional ``fill(name, memmapped_split)`` called after each split's files exist,
+            to write large entries in chunks (for example rendered pixels).
+
+    Returns:
+        The written dataset, opened with :meth:`OfflineDataset.load`.
+    """
+    path = Path(path)
+    if path.exists():
+        raise FileExistsError(
+            f"Dataset folder {path} already exists; remove it to write a new one."
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        split_info = {}
+        for name, data in splits.items():
+            if "episode" not in data.keys():
+                raise KeyError(f'write_offline_dataset: split {name!r} has no "episode" entry.')
+            if data.batch_dims != 1:
+                raise ValueError(
+                    f"write_offline_dataset: split {name!r} must have one batch dimension, "
+                    f"got batch size {tuple(data.batch_size)}."
+                )
+            stored = data.memmap_like(staging / name)
+            stored.update_(data.exclude(*_lazy_keys(data)))
+            if fill is not None:
+                fill(name, stored)
+            episodes = torch.unique_consecutive(data["episode"]).tolist()
+            split_info[name] = {
+                "rows": data.batch_size[0],
+                "episodes": episodes,
+                "files": _file_sizes(staging / name),
+            }
+        full = dict(metadata, format=FORMAT, splits=split_info)
+        (staging / METADATA_FILE).write_text(json.dumps(full, indent=2))
+        os.replace(staging, path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return OfflineDataset.load(path)
+
+
+def _file_sizes(folder: Path) -> dict[str, int]:
+    return {item.name: item.stat().st_size for item in sorted(folder.iterdir()) if item.is_file()}
+
+
+def _check_file_sizes(folder: Path, recorded: Mapping[str, int], split: str) -> None:
+    """Raise if a file of a split is missing or has another size than when it was written."""
+    found = _file_sizes(folder)
+    for file, size in recorded.items():
+        if found.get(file) != size:
+            state = "missing" if file not in found else f"{found[file]} bytes instead of {size}"
+            raise DatasetError(
+                f"Split {split!r} of dataset {folder.parent} is truncated or corrupt: "
+                f"{folder / file} is {state}."
+            )
+
+
+def _lazy_keys(data: TensorDictBase) -> list:
+    """Keys of entries that are zero-stride placeholders (``tensor.expand``) to be filled later."""
+    return [
+        key for key, value in data.items(True, True) if 0 in value.stride() and value.numel() > 1
+    ]

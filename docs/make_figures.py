@@ -1,0 +1,34 @@
+"""Draw the figures of the documentation: ``python docs/make_figures.py``."""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from anysafe_trl.envs import DubinsCarEnv  # noqa: E402
+
+ASSETS = Path(__file__).parent / "assets"
+
+
+def dubins_frames() -> None:
+    """Four frames of one random-turn episode, at 64 and 128 pixels."""
+    figure, axes = plt.subplots(2, 4, figsize=(8, 4.3))
+    for row, size in enumerate((64, 128)):
+        env = DubinsCarEnv(num_envs=1, image_size=size, seed=4)
+        torch.manual_seed(0)
+        rollout = env.rollout(24)
+        for col, step in enumerate((0, 8, 16, 23)):
+            axes[row, col].imshow(rollout["pixels"][0, step].permute(1, 2, 0).numpy())
+            axes[row, col].set_title(f"{size} px, step {step}", fontsize=9)
+            axes[row, col].set_xticks([])
+            axes[row, col].set_yticks([])
+    figure.tight_layout()
+    figure.savefig(ASSETS / "dubins_frames.png", dpi=90)
+
+
+if __name__ == "__main__":
+    ASSETS.mkdir(exist_ok=True)
+    dubins_frames()

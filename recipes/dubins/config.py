@@ -1,0 +1,90 @@
+"""Configuration and presets of the Dubins recipe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from anysafe_trl.envs import DubinsCarParams
+
+Stage = Literal["collect"]
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """World-model dataset: episodes per split and how they are simulated.
+
+    Args:
+        train_episodes: episodes to train the world model on.
+        val_episodes: held-out episodes for validation.
+        calibration_episodes: held-out episodes whose images calibrate the threshold.
+        test_episodes: held-out episodes for final measurements.
+        seed: seed of the collection.
+        num_envs: cars simulated at once.
+    """
+
+    train_episodes: int = 1000
+    val_episodes: int = 100
+    calibration_episodes: int = 300
+    test_episodes: int = 100
+    seed: int = 0
+    num_envs: int = 1024
+
+    def episodes(self) -> dict[str, int]:
+        """Episodes per split, in the order the splits are collected."""
+        return {
+            "train": self.train_episodes,
+            "val": self.val_episodes,
+            "calibration": self.calibration_episodes,
+            "test": self.test_episodes,
+        }
+
+
+@dataclass(frozen=True)
+class DubinsRecipeConfig:
+    """The whole Dubins recipe.
+
+    Args:
+        run_dir: folder holding every stage's artefact; a stage whose artefact exists is
+            skipped unless ``redo`` is set.
+        env: the benchmark's parameters.
+        collect: the dataset stage.
+        stages: stages to run, in pipeline order.
+        redo: recompute the selected stages even when their artefacts exist.
+        progress: show progress bars.
+    """
+
+    run_dir: Path = Path("runs/dubins-quick")
+    env: DubinsCarParams = DubinsCarParams()
+    collect: CollectConfig = CollectConfig()
+    stages: tuple[Stage, ...] = ("collect",)
+    redo: bool = False
+    progress: bool = True
+
+
+PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
+    "smoke": (
+        "CI check of the whole pipeline in a few minutes; its numbers mean nothing.",
+        DubinsRecipeConfig(
+            run_dir=Path("runs/dubins-smoke"),
+            collect=CollectConfig(
+                train_episodes=24, val_episodes=4, calibration_episodes=8, test_episodes=4
+            ),
+        ),
+    ),
+    "quick": (
+        "The default: a full run on a 2-core CPU.",
+        DubinsRecipeConfig(),
+    ),
+    "paper": (
+        "The paper's scale (128x128 images, 4000 training episodes), for a GPU machine.",
+        DubinsRecipeConfig(
+            run_dir=Path("runs/dubins-paper"),
+            env=DubinsCarParams(image_size=128),
+            collect=CollectConfig(
+                train_episodes=4000, val_episodes=200, calibration_episodes=600, test_episodes=200
+            ),
+        ),
+    ),
+}

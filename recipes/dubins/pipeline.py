@@ -1,0 +1,58 @@
+"""Stages of the Dubins recipe; each caches its artefact in the run folder."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
+from recipes.dubins.config import DubinsRecipeConfig
+
+
+def collect(config: DubinsRecipeConfig) -> Path:
+    """Collect the world-model dataset into ``run_dir/dataset``, or check the cached one."""
+    path = config.run_dir / "dataset"
+    expect = {
+        "env_params": asdict(config.env),
+        "episodes_per_split": config.collect.episodes(),
+        "seed": config.collect.seed,
+    }
+    if path.exists() and not config.redo:
+        OfflineDataset.load(path, expect=expect)
+        print(f"[collect] reusing {path}")
+        return path
+    if path.exists():
+        shutil.rmtree(path)
+    start = time.perf_counter()
+    dataset = collect_dubins_dataset(
+        path,
+        config.collect.episodes(),
+        config.env,
+        seed=config.collect.seed,
+        num_envs=config.collect.num_envs,
+        progress=config.progress,
+    )
+    rows = {name: dataset[name].shape[0] for name in dataset.split_names}
+    print(f"[collect] wrote {path} in {time.perf_counter() - start:.1f} s: rows per split {rows}")
+    return path
+
+
+STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {"collect": collect}
+
+
+def run(config: DubinsRecipeConfig) -> dict[str, Path]:
+    """Run the selected stages in pipeline order.
+
+    Args:
+        config: the recipe configuration.
+
+    Returns:
+        The artefact path of each stage that ran.
+    """
+    unknown = set(config.stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(STAGES)}.")
+    return {name: stage(config) for name, stage in STAGES.items() if name in config.stages}

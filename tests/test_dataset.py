@@ -1,0 +1,172 @@
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import anysafe_trl
+from anysafe_trl.data import (
+    DatasetError,
+    OfflineDataset,
+    collect_dubins_dataset,
+    write_offline_dataset,
+)
+from anysafe_trl.envs import DubinsCarParams, dubins_step, render_dubins
+
+PARAMS = DubinsCarParams(image_size=16)
+EPISODES = {"train": 12, "val": 3, "calibration": 4, "test": 3}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "dubins"
+    return collect_dubins_dataset(path, EPISODES, PARAMS, seed=3, num_envs=5, progress=False)
+
+
+def episodes_of(data):
+    ids, counts = torch.unique_consecutive(data["episode"], return_counts=True)
+    return list(zip(ids.tolist(), data.split(counts.tolist()), strict=True))
+
+
+def test_round_trip_through_disk(dataset):
+    again = OfflineDataset.load(dataset.path)
+    assert again.split_names == ["train", "val", "calibration", "test"]
+    for name in again.split_names:
+        assert (again[name] == dataset[name]).all()
+    meta = again.metadata
+    assert meta["env_params"]["image_size"] == 16 and meta["seed"] == 3
+    assert meta["library_version"] == anysafe_trl.__version__
+    assert again["train"]["pixels"].shape[1:] == (3, 16, 16)
+
+
+def test_splits_are_disjoint_whole_episodes(dataset):
+    seen = set()
+    for name, count in EPISODES.items():
+        ids = dataset.episode_ids(name)
+        assert len(ids) == count and torch.unique(dataset[name]["episode"]).tolist() == sorted(ids)
+        assert seen.isdisjoint(ids)
+        seen.update(ids)
+
+
+def test_each_episode_follows_the_protocol(dataset):
+    for name in dataset.split_names:
+        for _, episode in episodes_of(dataset[name]):
+            length = episode.shape[0]
+            assert episode["step"].tolist() == list(range(length))
+            assert episode["is_init"].squeeze(-1).tolist() == [True] + [False] * (length - 1)
+            ended = (episode["terminated"] | episode["truncated"]).squeeze(-1)
+            assert ended.tolist() == [False] * (length - 1) + [True]
+            assert episode["state"][0, :2].abs().max() <= PARAMS.start_half_width
+            if episode["terminated"][-1]:
+                assert episode["state"][-1, :2].abs().max() > PARAMS.half_width
+            else:
+                assert length == PARAMS.max_steps + 1
+            assert episode["prev_action"][0].item() == 0.0
+            assert episode["prev_action"].abs().max() <= 1.0
+            replayed = dubins_step(episode["state"][:-1], episode["prev_action"][1:], PARAMS)
+            torch.testing.assert_close(replayed, episode["state"][1:])
+
+
+def test_pixels_are_the_rendered_states(dataset):
+    rows = dataset["val"]
+    assert torch.equal(rows["pixels"][:], render_dubins(rows["state"][:], 16))
+
+
+def test_collection_is_reproducible(tmp_path):
+    first = collect_dubins_dataset(tmp_path / "a", {"train": 3}, PARAMS, seed=5, progress=False)
+    second = collect_dubins_dataset(tmp_path / "b", {"train": 3}, PARAMS, seed=5, progress=False)
+    third = collect_dubins_dataset(tmp_path / "c", {"train": 3}, PARAMS, seed=6, progress=False)
+    assert torch.equal(first["train"]["state"], second["train"]["state"])
+    assert not torch.equal(first["train"]["state"][:4], third["train"]["state"][:4])
+
+
+def test_windows_never_cross_episodes(dataset):
+    buffer = dataset.replay_buffer("train", batch_size=16, slice_len=5)
+    for _ in range(20):
+        windows = buffer.sample()
+        assert windows.batch_size == (16, 5)
+        assert (windows["episode"] == windows["episode"][:, :1]).all()
+        assert (windows["step"].diff(dim=1) == 1).all()
+
+
+def test_windows_longer_than_every_episode_raise(dataset):
+    with pytest.raises(ValueError, match="no episode"):
+        dataset.replay_buffer("train", batch_size=2, slice_len=PARAMS.max_steps + 2)
+
+
+def copy_dataset(dataset, tmp_path):
+    import shutil
+
+    target = tmp_path / "copy"
+    shutil.copytree(dataset.path, target)
+    return target
+
+
+def test_missing_folder_raises_naming_it(tmp_path):
+    with pytest.raises(DatasetError, match="nowhere"):
+        OfflineDataset.load(tmp_path / "nowhere")
+
+
+def test_folder_without_metadata_is_incomplete(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    (path / "metadata.json").unlink()
+    with pytest.raises(DatasetError, match="metadata.json"):
+        OfflineDataset.load(path)
+
+
+def test_truncated_split_file_raises(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    pixels = path / "train" / "pixels.memmap"
+    pixels.write_bytes(pixels.read_bytes()[:100])
+    with pytest.raises(DatasetError, match="'train'.*truncated or corrupt"):
+        OfflineDataset.load(path)
+
+
+def test_missing_split_folder_raises(dataset, tmp_path):
+    import shutil
+
+    path = copy_dataset(dataset, tmp_path)
+    shutil.rmtree(path / "test")
+    with pytest.raises(DatasetError, match="split 'test'"):
+        OfflineDataset.load(path)
+
+
+def test_row_count_mismatch_raises(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["splits"]["val"]["rows"] += 1
+    (path / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="'val'.*rows"):
+        OfflineDataset.load(path)
+
+
+def test_unexpected_parameters_raise(dataset):
+    with pytest.raises(DatasetError, match="env_params"):
+        OfflineDataset.load(dataset.path, expect={"env_params": {"image_size": 64}})
+
+
+def test_interrupted_write_leaves_nothing(tmp_path):
+    rows = TensorDict(
+        episode=torch.zeros(4, dtype=torch.int64), obs=torch.zeros(4, 2), batch_size=[4]
+    )
+
+    def fail(name, stored):
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        write_offline_dataset(tmp_path / "d", {"train": rows}, {}, fill=fail)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_folder_is_not_overwritten(dataset):
+    with pytest.raises(FileExistsError):
+        collect_dubins_dataset(dataset.path, {"train": 1}, PARAMS, progress=False)
+
+
+def test_bad_split_sizes_raise(tmp_path):
+    with pytest.raises(ValueError, match="'train'"):
+        collect_dubins_dataset(tmp_path / "x", {"train": 0}, PARAMS, progress=False)
+    with pytest.raises(KeyError, match="unknown"):
+        OfflineDataset.load(
+            collect_dubins_dataset(tmp_path / "y", {"train": 1}, PARAMS, progress=False).path
+        )["unknown"]

@@ -1,0 +1,62 @@
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from anysafe_trl.data import DatasetError, OfflineDataset
+from recipes.dubins import PRESETS, run
+
+
+def smoke(tmp_path, **changes):
+    return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
+
+
+def test_collect_stage_writes_then_reuses_its_dataset(tmp_path, capsys):
+    config = smoke(tmp_path)
+    path = run(config)["collect"]
+    dataset = OfflineDataset.load(path)
+    assert dataset.metadata["episodes_per_split"] == config.collect.episodes()
+    written = (path / "metadata.json").stat().st_mtime_ns
+    run(config)
+    assert "reusing" in capsys.readouterr().out
+    assert (path / "metadata.json").stat().st_mtime_ns == written
+
+
+def test_cached_dataset_of_another_configuration_is_refused(tmp_path):
+    run(smoke(tmp_path))
+    other = smoke(tmp_path, env=dataclasses.replace(PRESETS["smoke"][1].env, image_size=32))
+    with pytest.raises(DatasetError, match="env_params"):
+        run(other)
+    redone = OfflineDataset.load(run(dataclasses.replace(other, redo=True))["collect"])
+    assert redone["train"]["pixels"].shape[-1] == 32
+
+
+def test_presets_scale_up():
+    sizes = [PRESETS[name][1].collect.train_episodes for name in ("smoke", "quick", "paper")]
+    assert sizes == sorted(sizes) and len(set(sizes)) == 3
+    assert PRESETS["paper"][1].env.image_size == 128
+
+
+def test_command_line_runs_the_smoke_preset(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "recipes.dubins",
+            "smoke",
+            "--run-dir",
+            str(tmp_path),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "[collect] wrote" in result.stdout
+    assert OfflineDataset.load(tmp_path / "dataset").split_names == [
+        "train",
+        "val",
+        "calibration",
+        "test",
+    ]
