@@ -16,6 +16,7 @@ nav:
   - API reference:
       - anysafe_trl.envs: api/envs.md
       - anysafe_trl.data: api/data.md
+      - anysafe_trl.evaluation: api/evaluation.md
 
 markdown_extensions:
   - admonition

@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from anysafe_trl.envs import DubinsCarEnv  # noqa: E402
+from anysafe_trl.evaluation import DubinsAvoidSet, plot_heading_slices  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
 
@@ -29,6 +30,13 @@ def dubins_frames() -> None:
     figure.savefig(ASSETS / "dubins_frames.png", dpi=90)
 
 
+def dubins_ground_truth() -> None:
+    """The ground-truth unsafe set of a disk of radius 0.5 at three headings."""
+    truth = DubinsAvoidSet.solve(0.5)
+    plot_heading_slices(truth, (0.2, -0.1), path=ASSETS / "dubins_ground_truth.png")
+
+
 if __name__ == "__main__":
     ASSETS.mkdir(exist_ok=True)
     dubins_frames()
+    dubins_ground_truth()

@@ -5,7 +5,9 @@ import sys
 import pytest
 
 from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.evaluation import DubinsAvoidSet
 from recipes.dubins import PRESETS, run
+from recipes.dubins.__main__ import main
 
 
 def smoke(tmp_path, **changes):
@@ -32,6 +34,17 @@ def test_cached_dataset_of_another_configuration_is_refused(tmp_path):
     assert redone["train"]["pixels"].shape[-1] == 32
 
 
+def test_ground_truth_stage_solves_once(tmp_path, capsys):
+    config = smoke(tmp_path, stages=("ground_truth",))
+    folder = run(config)["ground_truth"]
+    [solved] = folder.iterdir()
+    written = solved.stat().st_mtime_ns
+    run(config)
+    assert solved.stat().st_mtime_ns == written
+    assert DubinsAvoidSet.load(solved).eps == config.ground_truth.eps
+    assert not (tmp_path / "dataset").exists()
+
+
 def test_presets_scale_up():
     sizes = [PRESETS[name][1].collect.train_episodes for name in ("smoke", "quick", "paper")]
     assert sizes == sorted(sizes) and len(set(sizes)) == 3
@@ -53,10 +66,26 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
         text=True,
         check=True,
     )
-    assert "[collect] wrote" in result.stdout
+    assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
     assert OfflineDataset.load(tmp_path / "dataset").split_names == [
         "train",
         "val",
         "calibration",
         "test",
     ]
+
+
+def test_command_line_without_a_preset_runs_quick_with_overrides(tmp_path, capsys):
+    main(
+        ["--run-dir", str(tmp_path), "--no-progress", "--stages", "ground_truth"]
+        + ["--ground-truth.grid.num-xy", "41", "--ground-truth.grid.num-theta", "16"]
+    )
+    assert "[ground_truth] eps 0.5" in capsys.readouterr().out
+    [solved] = (tmp_path / "ground_truth").iterdir()
+    assert DubinsAvoidSet.load(solved).grid.num_xy == 41
+
+
+def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):
+    run(smoke(tmp_path, stages=("collect",)))
+    with pytest.raises(SystemExit, match="env_params"):
+        main(["smoke", "--run-dir", str(tmp_path), "--no-progress", "--env.image-size", "32"])

@@ -161,7 +161,7 @@ class OfflineDataset:
                     f"expected {wanted!r}. Collect it again or point to another folder."
                 )
         splits = {}
-        for name, info in metadata["splits"].items():
+        for name, info in _split_records(metadata, meta_file).items():
             split_dir = path / name
             if not split_dir.is_dir():
                 raise DatasetError(f"Dataset {path} is missing the folder of split {name!r}.")
@@ -241,6 +241,21 @@ def write_offline_dataset(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return OfflineDataset.load(path)
+
+
+def _split_records(metadata: Mapping[str, Any], meta_file: Path) -> dict[str, dict[str, Any]]:
+    """The per-split records of the metadata, checked for the fields :meth:`load` reads."""
+    records = metadata.get("splits")
+    if not isinstance(records, dict) or not records:
+        raise DatasetError(f"Dataset metadata {meta_file} records no splits.")
+    for name, record in records.items():
+        missing = {"rows", "episodes", "files"} - set(record)
+        if missing:
+            raise DatasetError(
+                f"Dataset metadata {meta_file} lacks {sorted(missing)} for split {name!r}; "
+                "it was written by another version: collect the dataset again."
+            )
+    return records
 
 
 def _file_sizes(folder: Path) -> dict[str, int]:

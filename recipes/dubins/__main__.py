@@ -1,17 +1,31 @@
-"""Command line of the Dubins recipe: ``python -m recipes.dubins [smoke|quick|paper] ...``."""
+"""The Dubins recipe: ``python -m recipes.dubins [smoke|quick|paper] [--options]``.
+
+Without a preset name the ``quick`` preset runs; options after the preset override its fields
+(``python -m recipes.dubins quick --help`` lists them).
+"""
+
+import sys
 
 import tyro
 
+from anysafe_trl.data import DatasetError
 from recipes.dubins.config import PRESETS
 from recipes.dubins.pipeline import run
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     """Parse a preset and its overrides, then run the recipe."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] not in (*PRESETS, "-h", "--help"):
+        args = ["quick", *args]
     defaults = {name: config for name, (_, config) in PRESETS.items()}
     descriptions = {name: text for name, (text, _) in PRESETS.items()}
     preset_type = tyro.extras.subcommand_type_from_defaults(defaults, descriptions)
-    run(tyro.cli(preset_type, default=defaults["quick"], description=__doc__))
+    config = tyro.cli(preset_type, args=args, default=defaults["quick"], description=__doc__)
+    try:
+        run(config)
+    except DatasetError as err:
+        sys.exit(f"error: {err}")
 
 
 if __name__ == "__main__":

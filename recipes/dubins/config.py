@@ -7,8 +7,9 @@ from pathlib import Path
 from typing import Literal
 
 from anysafe_trl.envs import DubinsCarParams
+from anysafe_trl.evaluation import AvoidGrid
 
-Stage = Literal["collect"]
+Stage = Literal["collect", "ground_truth"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,19 @@ class CollectConfig:
 
 
 @dataclass(frozen=True)
+class GroundTruthConfig:
+    """Ground-truth avoid set of the failure disks.
+
+    Args:
+        eps: radius of the failure disk around a constraint's position.
+        grid: grid of the solve (relative positions, padded around the disk).
+    """
+
+    eps: float = 0.5
+    grid: AvoidGrid = AvoidGrid()
+
+
+@dataclass(frozen=True)
 class DubinsRecipeConfig:
     """The whole Dubins recipe.
 
@@ -50,6 +64,7 @@ class DubinsRecipeConfig:
             skipped unless ``redo`` is set.
         env: the benchmark's parameters.
         collect: the dataset stage.
+        ground_truth: the ground-truth stage.
         stages: stages to run, in pipeline order.
         redo: recompute the selected stages even when their artefacts exist.
         progress: show progress bars.
@@ -58,7 +73,8 @@ class DubinsRecipeConfig:
     run_dir: Path = Path("runs/dubins-quick")
     env: DubinsCarParams = DubinsCarParams()
     collect: CollectConfig = CollectConfig()
-    stages: tuple[Stage, ...] = ("collect",)
+    ground_truth: GroundTruthConfig = GroundTruthConfig()
+    stages: tuple[Stage, ...] = ("collect", "ground_truth")
     redo: bool = False
     progress: bool = True
 
@@ -71,6 +87,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             collect=CollectConfig(
                 train_episodes=24, val_episodes=4, calibration_episodes=8, test_episodes=4
             ),
+            ground_truth=GroundTruthConfig(grid=AvoidGrid(extent=2.4, num_xy=49, num_theta=24)),
         ),
     ),
     "quick": (

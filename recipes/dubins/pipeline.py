@@ -9,6 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
+from anysafe_trl.evaluation import DubinsAvoidSet
 from recipes.dubins.config import DubinsRecipeConfig
 
 
@@ -40,7 +41,31 @@ def collect(config: DubinsRecipeConfig) -> Path:
     return path
 
 
-STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {"collect": collect}
+def ground_truth(config: DubinsRecipeConfig) -> Path:
+    """Solve the failure disk's avoid set into ``run_dir/ground_truth``, or reuse the cached one."""
+    folder = config.run_dir / "ground_truth"
+    if config.redo and folder.exists():
+        shutil.rmtree(folder)
+    solved = DubinsAvoidSet.cached(
+        folder,
+        config.ground_truth.eps,
+        speed=config.env.speed,
+        max_turn_rate=config.env.max_turn_rate,
+        grid=config.ground_truth.grid,
+        progress=config.progress,
+    )
+    info = solved.info
+    print(
+        f"[ground_truth] eps {solved.eps}: {info['iterations']} iterations, "
+        f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s"
+    )
+    return folder
+
+
+STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
+    "collect": collect,
+    "ground_truth": ground_truth,
+}
 
 
 def run(config: DubinsRecipeConfig) -> dict[str, Path]:

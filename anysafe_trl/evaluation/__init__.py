@@ -1,0 +1,16 @@
+"""Evaluation of the Dubins benchmark: ground truth, closed-loop checks, metrics and figures."""
+
+from anysafe_trl.evaluation.ground_truth import AvoidGrid, DubinsAvoidSet
+from anysafe_trl.evaluation.metrics import SafetyConfusion, rollout_metrics
+from anysafe_trl.evaluation.plots import heading_slice_states, plot_heading_slices
+from anysafe_trl.evaluation.rollouts import check_rollouts
+
+__all__ = [
+    "AvoidGrid",
+    "DubinsAvoidSet",
+    "SafetyConfusion",
+    "check_rollouts",
+    "heading_slice_states",
+    "plot_heading_slices",
+    "rollout_metrics",
+]

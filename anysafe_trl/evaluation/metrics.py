@@ -1,0 +1,149 @@
+"""Classification and rollout metrics of safety filters, with *positive = safe*."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["SafetyConfusion", "rollout_metrics"]
+
+
+@dataclass(frozen=True)
+class SafetyConfusion:
+    """Confusion counts of a safety classifier, where *positive* means *safe*.
+
+    Counts are summed over everything they are built from (constraints, headings, grid states)
+    and over additions, before any ratio is taken. A ratio whose denominator is zero (for
+    example the FPR when no state is unsafe) is ``nan``.
+
+    Args:
+        safe_as_safe: truly safe states predicted safe (true positives).
+        unsafe_as_safe: truly unsafe states predicted safe (false positives, the dangerous error).
+        unsafe_as_unsafe: truly unsafe states predicted unsafe (true negatives).
+        safe_as_unsafe: truly safe states predicted unsafe (false negatives, conservatism).
+
+    Examples:
+        >>> import torch
+        >>> counts = SafetyConfusion.from_labels(
+        ...     predicted_safe=torch.tensor([True, True, False, False, True]),
+        ...     truly_safe=torch.tensor([True, False, False, True, True]))
+        >>> counts.fpr, counts.recall, round(counts.precision, 3)
+        (0.5, 0.6666666666666666, 0.667)
+        >>> (counts + counts).safe_as_safe
+        4
+    """
+
+    safe_as_safe: int = 0
+    unsafe_as_safe: int = 0
+    unsafe_as_unsafe: int = 0
+    safe_as_unsafe: int = 0
+
+    def __post_init__(self) -> None:
+        for name, count in asdict(self).items():
+            if not isinstance(count, int) or count < 0:
+                raise ValueError(f"SafetyConfusion: {name} must be a count >= 0, got {count!r}.")
+
+    @classmethod
+    def from_labels(cls, predicted_safe: torch.Tensor, truly_safe: torch.Tensor) -> SafetyConfusion:
+        """Count predictions against ground truth; both boolean tensors of one shape.
+
+        Args:
+            predicted_safe: ``True`` where the classifier says safe.
+            truly_safe: ``True`` where the ground truth says safe.
+        """
+        if predicted_safe.shape != truly_safe.shape:
+            raise ValueError(
+                "SafetyConfusion.from_labels: predicted_safe and truly_safe must have one shape, "
+                f"got {tuple(predicted_safe.shape)} and {tuple(truly_safe.shape)}."
+            )
+        if predicted_safe.dtype != torch.bool or truly_safe.dtype != torch.bool:
+            raise TypeError("SafetyConfusion.from_labels: labels must be boolean tensors.")
+        return cls(
+            safe_as_safe=int((predicted_safe & truly_safe).sum()),
+            unsafe_as_safe=int((predicted_safe & ~truly_safe).sum()),
+            unsafe_as_unsafe=int((~predicted_safe & ~truly_safe).sum()),
+            safe_as_unsafe=int((~predicted_safe & truly_safe).sum()),
+        )
+
+    def __add__(self, other: SafetyConfusion) -> SafetyConfusion:
+        return SafetyConfusion(
+            *(a + b for a, b in zip(asdict(self).values(), asdict(other).values(), strict=True))
+        )
+
+    @property
+    def fpr(self) -> float:
+        """Unsafe states predicted safe over all unsafe states."""
+        return _ratio(self.unsafe_as_safe, self.unsafe_as_safe + self.unsafe_as_unsafe)
+
+    @property
+    def recall(self) -> float:
+        """Safe states predicted safe over all safe states."""
+        return _ratio(self.safe_as_safe, self.safe_as_safe + self.safe_as_unsafe)
+
+    @property
+    def precision(self) -> float:
+        """Truly safe states among those predicted safe."""
+        return _ratio(self.safe_as_safe, self.safe_as_safe + self.unsafe_as_safe)
+
+    @property
+    def f1(self) -> float:
+        """Harmonic mean of precision and recall."""
+        return _ratio(
+            2 * self.safe_as_safe, 2 * self.safe_as_safe + self.unsafe_as_safe + self.safe_as_unsafe
+        )
+
+    @property
+    def balanced_accuracy(self) -> float:
+        """Mean of the recall of safe states and the recall of unsafe states (1 - FPR)."""
+        return (self.recall + 1.0 - self.fpr) / 2
+
+    @property
+    def unsafe_iou(self) -> float:
+        """Intersection over union of the predicted and the true unsafe sets."""
+        return _ratio(
+            self.unsafe_as_unsafe, self.unsafe_as_unsafe + self.unsafe_as_safe + self.safe_as_unsafe
+        )
+
+    def summary(self) -> dict[str, float]:
+        """All ratios by name, as in the paper's tables."""
+        return {
+            "fpr": self.fpr,
+            "recall": self.recall,
+            "precision": self.precision,
+            "f1": self.f1,
+            "balanced_accuracy": self.balanced_accuracy,
+            "unsafe_iou": self.unsafe_iou,
+        }
+
+
+def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
+    """Safe rate and mean minimum distance over a batch of rollouts.
+
+    Args:
+        results: the output of :func:`~anysafe_trl.evaluation.check_rollouts`, any batch shape.
+
+    Returns:
+        ``safe_rate`` (rollouts that never entered their disk), ``mean_min_distance`` (mean over
+        rollouts of the smallest distance to the disk's centre) and ``num_rollouts``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> results = TensorDict(failed=torch.tensor([False, True]),
+        ...                      min_distance=torch.tensor([0.6, 0.2]), batch_size=[2])
+        >>> rollout_metrics(results)
+        {'safe_rate': 0.5, 'mean_min_distance': 0.4000000059604645, 'num_rollouts': 2}
+    """
+    if results.batch_size.numel() == 0:
+        raise ValueError("rollout_metrics: no rollouts given.")
+    return {
+        "safe_rate": 1.0 - results["failed"].float().mean().item(),
+        "mean_min_distance": results["min_distance"].float().mean().item(),
+        "num_rollouts": results.batch_size.numel(),
+    }
+
+
+def _ratio(numerator: int, denominator: int) -> float:
+    return numerator / denominator if denominator else float("nan")

@@ -1,0 +1,130 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from anysafe_trl.envs import DubinsCarEnv
+from anysafe_trl.evaluation import SafetyConfusion, check_rollouts, rollout_metrics
+
+
+def test_hand_computed_confusion_matrix():
+    # 4 safe states: 3 called safe; 6 unsafe states: 1 called safe.
+    truly_safe = torch.tensor([True] * 4 + [False] * 6)
+    predicted = torch.tensor([True, True, True, False, True, False, False, False, False, False])
+    counts = SafetyConfusion.from_labels(predicted, truly_safe)
+    assert (
+        counts.safe_as_safe,
+        counts.safe_as_unsafe,
+        counts.unsafe_as_safe,
+        counts.unsafe_as_unsafe,
+    ) == (3, 1, 1, 5)
+    assert counts.fpr == pytest.approx(1 / 6)
+    assert counts.recall == pytest.approx(3 / 4)
+    assert counts.precision == pytest.approx(3 / 4)
+    assert counts.f1 == pytest.approx(3 / 4)
+    assert counts.balanced_accuracy == pytest.approx((3 / 4 + 5 / 6) / 2)
+    assert counts.unsafe_iou == pytest.approx(5 / 7)
+
+
+def test_counts_are_summed_before_ratios():
+    first = SafetyConfusion(safe_as_safe=9, unsafe_as_safe=1, unsafe_as_unsafe=0, safe_as_unsafe=0)
+    second = SafetyConfusion(
+        safe_as_safe=0, unsafe_as_safe=0, unsafe_as_unsafe=90, safe_as_unsafe=10
+    )
+    total = first + second
+    assert total.fpr == pytest.approx(1 / 91)  # not the mean of per-part FPRs (1.0 and 0.0)
+    assert total.recall == pytest.approx(9 / 19)
+
+
+def test_from_labels_sums_over_every_dimension():
+    predicted = torch.ones(3, 4, 5, dtype=torch.bool)
+    truth = torch.zeros(3, 4, 5, dtype=torch.bool)
+    counts = SafetyConfusion.from_labels(predicted, truth)
+    assert counts.unsafe_as_safe == 60 and counts.fpr == 1.0
+
+
+def test_empty_classes_give_nan_not_a_crash():
+    only_safe = SafetyConfusion.from_labels(torch.tensor([True, False]), torch.tensor([True, True]))
+    assert math.isnan(only_safe.fpr) and only_safe.recall == 0.5
+    assert math.isnan(only_safe.balanced_accuracy)
+    nothing_predicted_safe = SafetyConfusion.from_labels(
+        torch.tensor([False]), torch.tensor([False])
+    )
+    assert math.isnan(nothing_predicted_safe.precision) and nothing_predicted_safe.unsafe_iou == 1.0
+    assert set(SafetyConfusion().summary()) == {
+        "fpr",
+        "recall",
+        "precision",
+        "f1",
+        "balanced_accuracy",
+        "unsafe_iou",
+    }
+
+
+def test_bad_labels_raise():
+    with pytest.raises(ValueError, match="shape"):
+        SafetyConfusion.from_labels(
+            torch.ones(3, dtype=torch.bool), torch.ones(4, dtype=torch.bool)
+        )
+    with pytest.raises(TypeError, match="boolean"):
+        SafetyConfusion.from_labels(torch.ones(3), torch.ones(3))
+    with pytest.raises(ValueError, match="safe_as_safe"):
+        SafetyConfusion(safe_as_safe=-1)
+
+
+def straight(td):
+    return td.set("action", torch.zeros(*td.batch_size, 1))
+
+
+def test_rollout_check_finds_when_a_car_enters_its_disk():
+    env = DubinsCarEnv(num_envs=3, from_pixels=False)
+    starts = torch.tensor([[-1.0, 0.0, 0.0], [-1.0, 0.6, 0.0], [-1.0, 0.0, math.pi]])
+    result = check_rollouts(env, straight, starts, torch.zeros(3, 2), eps=0.5, max_steps=40)
+    assert result["failed"].tolist() == [True, False, False]
+    assert result["failure_step"].tolist() == [
+        10,
+        -1,
+        -1,
+    ]  # 0.05 m per step: |x| = 0.5 after 10 steps
+    torch.testing.assert_close(
+        result["min_distance"], torch.tensor([0.0, 0.6, 1.0]), atol=0.03, rtol=0
+    )
+    # The third car leaves the arena on step 11 (x < -1.5); the others run to the step limit
+    assert result["left_arena"].tolist() == [False, False, True]
+    assert result["steps"].tolist() == [40, 40, 11]
+
+
+def test_states_after_leaving_the_arena_are_ignored():
+    # Leaves the arena at x > 1.5; an auto-reset car might land anywhere afterwards.
+    env = DubinsCarEnv(num_envs=1, from_pixels=False, seed=0)
+    result = check_rollouts(
+        env,
+        straight,
+        torch.tensor([[1.45, -1.2, 0.0]]),
+        torch.tensor([[0.0, 0.0]]),
+        0.5,
+        max_steps=100,
+    )
+    assert result["steps"].item() == 2 and not result["failed"].item()
+    assert result["min_distance"].item() == pytest.approx(math.hypot(1.45, 1.2), abs=1e-4)
+
+
+def test_rollout_metrics():
+    results = TensorDict(
+        failed=torch.tensor([False, False, True, False]),
+        min_distance=torch.tensor([0.6, 0.7, 0.1, 0.8]),
+        batch_size=[4],
+    )
+    metrics = rollout_metrics(results)
+    assert metrics["safe_rate"] == 0.75 and metrics["mean_min_distance"] == pytest.approx(0.55)
+    with pytest.raises(ValueError, match="no rollouts"):
+        rollout_metrics(results[:0])
+
+
+def test_bad_rollout_arguments_raise():
+    env = DubinsCarEnv(num_envs=2, from_pixels=False)
+    with pytest.raises(ValueError, match="start_states"):
+        check_rollouts(env, straight, torch.zeros(3, 3), torch.zeros(2, 2), 0.5)
+    with pytest.raises(ValueError, match="eps"):
+        check_rollouts(env, straight, torch.zeros(2, 3), torch.zeros(2, 2), 0.0)
