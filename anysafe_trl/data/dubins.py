@@ -12,7 +12,8 @@ from tqdm.auto import tqdm
 
 import anysafe_trl
 from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
-from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, render_dubins
+from anysafe_trl.envs.dubins import DubinsCarEnv, DubinsCarParams
+from anysafe_trl.envs.rendering import render_dubins
 
 __all__ = ["collect_dubins_dataset", "simulate_dubins_episodes"]
 

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
 
-__all__ = ["DatasetError", "OfflineDataset", "write_offline_dataset"]
+__all__ = ["DatasetError", "OfflineDataset", "window_replay_buffer", "write_offline_dataset"]
 
 FORMAT = "anysafe_trl.offline/1"
 METADATA_FILE = "metadata.json"
@@ -98,29 +98,12 @@ class OfflineDataset:
             A :class:`~torchrl.data.ReplayBuffer` over the memory-mapped split whose
             ``sample()`` returns a tensordict of shape ``[batch_size, slice_len]``.
         """
-        if batch_size < 1 or slice_len < 1:
-            raise ValueError(
-                "replay_buffer: batch_size and slice_len must be >= 1, "
-                f"got {batch_size} and {slice_len}."
+        try:
+            return window_replay_buffer(
+                self[split], batch_size=batch_size, slice_len=slice_len, device=device
             )
-        data = self[split]
-        lengths = torch.unique_consecutive(data["episode"], return_counts=True)[1]
-        if int(lengths.max()) < slice_len:
-            raise ValueError(
-                f"replay_buffer: no episode of split {split!r} in {self.path} has {slice_len} rows "
-                f"(the longest has {int(lengths.max())})."
-            )
-
-        def to_windows(batch: TensorDictBase) -> TensorDictBase:
-            batch = batch.reshape(batch_size, slice_len)
-            return batch if device is None else batch.to(device)
-
-        return ReplayBuffer(
-            storage=TensorStorage(data),
-            sampler=SliceSampler(slice_len=slice_len, traj_key="episode", cache_values=True),
-            batch_size=batch_size * slice_len,
-            transform=to_windows,
-        )
+        except ValueError as err:
+            raise ValueError(f"Split {split!r} of dataset {self.path}: {err}") from None
 
     @classmethod
     def load(
@@ -180,6 +163,56 @@ class OfflineDataset:
                 )
             splits[name] = data
         return cls(path, metadata, splits)
+
+
+def window_replay_buffer(
+    rows: TensorDictBase,
+    *,
+    batch_size: int,
+    slice_len: int,
+    device: torch.device | str | None = None,
+) -> ReplayBuffer:
+    """A replay buffer over episode rows that samples ``[batch_size, slice_len]`` windows.
+
+    Windows come from torchrl's :class:`~torchrl.data.SliceSampler` keyed on ``"episode"``
+    (rows of an episode must be contiguous), so no window crosses an episode boundary;
+    episodes shorter than ``slice_len`` are never sampled.
+
+    Args:
+        rows: one row per observation, with an ``"episode"`` entry; memory-mapped or not.
+        batch_size: number of windows per sample.
+        slice_len: number of consecutive rows per window.
+        device: device the sampled batch is moved to.
+
+    Returns:
+        A :class:`~torchrl.data.ReplayBuffer` whose ``sample()`` returns a tensordict of shape
+        ``[batch_size, slice_len]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict(episode=torch.tensor([0, 0, 0, 1, 1]), batch_size=[5])
+        >>> window_replay_buffer(rows, batch_size=4, slice_len=2).sample().shape
+        torch.Size([4, 2])
+    """
+    if batch_size < 1 or slice_len < 1:
+        raise ValueError(
+            f"batch_size and slice_len must be >= 1, got {batch_size} and {slice_len}."
+        )
+    lengths = torch.unique_consecutive(rows["episode"], return_counts=True)[1]
+    if int(lengths.max()) < slice_len:
+        raise ValueError(f"no episode has {slice_len} rows (the longest has {int(lengths.max())}).")
+
+    def to_windows(batch: TensorDictBase) -> TensorDictBase:
+        batch = batch.reshape(batch_size, slice_len)
+        return batch if device is None else batch.to(device)
+
+    return ReplayBuffer(
+        storage=TensorStorage(rows),
+        sampler=SliceSampler(slice_len=slice_len, traj_key="episode", cache_values=True),
+        batch_size=batch_size * slice_len,
+        transform=to_windows,
+    )
 
 
 def write_offline_dataset(

@@ -1,0 +1,156 @@
+"""How much of the true state a world model's latents hold: a regression probe."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.modules import MLP
+
+from anysafe_trl.data import OfflineDataset, window_replay_buffer
+from anysafe_trl.world_models import RSSMWorldModel
+
+__all__ = ["LatentProbeReport", "dubins_probe_targets", "probe_world_model"]
+
+
+def dubins_probe_targets(state: torch.Tensor) -> torch.Tensor:
+    """``(x, y, cos theta, sin theta)`` of Dubins states ``[..., 3]``."""
+    return torch.stack((state[..., 0], state[..., 1], state[..., 2].cos(), state[..., 2].sin()), -1)
+
+
+@dataclass(frozen=True)
+class LatentProbeReport:
+    """Probe quality on one kind of latent.
+
+    Args:
+        r2: coefficient of determination averaged over the targets.
+        position_rmse: root mean squared error of the first two targets (the position).
+        count: number of latents evaluated.
+    """
+
+    r2: float
+    position_rmse: float
+    count: int
+
+
+@torch.no_grad()
+def _windows(
+    model: RSSMWorldModel, data: TensorDictBase, observed: int, imagined: int, count: int, seed: int
+):
+    """Posterior latents of ``observed`` rows, then ``imagined`` prior steps on true actions."""
+    buffer = window_replay_buffer(data, batch_size=count, slice_len=observed + imagined)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        windows = buffer.sample()
+    posterior = model.observe(windows[:, :observed], sample=False)
+    current = posterior[:, -1]
+    priors = []
+    for k in range(imagined):
+        current = current.set("action", windows["prev_action"][:, observed + k])
+        current = model.imagine(current, sample=False)
+        priors.append(current["latent"])
+    return windows, posterior["latent"], torch.stack(priors, 1) if priors else None
+
+
+def probe_world_model(
+    model: RSSMWorldModel,
+    dataset: OfflineDataset,
+    *,
+    train_split: str = "train",
+    test_split: str = "test",
+    targets: Callable[[torch.Tensor], torch.Tensor] = dubins_probe_targets,
+    prior_steps: Sequence[int] = (1, 5, 16),
+    observed: int = 16,
+    windows: int = 256,
+    probe_steps: int = 1500,
+    seed: int = 0,
+) -> dict[str, LatentProbeReport]:
+    """Train an MLP probe from posterior latents to state targets and score it on held-out data.
+
+    The probe is fit on posterior latents of ``train_split`` windows; the same probe is then
+    scored on the ``test_split``: on posterior latents, on prior latents after each of
+    ``prior_steps`` imagined steps (from the posterior at the end of an observed window, with
+    the true actions), and on :meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`
+    latents of single images. Positions (the first two targets) are in the state's units.
+
+    Args:
+        model: the world model.
+        dataset: the offline dataset (its rows need ``"state"``).
+        train_split: split the probe is fit on.
+        test_split: split the probe is scored on.
+        targets: maps ``"state"`` to probe targets whose first two entries are the position.
+        prior_steps: imagination horizons to score.
+        observed: rows observed before imagining.
+        windows: windows sampled per split.
+        probe_steps: Adam steps of the probe.
+        seed: seed of window sampling and of the probe.
+
+    Returns:
+        Reports under ``"posterior"``, ``"prior_<k>"`` and ``"single"``.
+    """
+    horizon = max(prior_steps, default=0)
+    model.eval()
+    train_windows, train_latents, _ = _windows(
+        model, dataset[train_split], observed, 0, windows, seed
+    )
+    inputs = train_latents.flatten(0, 1)
+    outputs = targets(train_windows["state"][:, :observed]).flatten(0, 1)
+    probe = _fit_probe(inputs, outputs, probe_steps, seed)
+
+    test_windows, test_latents, priors = _windows(
+        model, dataset[test_split], observed, horizon, windows, seed + 1
+    )
+    test_targets = targets(test_windows["state"])
+    reports = {
+        "posterior": _score(
+            probe, test_latents.flatten(0, 1), test_targets[:, :observed].flatten(0, 1)
+        )
+    }
+    for k in prior_steps:
+        reports[f"prior_{k}"] = _score(probe, priors[:, k - 1], test_targets[:, observed + k - 1])
+    with torch.no_grad():
+        single = model.encode_single(test_windows[:, 0].select("pixels", "proprio"))["latent"]
+    reports["single"] = _score(probe, single, test_targets[:, 0])
+    return reports
+
+
+def _fit_probe(inputs: torch.Tensor, outputs: torch.Tensor, steps: int, seed: int) -> nn.Module:
+    torch.manual_seed(seed)
+    mean, std = inputs.mean(0), inputs.std(0).clamp(min=1e-6)
+    network = MLP(inputs.shape[-1], outputs.shape[-1], depth=2, num_cells=256)
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+    normalised = (inputs - mean) / std
+    for _ in range(steps):
+        index = torch.randint(len(inputs), (512,))
+        loss = (network(normalised[index]) - outputs[index]).pow(2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    network.eval()
+    return nn.Sequential(_Standardise(mean, std), network)
+
+
+class _Standardise(nn.Module):
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", std)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
+@torch.no_grad()
+def _score(probe: nn.Module, latents: torch.Tensor, truth: torch.Tensor) -> LatentProbeReport:
+    predicted = probe(latents)
+    residual = (predicted - truth).pow(2).sum(0)
+    spread = (truth - truth.mean(0)).pow(2).sum(0).clamp(min=1e-12)
+    position_error = (predicted[:, :2] - truth[:, :2]).pow(2).sum(-1).mean().sqrt()
+    return LatentProbeReport(
+        r2=float((1 - residual / spread).mean()),
+        position_rmse=float(position_error),
+        count=len(latents),
+    )

@@ -1,0 +1,19 @@
+"""World models whose latent space carries the safety filter."""
+
+from anysafe_trl.world_models.loss import RSSMWorldModelLoss
+from anysafe_trl.world_models.rssm import RSSMConfig, RSSMImagination, RSSMWorldModel
+from anysafe_trl.world_models.training import (
+    WorldModelTrainingConfig,
+    load_world_model,
+    train_world_model,
+)
+
+__all__ = [
+    "RSSMConfig",
+    "RSSMImagination",
+    "RSSMWorldModel",
+    "RSSMWorldModelLoss",
+    "WorldModelTrainingConfig",
+    "load_world_model",
+    "train_world_model",
+]

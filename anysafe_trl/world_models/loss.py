@@ -1,0 +1,84 @@
+"""Training objective of the RSSM world model as a TorchRL loss module."""
+
+from __future__ import annotations
+
+from tensordict import TensorDict, TensorDictBase
+from torch.distributions import Normal, kl_divergence
+from torchrl.objectives import LossModule
+
+from anysafe_trl.world_models.rssm import RSSMWorldModel
+
+__all__ = ["RSSMWorldModelLoss"]
+
+
+class RSSMWorldModelLoss(LossModule):
+    """KL with free nats and balancing, plus image and proprioception reconstruction.
+
+    ``loss_kl = kl_scale * mean(max(free_nats, balance * KL(sg(q) || p) + (1 - balance) *
+    KL(q || sg(p))))`` over the window's rows, where ``q`` is the posterior and ``p`` the prior;
+    the reconstructions are Gaussian log-likelihoods with unit variance (squared errors summed
+    over pixels and over proprioception entries, averaged over rows).
+
+    Args:
+        world_model: the model to train.
+        free_nats: KL below this many nats per row is not penalised.
+        kl_balance: weight of the term that trains the prior toward the posterior.
+        kl_scale: weight of the KL loss.
+        proprio_scale: weight of the proprioception loss.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from anysafe_trl.world_models import RSSMConfig
+        >>> model = RSSMWorldModel(RSSMConfig(stoch_dim=4, deter_dim=8, hidden_dim=16, channels=4))
+        >>> loss = RSSMWorldModelLoss(model)
+        >>> window = TensorDict(
+        ...     pixels=torch.randint(0, 256, (2, 5, 3, 64, 64), dtype=torch.uint8),
+        ...     proprio=torch.rand(2, 5, 2), prev_action=torch.rand(2, 5, 1), batch_size=[2, 5])
+        >>> sorted(loss(window).keys())
+        ['kl', 'loss_kl', 'loss_pixels', 'loss_proprio']
+    """
+
+    def __init__(
+        self,
+        world_model: RSSMWorldModel,
+        *,
+        free_nats: float = 1.0,
+        kl_balance: float = 0.8,
+        kl_scale: float = 1.0,
+        proprio_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= kl_balance <= 1.0:
+            raise ValueError(f"RSSMWorldModelLoss: kl_balance must be in [0, 1], got {kl_balance}.")
+        if free_nats < 0:
+            raise ValueError(f"RSSMWorldModelLoss: free_nats must be >= 0, got {free_nats}.")
+        self.world_model = world_model
+        self.free_nats = free_nats
+        self.kl_balance = kl_balance
+        self.kl_scale = kl_scale
+        self.proprio_scale = proprio_scale
+
+    def forward(self, window: TensorDictBase) -> TensorDict:
+        """Losses of a ``[*batch, T]`` window (see :meth:`RSSMWorldModel.observe` for its keys)."""
+        model = self.world_model
+        latents = model.observe(window)
+        posterior = Normal(latents["post_mean"], latents["post_std"])
+        prior = Normal(latents["prior_mean"], latents["prior_std"])
+        posterior_fixed = Normal(latents["post_mean"].detach(), latents["post_std"].detach())
+        prior_fixed = Normal(latents["prior_mean"].detach(), latents["prior_std"].detach())
+        train_prior = kl_divergence(posterior_fixed, prior).sum(-1)
+        train_posterior = kl_divergence(posterior, prior_fixed).sum(-1)
+        balanced = self.kl_balance * train_prior + (1 - self.kl_balance) * train_posterior
+        reconstruction = model.decode(latents)
+        targets = model.image_targets(window["pixels"])
+        pixel_error = (reconstruction["reco_pixels"] - targets).pow(2).sum((-3, -2, -1))
+        losses = TensorDict(
+            loss_kl=self.kl_scale * balanced.clamp(min=self.free_nats).mean(),
+            loss_pixels=pixel_error.mean(),
+            kl=train_prior.mean().detach(),
+        )
+        if "reco_proprio" in reconstruction.keys():
+            proprio_error = (reconstruction["reco_proprio"] - window["proprio"]).pow(2).sum(-1)
+            losses["loss_proprio"] = self.proprio_scale * proprio_error.mean()
+        return losses

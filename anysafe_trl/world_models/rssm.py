@@ -1,0 +1,425 @@
+"""A recurrent state-space world model (RSSM) built from torchrl's model-based modules."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import Unbounded
+from torchrl.modules import MLP, ObsDecoder, ObsEncoder, RSSMPosterior, RSSMPrior
+
+__all__ = ["RSSMConfig", "RSSMImagination", "RSSMWorldModel"]
+
+# Transposed-conv kernel sizes that take torchrl's ObsDecoder from 1x1 to each image size (and,
+# with as many stride-2 convolutions, ObsEncoder from that size down to 2x2).
+_DECODER_KERNELS = {32: [5, 6, 6], 64: [5, 5, 6, 6], 128: [5, 5, 5, 6, 6]}
+
+
+@dataclass(frozen=True)
+class RSSMConfig:
+    """Sizes of an :class:`RSSMWorldModel`.
+
+    Args:
+        image_size: side of the square input images (32, 64 or 128).
+        reconstruction_size: side of the reconstructed images, at most ``image_size``; targets
+            are area-downsampled inputs. A smaller one makes the decoder much cheaper while
+            anti-aliased images keep sub-pixel positions in their gray levels. ``None``: as the
+            input.
+        proprio_dim: size of the proprioception vector (0 for none).
+        action_dim: size of the action.
+        stoch_dim: size of the continuous stochastic state.
+        deter_dim: size of the deterministic GRU state.
+        hidden_dim: width of the prior, posterior and proprioception networks.
+        channels: channels of the first encoder layer (doubled at each layer).
+        grayscale: encode and reconstruct the mean of the colour channels only (for images that
+            are gray anyway, such as the Dubins car's: a third of the cost).
+        min_std: lower bound of the stochastic state's standard deviation.
+
+    Examples:
+        >>> RSSMConfig(stoch_dim=32, deter_dim=512).latent_dim
+        544
+    """
+
+    image_size: int = 64
+    reconstruction_size: int | None = None
+    proprio_dim: int = 2
+    action_dim: int = 1
+    stoch_dim: int = 32
+    deter_dim: int = 512
+    hidden_dim: int = 512
+    channels: int = 32
+    grayscale: bool = False
+    min_std: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.image_size not in _DECODER_KERNELS:
+            raise ValueError(
+                f"RSSMConfig: image_size must be one of {sorted(_DECODER_KERNELS)}, "
+                f"got {self.image_size}."
+            )
+        size = self.reconstruction_size
+        if size is not None and (size not in _DECODER_KERNELS or size > self.image_size):
+            raise ValueError(
+                f"RSSMConfig: reconstruction_size must be one of {sorted(_DECODER_KERNELS)} and at "
+                f"most image_size ({self.image_size}), got {size}."
+            )
+        for name in ("action_dim", "stoch_dim", "deter_dim", "hidden_dim", "channels"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"RSSMConfig: {name} must be >= 1, got {getattr(self, name)}.")
+        if self.proprio_dim < 0:
+            raise ValueError(f"RSSMConfig: proprio_dim must be >= 0, got {self.proprio_dim}.")
+
+    @property
+    def latent_dim(self) -> int:
+        """Size of the latent feature ``z = [stoch | deter]``."""
+        return self.stoch_dim + self.deter_dim
+
+    @property
+    def encoder_layers(self) -> int:
+        """Number of stride-2 convolutions: the image shrinks to 2 x 2."""
+        return len(_DECODER_KERNELS[self.image_size])
+
+    @property
+    def target_size(self) -> int:
+        """Side of the reconstructed images."""
+        return self.reconstruction_size or self.image_size
+
+
+class RSSMWorldModel(nn.Module):
+    """World model with a continuous stochastic latent and a deterministic GRU state.
+
+    Built from torchrl's :class:`~torchrl.modules.ObsEncoder`,
+    :class:`~torchrl.modules.ObsDecoder` (with as many layers as the image size needs),
+    :class:`~torchrl.modules.RSSMPrior` and :class:`~torchrl.modules.RSSMPosterior`, plus MLPs
+    that encode and decode proprioception. Everything is TensorDict in, TensorDict out:
+
+    - :meth:`observe`: posterior latents of ``[B, T]`` windows. The latent at ``t`` has seen the
+      observation at ``t`` and ``"prev_action"``, the action taken just before it (``a_{t-1}``);
+      rows with ``"is_init"`` restart from a zero state.
+    - :meth:`imagine`: one prior step from a latent and an action.
+    - :meth:`encode_single`: the latent of single observations with no history (constraint
+      images, grid states).
+    - :meth:`decode`: reconstructions of images and proprioception.
+
+    Keys: ``"state"`` (stochastic state), ``"belief"`` (deterministic state) and ``"latent"``,
+    the feature ``z = [state mean | belief]`` that downstream modules condition on.
+
+    Args:
+        config: the sizes.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = RSSMWorldModel(RSSMConfig(stoch_dim=4, deter_dim=8, hidden_dim=16, channels=4))
+        >>> window = TensorDict(
+        ...     pixels=torch.randint(0, 256, (2, 5, 3, 64, 64), dtype=torch.uint8),
+        ...     proprio=torch.rand(2, 5, 2), prev_action=torch.rand(2, 5, 1), batch_size=[2, 5])
+        >>> model.observe(window)["latent"].shape
+        torch.Size([2, 5, 12])
+        >>> step = model.imagine(model.observe(window)[:, -1].set("action", torch.zeros(2, 1)))
+        >>> step["latent"].shape
+        torch.Size([2, 12])
+    """
+
+    def __init__(self, config: RSSMConfig) -> None:
+        super().__init__()
+        self.config = config
+        colours = 1 if config.grayscale else 3
+        self.image_encoder = ObsEncoder(
+            channels=config.channels, num_layers=config.encoder_layers, in_channels=colours
+        )
+        image_embed = config.channels * 2 ** (config.encoder_layers - 1) * 4
+        proprio_embed = config.hidden_dim // 4 if config.proprio_dim else 0
+        self.proprio_encoder = (
+            MLP(config.proprio_dim, proprio_embed, depth=1, num_cells=config.hidden_dim // 4)
+            if config.proprio_dim
+            else None
+        )
+        self.prior = RSSMPrior(
+            Unbounded(config.action_dim),
+            hidden_dim=config.hidden_dim,
+            rnn_hidden_dim=config.deter_dim,
+            state_dim=config.stoch_dim,
+            scale_lb=config.min_std,
+            action_dim=config.action_dim,
+        )
+        # torchrl's RSSMPrior sizes the first layer after the GRU by hidden_dim, but it reads the
+        # belief, which has deter_dim entries: resize it so the two sizes can differ.
+        self.prior.rnn_to_prior_projector[0] = nn.Linear(config.deter_dim, config.hidden_dim)
+        self.posterior = RSSMPosterior(
+            hidden_dim=config.hidden_dim,
+            state_dim=config.stoch_dim,
+            scale_lb=config.min_std,
+            rnn_hidden_dim=config.deter_dim,
+            obs_embed_dim=image_embed + proprio_embed,
+        )
+        self.image_decoder = ObsDecoder(
+            channels=config.channels,
+            num_layers=len(_DECODER_KERNELS[config.target_size]),
+            kernel_sizes=_DECODER_KERNELS[config.target_size],
+            latent_dim=config.latent_dim,
+            out_channels=colours,
+        )
+        self.proprio_decoder = (
+            MLP(config.latent_dim, config.proprio_dim, depth=2, num_cells=config.hidden_dim)
+            if config.proprio_dim
+            else None
+        )
+
+    @property
+    def latent_dim(self) -> int:
+        """Size of ``"latent"``."""
+        return self.config.latent_dim
+
+    def image_inputs(self, pixels: torch.Tensor) -> torch.Tensor:
+        """What the image encoder reads: pixels scaled to ``[-0.5, 0.5]`` (gray if configured)."""
+        self._check_pixels(pixels)
+        images = pixels.float() / 255.0 - 0.5
+        return images.mean(-3, keepdim=True) if self.config.grayscale else images
+
+    def image_targets(self, pixels: torch.Tensor) -> torch.Tensor:
+        """What the image decoder reconstructs: the inputs, area-downsampled if configured."""
+        images = self.image_inputs(pixels)
+        size = self.config.target_size
+        if size == self.config.image_size:
+            return images
+        flat = images.flatten(0, -4)
+        return F.interpolate(flat, size=(size, size), mode="area").reshape(
+            *images.shape[:-2], size, size
+        )
+
+    def _check_pixels(self, pixels: torch.Tensor) -> None:
+        size = self.config.image_size
+        if pixels.dtype != torch.uint8 or pixels.shape[-3:] != (3, size, size):
+            raise ValueError(
+                f"RSSMWorldModel: pixels must be uint8 [..., 3, {size}, {size}], "
+                f"got {pixels.dtype} {tuple(pixels.shape)}."
+            )
+
+    def embed(self, observations: TensorDictBase) -> torch.Tensor:
+        """Embeddings of observations (``"pixels"`` and, if configured, ``"proprio"``)."""
+        parts = [self.image_encoder(self.image_inputs(_get(observations, "pixels")))]
+        if self.proprio_encoder is not None:
+            proprio = _get(observations, "proprio")
+            if proprio.shape[-1] != self.config.proprio_dim:
+                raise ValueError(
+                    f"RSSMWorldModel: proprio must have {self.config.proprio_dim} entries, "
+                    f"got shape {tuple(proprio.shape)}."
+                )
+            parts.append(self.proprio_encoder(proprio))
+        embedding = torch.cat(parts, -1)
+        if not torch.isfinite(embedding).all():
+            raise ValueError("RSSMWorldModel: observations contain NaN or inf.")
+        return embedding
+
+    def initial_state(
+        self, batch_shape: torch.Size, device: torch.device | None = None
+    ) -> TensorDict:
+        """Zero ``"state"`` and ``"belief"`` for a batch."""
+        device = device if device is not None else next(self.parameters()).device
+        return TensorDict(
+            state=torch.zeros(*batch_shape, self.config.stoch_dim, device=device),
+            belief=torch.zeros(*batch_shape, self.config.deter_dim, device=device),
+            batch_size=batch_shape,
+            device=device,
+        )
+
+    def observe(
+        self, window: TensorDictBase, start: TensorDictBase | None = None, *, sample: bool = True
+    ) -> TensorDict:
+        """Posterior latents of a ``[*batch, T]`` window of observations.
+
+        Args:
+            window: ``"pixels"``, ``"proprio"`` (if configured), ``"prev_action"`` and
+                optionally ``"is_init"`` (restart from a zero state on those rows).
+            start: ``"state"`` and ``"belief"`` before the window's first row; zeros if ``None``.
+            sample: sample the stochastic states (training); ``False`` uses their means.
+
+        Returns:
+            A ``[*batch, T]`` tensordict with ``"state"``, ``"belief"``, ``"latent"``,
+            ``"post_mean"``, ``"post_std"``, ``"prior_mean"`` and ``"prior_std"``.
+        """
+        *batch, steps = window.batch_size
+        embedding = self.embed(window)
+        actions = _get(window, "prev_action")
+        if actions.shape[-1] != self.config.action_dim:
+            raise ValueError(
+                f"RSSMWorldModel: prev_action must have {self.config.action_dim} entries, "
+                f"got shape {tuple(actions.shape)}."
+            )
+        restart = window.get("is_init", None)
+        carry = (
+            start if start is not None else self.initial_state(torch.Size(batch), embedding.device)
+        )
+        state, belief = carry["state"], carry["belief"]
+        outputs = []
+        for t in range(steps):
+            action = actions[..., t, :]
+            if restart is not None:
+                keep = (~restart[..., t, :]).to(state.dtype)
+                state, belief, action = state * keep, belief * keep, action * keep
+            prior_mean, prior_std, _, belief = self.prior(state, belief, action)
+            post_mean, post_std, sampled = self.posterior(belief, embedding[..., t, :])
+            state = sampled if sample else post_mean
+            outputs.append((state, belief, post_mean, post_std, prior_mean, prior_std))
+        names = ("state", "belief", "post_mean", "post_std", "prior_mean", "prior_std")
+        columns = zip(*outputs, strict=True)
+        stacked = {
+            name: torch.stack(values, -2) for name, values in zip(names, columns, strict=True)
+        }
+        out = TensorDict(stacked, batch_size=window.batch_size, device=embedding.device)
+        out["latent"] = torch.cat((out["post_mean"], out["belief"]), -1)
+        return out
+
+    def imagine(self, tensordict: TensorDictBase, *, sample: bool = True) -> TensorDict:
+        """One prior step: the next latent from ``"state"``, ``"belief"`` and ``"action"``.
+
+        Args:
+            tensordict: the current ``"state"``, ``"belief"`` and the ``"action"`` taken.
+            sample: sample the next stochastic state; ``False`` uses the prior mean.
+
+        Returns:
+            The next ``"state"``, ``"belief"``, ``"latent"``, ``"prior_mean"`` and ``"prior_std"``.
+        """
+        action = _get(tensordict, "action")
+        if action.shape[-1] != self.config.action_dim:
+            raise ValueError(
+                f"RSSMWorldModel: action must have {self.config.action_dim} entries, "
+                f"got shape {tuple(action.shape)}."
+            )
+        prior_mean, prior_std, sampled, belief = self.prior(
+            _get(tensordict, "state"), _get(tensordict, "belief"), action
+        )
+        return TensorDict(
+            state=sampled if sample else prior_mean,
+            belief=belief,
+            latent=torch.cat((prior_mean, belief), -1),
+            prior_mean=prior_mean,
+            prior_std=prior_std,
+            batch_size=tensordict.batch_size,
+            device=belief.device,
+        )
+
+    def encode_single(self, observations: TensorDictBase) -> TensorDict:
+        """Latents of single observations with no history (deterministic).
+
+        Each observation is filtered from a zero state with a zero previous action, as the first
+        row of an episode is.
+
+        Args:
+            observations: ``"pixels"`` (and ``"proprio"`` if configured) of any batch shape.
+
+        Returns:
+            ``"state"``, ``"belief"`` and ``"latent"`` with the observations' batch shape.
+        """
+        window = observations.select(*self._observation_keys()).unsqueeze(-1)
+        window["prev_action"] = torch.zeros(
+            *window.batch_size, self.config.action_dim, device=window.device
+        )
+        return self.observe(window, sample=False).select("state", "belief", "latent").squeeze(-1)
+
+    def decode(self, tensordict: TensorDictBase) -> TensorDict:
+        """Reconstructions from ``"state"`` and ``"belief"``.
+
+        Returns:
+            ``"reco_pixels"`` (in the scale of :meth:`image_targets`) and, if configured,
+            ``"reco_proprio"``.
+        """
+        state, belief = _get(tensordict, "state"), _get(tensordict, "belief")
+        out = TensorDict(
+            reco_pixels=self.image_decoder(state, belief), batch_size=tensordict.batch_size
+        )
+        if self.proprio_decoder is not None:
+            out["reco_proprio"] = self.proprio_decoder(torch.cat((state, belief), -1))
+        return out
+
+    @torch.no_grad()
+    def observe_episodes(self, rows: TensorDictBase, *, episodes_per_chunk: int = 64) -> TensorDict:
+        """Deterministic posterior latents of every row of whole episodes, with their history.
+
+        Args:
+            rows: one row per observation, episodes contiguous (an ``"episode"`` entry), with
+                the keys :meth:`observe` reads.
+            episodes_per_chunk: episodes filtered at once (memory against speed).
+
+        Returns:
+            ``"state"``, ``"belief"`` and ``"latent"`` for each row, in the rows' order.
+        """
+        lengths = torch.unique_consecutive(rows["episode"], return_counts=True)[1].tolist()
+        keys = [*self._observation_keys(), "prev_action"]
+        pieces, start = [], 0
+        for first in range(0, len(lengths), episodes_per_chunk):
+            chunk = lengths[first : first + episodes_per_chunk]
+            longest = max(chunk)
+            padded = torch.stack(
+                [
+                    _pad_rows(
+                        rows[start + sum(chunk[:i]) :][:n].select(*keys).to_tensordict(), longest
+                    )
+                    for i, n in enumerate(chunk)
+                ]
+            )
+            latents = self.observe(padded, sample=False).select("state", "belief", "latent")
+            pieces.extend(latents[i, :n] for i, n in enumerate(chunk))
+            start += sum(chunk)
+        return torch.cat(pieces)
+
+    def _observation_keys(self) -> list[str]:
+        return ["pixels", "proprio"] if self.config.proprio_dim else ["pixels"]
+
+    def extra_repr(self) -> str:
+        """The configuration, shown by ``print(model)``."""
+        return ", ".join(f"{key}={value}" for key, value in asdict(self.config).items())
+
+
+class RSSMImagination(TensorDictModuleBase):
+    """:meth:`RSSMWorldModel.imagine` as a TensorDict module (for model-based environments).
+
+    Reads ``"state"``, ``"belief"`` and ``"action"``; writes the next ``"state"``, ``"belief"``
+    and ``"latent"`` in place.
+
+    Args:
+        world_model: the model.
+        sample: sample the next stochastic state; ``False`` uses the prior mean.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = RSSMWorldModel(RSSMConfig(stoch_dim=4, deter_dim=8, hidden_dim=16, channels=4))
+        >>> step = RSSMImagination(model, sample=False)
+        >>> td = model.initial_state(torch.Size([3])).set("action", torch.zeros(3, 1))
+        >>> step(td)["latent"].shape
+        torch.Size([3, 12])
+    """
+
+    in_keys = ["state", "belief", "action"]
+    out_keys = ["state", "belief", "latent"]
+
+    def __init__(self, world_model: RSSMWorldModel, *, sample: bool = True) -> None:
+        super().__init__()
+        self.world_model = world_model
+        self.sample = sample
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Advance ``tensordict`` by one imagined step."""
+        step = self.world_model.imagine(tensordict, sample=self.sample)
+        return tensordict.update(step.select(*self.out_keys))
+
+
+def _pad_rows(rows: TensorDictBase, length: int) -> TensorDictBase:
+    """Repeat an episode's last row so that it has ``length`` rows (outputs there are dropped)."""
+    missing = length - rows.shape[0]
+    return rows if missing == 0 else torch.cat((rows, rows[-1:].expand(missing)))
+
+
+def _get(tensordict: TensorDictBase, key: str) -> torch.Tensor:
+    value = tensordict.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"RSSMWorldModel: the input has no {key!r} entry (it has {list(tensordict.keys())})."
+        )
+    return value

@@ -1,0 +1,222 @@
+"""Training of the RSSM world model on windows of an offline dataset, resumable."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from tqdm.auto import tqdm
+
+from anysafe_trl.checkpoints import (
+    CheckpointError,
+    load_checkpoint,
+    load_state_strict,
+    save_checkpoint,
+)
+from anysafe_trl.recording import RerunRecorder
+from anysafe_trl.world_models.loss import RSSMWorldModelLoss
+from anysafe_trl.world_models.rssm import RSSMConfig, RSSMWorldModel
+
+if TYPE_CHECKING:
+    from anysafe_trl.data import OfflineDataset
+
+__all__ = ["WorldModelTrainingConfig", "load_world_model", "train_world_model"]
+
+CHECKPOINT_KIND = "rssm_world_model"
+
+
+@dataclass(frozen=True)
+class WorldModelTrainingConfig:
+    """Optimisation of the world model.
+
+    Args:
+        steps: gradient steps.
+        batch_size: windows per step.
+        slice_len: rows per window.
+        lr: Adam learning rate.
+        grad_clip: largest gradient norm.
+        free_nats: see :class:`RSSMWorldModelLoss`.
+        kl_balance: see :class:`RSSMWorldModelLoss`.
+        kl_scale: see :class:`RSSMWorldModelLoss`.
+        checkpoint_every: steps between resumable checkpoints.
+        log_every: steps between logged losses.
+        image_every: steps between logged reconstructions.
+        seed: seed of window sampling and initialisation.
+    """
+
+    steps: int = 1000
+    batch_size: int = 16
+    slice_len: int = 32
+    lr: float = 6e-4
+    grad_clip: float = 100.0
+    free_nats: float = 1.0
+    kl_balance: float = 0.8
+    kl_scale: float = 1.0
+    checkpoint_every: int = 100
+    log_every: int = 10
+    image_every: int = 100
+    seed: int = 0
+
+
+def train_world_model(
+    dataset: OfflineDataset,
+    model_config: RSSMConfig,
+    training: WorldModelTrainingConfig,
+    output: str | os.PathLike,
+    *,
+    split: str = "train",
+    recording: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> RSSMWorldModel:
+    """Train a world model, resuming from ``output``'s partial checkpoint if there is one.
+
+    Every ``checkpoint_every`` steps the model, the optimiser, the step and the random state
+    are written atomically to ``output`` with ``"complete": False``; after the last step the
+    file is rewritten with ``"complete": True``. Running again with the same arguments picks
+    up where an interrupted run stopped, and returns at once for a complete one.
+
+    Args:
+        dataset: offline dataset with ``"pixels"``, ``"proprio"``, ``"prev_action"``,
+            ``"is_init"`` and ``"episode"``.
+        model_config: sizes of the model.
+        training: optimisation settings.
+        output: checkpoint file.
+        split: the dataset split to train on.
+        recording: optional ``.rrd`` file for losses and reconstructions.
+        progress: show a tqdm bar.
+
+    Returns:
+        The trained model, in eval mode.
+    """
+    output = Path(output)
+    torch.manual_seed(training.seed)
+    model = RSSMWorldModel(model_config)
+    loss_module = RSSMWorldModelLoss(
+        model,
+        free_nats=training.free_nats,
+        kl_balance=training.kl_balance,
+        kl_scale=training.kl_scale,
+    )
+    optimizer = torch.optim.Adam(model.parameters(), lr=training.lr)
+    step = 0
+    if output.exists():
+        checkpoint = load_checkpoint(output, CHECKPOINT_KIND)
+        _check_same_run(checkpoint, output, model_config, training)
+        load_state_strict(model, checkpoint["model"], output)
+        if checkpoint["complete"]:
+            return model.eval()
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        torch.set_rng_state(checkpoint["rng_state"])
+        step = checkpoint["step"]
+    buffer = dataset.replay_buffer(
+        split, batch_size=training.batch_size, slice_len=training.slice_len
+    )
+    recorder = (
+        RerunRecorder(recording, "anysafe_trl/world_model") if recording is not None else None
+    )
+    bar = tqdm(total=training.steps, initial=step, desc="world model", disable=not progress)
+    model.train()
+    while step < training.steps:
+        window = buffer.sample()
+        losses = loss_module(window)
+        total = losses["loss_kl"] + losses["loss_pixels"] + losses.get("loss_proprio", 0.0)
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"World-model loss became {total.item()} at step {step}.")
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
+        optimizer.step()
+        step += 1
+        bar.update()
+        if step % training.log_every == 0 or step == training.steps:
+            values = {f"world_model/{key}": value.item() for key, value in losses.items()}
+            values["world_model/grad_norm"] = grad_norm.item()
+            bar.set_postfix(
+                pixels=f"{values['world_model/loss_pixels']:.1f}",
+                kl=f"{values['world_model/kl']:.2f}",
+            )
+            if recorder is not None:
+                recorder.scalars(step, values)
+        if recorder is not None and (step % training.image_every == 0 or step == training.steps):
+            _record_reconstructions(recorder, step, model, window)
+        if step % training.checkpoint_every == 0 or step == training.steps:
+            _save(
+                output,
+                model,
+                optimizer,
+                step,
+                model_config,
+                training,
+                complete=step == training.steps,
+            )
+    bar.close()
+    if recorder is not None:
+        recorder.close()
+    return model.eval()
+
+
+def load_world_model(path: str | os.PathLike) -> RSSMWorldModel:
+    """Load a completely trained world model from a checkpoint of :func:`train_world_model`.
+
+    Raises:
+        CheckpointError: the file is missing, truncated, of another kind, incomplete, or its
+            weights do not fit the model its configuration describes.
+    """
+    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
+    if not checkpoint["complete"]:
+        raise CheckpointError(
+            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
+        )
+    model = RSSMWorldModel(RSSMConfig(**checkpoint["model_config"]))
+    load_state_strict(model, checkpoint["model"], path)
+    return model.eval()
+
+
+def _save(output, model, optimizer, step, model_config, training, *, complete: bool) -> None:
+    save_checkpoint(
+        output,
+        CHECKPOINT_KIND,
+        {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng_state": torch.get_rng_state(),
+            "step": step,
+            "complete": complete,
+            "model_config": asdict(model_config),
+            "training": asdict(training),
+        },
+    )
+
+
+def _check_same_run(checkpoint, output, model_config, training) -> None:
+    for name, saved, wanted in (
+        ("model_config", checkpoint["model_config"], asdict(model_config)),
+        ("training", checkpoint["training"], asdict(training)),
+    ):
+        if saved != wanted:
+            changed = sorted(key for key in wanted if saved.get(key) != wanted[key])
+            raise CheckpointError(
+                f"Checkpoint {output} was made with another {name} (differs in {changed}); "
+                "delete it or write to another file."
+            )
+
+
+@torch.no_grad()
+def _record_reconstructions(
+    recorder: RerunRecorder, step: int, model: RSSMWorldModel, window
+) -> None:
+    model.eval()
+    sample = window[:4, -1:]
+    latents = model.observe(window[:4], sample=False)[:, -1:]
+    reconstruction = model.decode(latents)["reco_pixels"][:, 0]
+    target = model.image_targets(sample["pixels"])[:, 0]
+    recorder.images(step, "world_model/targets", _to_uint8(target))
+    recorder.images(step, "world_model/reconstructions", _to_uint8(reconstruction))
+    model.train()
+
+
+def _to_uint8(images: torch.Tensor) -> torch.Tensor:
+    return ((images + 0.5).clamp(0, 1) * 255).round().to(torch.uint8)

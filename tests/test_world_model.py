@@ -1,0 +1,269 @@
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
+from anysafe_trl.data import collect_dubins_dataset
+from anysafe_trl.envs import DubinsCarParams, LatentImaginationEnv
+from anysafe_trl.world_models import (
+    RSSMConfig,
+    RSSMWorldModel,
+    RSSMWorldModelLoss,
+    WorldModelTrainingConfig,
+    load_world_model,
+    train_world_model,
+)
+from anysafe_trl.world_models.loss import RSSMWorldModelLoss as _Loss
+
+SMALL = RSSMConfig(image_size=32, stoch_dim=6, deter_dim=10, hidden_dim=12, channels=4)
+TINY_TRAINING = WorldModelTrainingConfig(
+    steps=4, batch_size=3, slice_len=5, checkpoint_every=2, log_every=1, image_every=2
+)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("wm") / "data"
+    return collect_dubins_dataset(
+        path, {"train": 8, "test": 4}, DubinsCarParams(image_size=32), seed=1, progress=False
+    )
+
+
+@pytest.fixture()
+def model():
+    torch.manual_seed(0)
+    return RSSMWorldModel(SMALL)
+
+
+@pytest.fixture()
+def window(dataset):
+    torch.manual_seed(1)
+    return dataset.replay_buffer("train", batch_size=3, slice_len=6).sample()
+
+
+def test_every_call_has_the_documented_keys_and_shapes(model, window):
+    latents = model.observe(window)
+    assert latents.batch_size == (3, 6)
+    for key, size in [
+        ("state", 6),
+        ("belief", 10),
+        ("latent", 16),
+        ("post_mean", 6),
+        ("prior_std", 6),
+    ]:
+        assert latents[key].shape == (3, 6, size)
+    step = model.imagine(latents[:, -1].set("action", torch.zeros(3, 1)))
+    assert step["latent"].shape == (3, 16) and step["state"].shape == (3, 6)
+    single = model.encode_single(window[:, 0])
+    assert set(single.keys()) == {"state", "belief", "latent"} and single["latent"].shape == (3, 16)
+    decoded = model.decode(latents)
+    assert decoded["reco_pixels"].shape == (3, 6, 3, 32, 32) and decoded["reco_proprio"].shape == (
+        3,
+        6,
+        2,
+    )
+
+
+@pytest.mark.parametrize(
+    "image_size, reconstruction, colours", [(64, 32, 1), (128, 128, 3), (128, 64, 1)]
+)
+def test_image_sizes_and_cheaper_reconstructions(image_size, reconstruction, colours):
+    config = dataclasses.replace(
+        SMALL, image_size=image_size, reconstruction_size=reconstruction, grayscale=colours == 1
+    )
+    model = RSSMWorldModel(config)
+    frames = TensorDict(
+        pixels=torch.randint(0, 256, (2, 3, image_size, image_size), dtype=torch.uint8),
+        proprio=torch.zeros(2, 2),
+        batch_size=[2],
+    )
+    latents = model.encode_single(frames)
+    assert model.decode(latents)["reco_pixels"].shape == (
+        2,
+        colours,
+        reconstruction,
+        reconstruction,
+    )
+    assert model.image_targets(frames["pixels"]).shape == (
+        2,
+        colours,
+        reconstruction,
+        reconstruction,
+    )
+
+
+def test_the_latent_at_t_has_seen_the_action_before_t_only(model, window):
+    reference = model.observe(window, sample=False)["latent"]
+    changed = window.clone()
+    changed["prev_action"][:, 4] += 0.5
+    latents = model.observe(changed, sample=False)["latent"]
+    torch.testing.assert_close(latents[:, :4], reference[:, :4])
+    assert not torch.allclose(latents[:, 4], reference[:, 4])
+
+
+def test_is_init_restarts_from_a_zero_state(model, window):
+    restarted = window.clone()
+    restarted["is_init"][:] = False
+    restarted["is_init"][:, 2] = True
+    restarted["prev_action"][:, 2] = 0.0
+    full = model.observe(restarted, sample=False)["latent"]
+    fresh = model.observe(restarted[:, 2:], sample=False)["latent"]
+    torch.testing.assert_close(full[:, 2:], fresh)
+
+
+def test_encode_single_is_the_first_row_of_an_episode(model, window):
+    first = window[:, :1].clone()
+    first["prev_action"].zero_()
+    torch.testing.assert_close(
+        model.encode_single(window[:, 0])["latent"],
+        model.observe(first, sample=False)["latent"][:, 0],
+    )
+
+
+def test_observe_episodes_matches_filtering_each_episode(model, dataset):
+    rows = dataset["test"]
+    latents = model.observe_episodes(rows, episodes_per_chunk=3)
+    assert latents.batch_size == rows.batch_size
+    ids, counts = torch.unique_consecutive(rows["episode"], return_counts=True)
+    start = 0
+    for count in counts.tolist():
+        episode = rows[start : start + count].to_tensordict()
+        expected = model.observe(episode.unsqueeze(0), sample=False)["latent"][0]
+        torch.testing.assert_close(latents["latent"][start : start + count], expected)
+        start += count
+
+
+def test_training_steps_reduce_the_loss_on_a_fixed_batch(model, window):
+    loss = RSSMWorldModelLoss(model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def total():
+        torch.manual_seed(5)
+        values = loss(window)
+        return values["loss_kl"] + values["loss_pixels"] + values["loss_proprio"]
+
+    before = total().item()
+    for _ in range(10):
+        optimizer.zero_grad()
+        total().backward()
+        optimizer.step()
+    assert total().item() < 0.9 * before
+
+
+def test_training_writes_a_checkpoint_that_reloads_identically(dataset, tmp_path, window):
+    path = tmp_path / "wm.pt"
+    trained = train_world_model(
+        dataset, SMALL, TINY_TRAINING, path, recording=tmp_path / "wm.rrd", progress=False
+    )
+    reloaded = load_world_model(path)
+    torch.testing.assert_close(
+        reloaded.observe(window, sample=False)["latent"],
+        trained.observe(window, sample=False)["latent"],
+        rtol=0,
+        atol=0,
+    )
+    assert (tmp_path / "wm.rrd").stat().st_size > 1000
+    assert load_checkpoint(path, "rssm_world_model")["complete"]
+
+
+def test_an_interrupted_training_resumes_to_the_same_weights(dataset, tmp_path, monkeypatch):
+    reference = train_world_model(
+        dataset, SMALL, TINY_TRAINING, tmp_path / "ref.pt", progress=False
+    )
+    calls = {"n": 0}
+    original = _Loss.forward
+
+    def interrupt_at_third_step(self, window):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return original(self, window)
+
+    monkeypatch.setattr(_Loss, "forward", interrupt_at_third_step)
+    with pytest.raises(KeyboardInterrupt):
+        train_world_model(dataset, SMALL, TINY_TRAINING, tmp_path / "run.pt", progress=False)
+    assert load_checkpoint(tmp_path / "run.pt", "rssm_world_model")["step"] == 2
+    monkeypatch.undo()
+    resumed = train_world_model(dataset, SMALL, TINY_TRAINING, tmp_path / "run.pt", progress=False)
+    for (name, a), (_, b) in zip(
+        reference.state_dict().items(), resumed.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+
+
+def test_wrong_or_partial_checkpoints_fail_loudly(dataset, tmp_path):
+    path = tmp_path / "wm.pt"
+    train_world_model(dataset, SMALL, TINY_TRAINING, path, progress=False)
+    with pytest.raises(CheckpointError, match="another model_config"):
+        train_world_model(
+            dataset, dataclasses.replace(SMALL, deter_dim=12), TINY_TRAINING, path, progress=False
+        )
+    payload = load_checkpoint(path, "rssm_world_model")
+    payload["model"] = {f"module.{key}": value for key, value in payload.pop("model").items()}
+    save_checkpoint(
+        tmp_path / "prefixed.pt",
+        "rssm_world_model",
+        {k: v for k, v in payload.items() if k not in ("format", "kind")},
+    )
+    with pytest.raises(CheckpointError, match="missing keys"):
+        load_world_model(tmp_path / "prefixed.pt")
+    payload = load_checkpoint(path, "rssm_world_model")
+    payload["model_config"]["stoch_dim"] = 7
+    save_checkpoint(
+        tmp_path / "reshaped.pt",
+        "rssm_world_model",
+        {k: v for k, v in payload.items() if k not in ("format", "kind")},
+    )
+    with pytest.raises(CheckpointError, match="saved"):
+        load_world_model(tmp_path / "reshaped.pt")
+    (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_world_model(tmp_path / "cut.pt")
+    with pytest.raises(CheckpointError, match="No checkpoint"):
+        load_world_model(tmp_path / "absent.pt")
+
+
+def test_bad_inputs_raise_clear_errors(model, window):
+    with pytest.raises(ValueError, match=r"uint8 \[\.\.\., 3, 32, 32\]"):
+        model.observe(window.clone().set("pixels", torch.zeros(3, 6, 3, 64, 64, dtype=torch.uint8)))
+    with pytest.raises(KeyError, match="prev_action"):
+        model.observe(window.exclude("prev_action"))
+    broken = window.clone()
+    broken["proprio"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        model.observe(broken)
+    with pytest.raises(ValueError, match="image_size"):
+        RSSMConfig(image_size=48)
+    with pytest.raises(ValueError, match="reconstruction_size"):
+        RSSMConfig(image_size=32, reconstruction_size=64)
+
+
+def test_imagination_env_specs_rollout_and_given_starts(model, window):
+    bank = model.observe(window, sample=False).reshape(-1)
+    env = LatentImaginationEnv(model, bank, num_envs=5, max_steps=4, sample=False, seed=0)
+    check_env_specs(env)
+    rollout = env.rollout(10)
+    assert rollout.batch_size == (5, 4)
+    assert rollout["next", "truncated"][:, -1].all() and not rollout["next", "terminated"].any()
+    starts = bank[:5]
+    td = env.reset(starts.select("state", "belief").clone(), set_state=True)
+    torch.testing.assert_close(td["latent"], torch.cat((starts["state"], starts["belief"]), -1))
+    td["action"] = torch.full((5, 1), 0.3)
+    expected = model.imagine(td, sample=False)
+    torch.testing.assert_close(env.step(td)["next", "latent"], expected["latent"])
+
+
+def test_imagination_env_rejects_bad_banks_and_starts(model):
+    with pytest.raises(ValueError, match="'belief'"):
+        LatentImaginationEnv(model, TensorDict(state=torch.zeros(4, 6), batch_size=[4]))
+    env = LatentImaginationEnv(model, model.initial_state(torch.Size([4])), num_envs=2)
+    with pytest.raises(ValueError, match="NaN"):
+        env.reset(
+            TensorDict(
+                state=torch.full((2, 6), float("nan")), belief=torch.zeros(2, 10), batch_size=[2]
+            ),
+            set_state=True,
+        )
