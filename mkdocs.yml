@@ -11,12 +11,16 @@ theme:
 
 nav:
   - Home: index.md
+  - Guides:
+      - World models and imagination: world_models.md
   - Benchmarks:
       - Dubins car: dubins.md
   - API reference:
       - anysafe_trl.envs: api/envs.md
       - anysafe_trl.data: api/data.md
       - anysafe_trl.evaluation: api/evaluation.md
+      - anysafe_trl.world_models: api/world_models.md
+      - Checkpoints and recordings: api/utilities.md
 
 markdown_extensions:
   - admonition

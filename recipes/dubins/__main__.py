@@ -8,6 +8,7 @@ import sys
 
 import tyro
 
+from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
 from recipes.dubins.config import PRESETS
 from recipes.dubins.pipeline import run
@@ -24,7 +25,7 @@ def main(argv: list[str] | None = None) -> None:
     config = tyro.cli(preset_type, args=args, default=defaults["quick"], description=__doc__)
     try:
         run(config)
-    except DatasetError as err:
+    except (DatasetError, CheckpointError) as err:
         sys.exit(f"error: {err}")
 
 

@@ -8,8 +8,9 @@ from typing import Literal
 
 from anysafe_trl.envs import DubinsCarParams
 from anysafe_trl.evaluation import AvoidGrid
+from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 
-Stage = Literal["collect", "ground_truth"]
+Stage = Literal["collect", "ground_truth", "world_model"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,26 @@ class GroundTruthConfig:
 
 
 @dataclass(frozen=True)
+class WorldModelStageConfig:
+    """The world model and its training.
+
+    Args:
+        model: sizes of the RSSM; its ``image_size`` is replaced by the env's.
+        training: its optimisation.
+    """
+
+    model: RSSMConfig = RSSMConfig(
+        stoch_dim=32,
+        deter_dim=256,
+        hidden_dim=256,
+        channels=16,
+        grayscale=True,
+        reconstruction_size=32,
+    )
+    training: WorldModelTrainingConfig = WorldModelTrainingConfig(steps=1200)
+
+
+@dataclass(frozen=True)
 class DubinsRecipeConfig:
     """The whole Dubins recipe.
 
@@ -65,6 +86,7 @@ class DubinsRecipeConfig:
         env: the benchmark's parameters.
         collect: the dataset stage.
         ground_truth: the ground-truth stage.
+        world_model: the world-model stage.
         stages: stages to run, in pipeline order.
         redo: recompute the selected stages even when their artefacts exist.
         progress: show progress bars.
@@ -74,7 +96,8 @@ class DubinsRecipeConfig:
     env: DubinsCarParams = DubinsCarParams()
     collect: CollectConfig = CollectConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
-    stages: tuple[Stage, ...] = ("collect", "ground_truth")
+    world_model: WorldModelStageConfig = WorldModelStageConfig()
+    stages: tuple[Stage, ...] = ("collect", "ground_truth", "world_model")
     redo: bool = False
     progress: bool = True
 
@@ -88,6 +111,19 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
                 train_episodes=24, val_episodes=4, calibration_episodes=8, test_episodes=4
             ),
             ground_truth=GroundTruthConfig(grid=AvoidGrid(extent=2.4, num_xy=49, num_theta=24)),
+            world_model=WorldModelStageConfig(
+                model=RSSMConfig(
+                    stoch_dim=8,
+                    deter_dim=32,
+                    hidden_dim=32,
+                    channels=4,
+                    grayscale=True,
+                    reconstruction_size=32,
+                ),
+                training=WorldModelTrainingConfig(
+                    steps=4, batch_size=4, slice_len=8, checkpoint_every=2, image_every=2
+                ),
+            ),
         ),
     ),
     "quick": (
@@ -99,6 +135,14 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
         DubinsRecipeConfig(
             run_dir=Path("runs/dubins-paper"),
             env=DubinsCarParams(image_size=128),
+            world_model=WorldModelStageConfig(
+                model=RSSMConfig(
+                    image_size=128, stoch_dim=32, deter_dim=512, hidden_dim=512, channels=32
+                ),
+                training=WorldModelTrainingConfig(
+                    steps=10_000, batch_size=16, slice_len=64, lr=1e-4
+                ),
+            ),
             collect=CollectConfig(
                 train_episodes=4000, val_episodes=200, calibration_episodes=600, test_episodes=200
             ),

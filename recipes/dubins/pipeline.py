@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from collections.abc import Callable
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.evaluation import DubinsAvoidSet
+from anysafe_trl.world_models import train_world_model
 from recipes.dubins.config import DubinsRecipeConfig
 
 
@@ -62,9 +64,30 @@ def ground_truth(config: DubinsRecipeConfig) -> Path:
     return folder
 
 
+def world_model(config: DubinsRecipeConfig) -> Path:
+    """Train the world model into ``run_dir/world_model.pt``, resuming a partial run."""
+    path = config.run_dir / "world_model.pt"
+    if config.redo:
+        path.unlink(missing_ok=True)
+    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    model_config = dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
+    start = time.perf_counter()
+    train_world_model(
+        dataset,
+        model_config,
+        config.world_model.training,
+        path,
+        recording=config.run_dir / "world_model.rrd",
+        progress=config.progress,
+    )
+    print(f"[world_model] {path} ready after {time.perf_counter() - start:.1f} s")
+    return path
+
+
 STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
     "collect": collect,
     "ground_truth": ground_truth,
+    "world_model": world_model,
 }
 
 
