@@ -153,6 +153,25 @@ def test_training_steps_reduce_the_loss_on_a_fixed_batch(model, window):
     assert total().item() < 0.9 * before
 
 
+def test_foreground_weight_stresses_pixels_away_from_the_background(model, window):
+    plain = RSSMWorldModelLoss(model)
+    weighted = RSSMWorldModelLoss(model, foreground_weight=20.0)
+    torch.manual_seed(3)
+    plain_pixels = plain(window)["loss_pixels"]
+    torch.manual_seed(3)
+    weighted_pixels = weighted(window)["loss_pixels"]
+    # the car's pixels differ from the mean image by up to ~1, so their error counts up to 21x
+    assert plain_pixels < weighted_pixels < 21 * plain_pixels
+    uniform = window.clone()
+    uniform["pixels"].fill_(255)
+    torch.manual_seed(3)
+    same_plain = plain(uniform)["loss_pixels"]
+    torch.manual_seed(3)
+    torch.testing.assert_close(weighted(uniform)["loss_pixels"], same_plain)
+    with pytest.raises(ValueError, match="foreground_weight"):
+        RSSMWorldModelLoss(model, foreground_weight=-1.0)
+
+
 def test_training_writes_a_checkpoint_that_reloads_identically(dataset, tmp_path, window):
     path = tmp_path / "wm.pt"
     trained = train_world_model(

@@ -25,6 +25,10 @@ class RSSMWorldModelLoss(LossModule):
         kl_balance: weight of the term that trains the prior toward the posterior.
         kl_scale: weight of the KL loss.
         proprio_scale: weight of the proprioception loss.
+        foreground_weight: extra weight of pixels in proportion to how far they are from the
+            batch's mean image (the background, when objects are small and move). Small objects
+            otherwise give so little reconstruction error that the model first learns the
+            background alone; ``0`` is the plain squared error.
 
     Examples:
         >>> import torch
@@ -47,6 +51,7 @@ class RSSMWorldModelLoss(LossModule):
         kl_balance: float = 0.8,
         kl_scale: float = 1.0,
         proprio_scale: float = 1.0,
+        foreground_weight: float = 0.0,
     ) -> None:
         super().__init__()
         if not 0.0 <= kl_balance <= 1.0:
@@ -58,6 +63,11 @@ class RSSMWorldModelLoss(LossModule):
         self.kl_balance = kl_balance
         self.kl_scale = kl_scale
         self.proprio_scale = proprio_scale
+        if foreground_weight < 0:
+            raise ValueError(
+                f"RSSMWorldModelLoss: foreground_weight must be >= 0, got {foreground_weight}."
+            )
+        self.foreground_weight = foreground_weight
 
     def forward(self, window: TensorDictBase) -> TensorDict:
         """Losses of a ``[*batch, T]`` window (see :meth:`RSSMWorldModel.observe` for its keys)."""
@@ -72,7 +82,11 @@ class RSSMWorldModelLoss(LossModule):
         balanced = self.kl_balance * train_prior + (1 - self.kl_balance) * train_posterior
         reconstruction = model.decode(latents)
         targets = model.image_targets(window["pixels"])
-        pixel_error = (reconstruction["reco_pixels"] - targets).pow(2).sum((-3, -2, -1))
+        squared = (reconstruction["reco_pixels"] - targets).pow(2)
+        if self.foreground_weight:
+            background = targets.flatten(0, -4).mean(0)
+            squared = squared * (1 + self.foreground_weight * (targets - background).abs())
+        pixel_error = squared.sum((-3, -2, -1))
         losses = TensorDict(
             loss_kl=self.kl_scale * balanced.clamp(min=self.free_nats).mean(),
             loss_pixels=pixel_error.mean(),

@@ -41,6 +41,7 @@ class WorldModelTrainingConfig:
         free_nats: see :class:`RSSMWorldModelLoss`.
         kl_balance: see :class:`RSSMWorldModelLoss`.
         kl_scale: see :class:`RSSMWorldModelLoss`.
+        foreground_weight: see :class:`RSSMWorldModelLoss`.
         checkpoint_every: steps between resumable checkpoints.
         log_every: steps between logged losses.
         image_every: steps between logged reconstructions.
@@ -55,6 +56,7 @@ class WorldModelTrainingConfig:
     free_nats: float = 1.0
     kl_balance: float = 0.8
     kl_scale: float = 1.0
+    foreground_weight: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     image_every: int = 100
@@ -99,6 +101,7 @@ def train_world_model(
         free_nats=training.free_nats,
         kl_balance=training.kl_balance,
         kl_scale=training.kl_scale,
+        foreground_weight=training.foreground_weight,
     )
     optimizer = torch.optim.Adam(model.parameters(), lr=training.lr)
     step = 0

@@ -73,7 +73,9 @@ class WorldModelStageConfig:
         grayscale=True,
         reconstruction_size=32,
     )
-    training: WorldModelTrainingConfig = WorldModelTrainingConfig(steps=1200)
+    training: WorldModelTrainingConfig = WorldModelTrainingConfig(
+        steps=1200, foreground_weight=20.0
+    )
 
 
 @dataclass(frozen=True)
