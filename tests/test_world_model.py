@@ -286,3 +286,22 @@ def test_imagination_env_rejects_bad_banks_and_starts(model):
             ),
             set_state=True,
         )
+
+
+def test_imagination_env_with_a_multidimensional_action_and_a_transform_added_output():
+    from torchrl.envs import TransformedEnv, UnaryTransform
+
+    model = RSSMWorldModel(dataclasses.replace(SMALL, action_dim=3))
+    bank = model.initial_state(torch.Size([8]))
+    bank["state"].normal_()
+    env = LatentImaginationEnv(model, bank, num_envs=4, max_steps=5, seed=1)
+    assert env.action_spec.shape == (4, 3)
+    margin = UnaryTransform(
+        ["latent"], ["margin"], fn=lambda latent: latent.norm(dim=-1, keepdim=True)
+    )
+    transformed = TransformedEnv(env, margin)
+    check_env_specs(transformed)
+    rollout = transformed.rollout(5)
+    torch.testing.assert_close(
+        rollout["next", "margin"], rollout["next", "latent"].norm(dim=-1, keepdim=True)
+    )
