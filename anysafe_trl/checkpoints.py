@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from anysafe_trl._io import atomic_path
 
 __all__ = ["CheckpointError", "load_checkpoint", "load_state_strict", "save_checkpoint"]
 
@@ -41,15 +42,8 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
         anysafe_trl.checkpoints.CheckpointError: ... holds a 'demo' checkpoint, not 'other'.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, staging = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(handle)
-    try:
+    with atomic_path(path) as staging:
         torch.save({"format": _FORMAT, "kind": kind, **payload}, staging)
-        os.replace(staging, path)
-    except BaseException:
-        Path(staging).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -91,25 +85,12 @@ def load_state_strict(
         source: where the state came from, for the error message.
 
     Raises:
-        CheckpointError: keys are missing or unexpected, or a shape differs.
+        CheckpointError: keys are missing or unexpected, or a shape differs (torch's strict
+            loading names them).
     """
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    reshaped = [key for key in own if key in state and own[key].shape != state[key].shape]
-    if missing or unexpected or reshaped:
-        details = []
-        if missing:
-            details.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
-        if unexpected:
-            details.append(
-                f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}"
-            )
-        for key in reshaped[:5]:
-            details.append(
-                f"{key}: saved {tuple(state[key].shape)}, module {tuple(own[key].shape)}"
-            )
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as err:
         raise CheckpointError(
-            f"Checkpoint {source} does not fit {type(module).__name__}: " + "; ".join(details)
-        )
-    module.load_state_dict(state)
+            f"Checkpoint {source} does not fit {type(module).__name__}: {err}"
+        ) from err

@@ -32,7 +32,7 @@ def training_steps_per_second(model: RSSMWorldModel, batch: int, length: int, st
     def step() -> None:
         values = loss(window)
         optimizer.zero_grad()
-        (values["loss_kl"] + values["loss_pixels"] + values["loss_proprio"]).backward()
+        sum(value for key, value in values.items() if key.startswith("loss_")).backward()
         optimizer.step()
 
     step()

@@ -158,6 +158,27 @@ def test_interrupted_write_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_broadcast_entries_are_stored_and_placeholders_need_a_fill(tmp_path):
+    rows = TensorDict(
+        episode=torch.zeros(4, dtype=torch.int64),
+        task=torch.tensor([7.0]).expand(4),
+        batch_size=[4],
+    )
+    stored = write_offline_dataset(tmp_path / "d", {"train": rows}, {})
+    assert stored["train"]["task"].tolist() == [7.0] * 4
+    with pytest.raises(ValueError, match="need a fill"):
+        write_offline_dataset(tmp_path / "e", {"train": rows}, {}, placeholders=["task"])
+
+
+def test_written_files_get_the_usual_permissions(dataset):
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    assert dataset.path.stat().st_mode & 0o777 == 0o777 & ~umask
+    assert (dataset.path / "metadata.json").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
 def test_existing_folder_is_not_overwritten(dataset):
     with pytest.raises(FileExistsError):
         collect_dubins_dataset(dataset.path, {"train": 1}, PARAMS, progress=False)

@@ -213,6 +213,24 @@ def test_an_interrupted_training_resumes_to_the_same_weights(dataset, tmp_path, 
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
 
 
+def test_a_finished_run_extends_and_refuses_another_dataset(dataset, tmp_path):
+    path = tmp_path / "wm.pt"
+    train_world_model(
+        dataset, SMALL, TINY_TRAINING, path, recording=tmp_path / "wm.rrd", progress=False
+    )
+    longer = dataclasses.replace(TINY_TRAINING, steps=6, log_every=3)
+    train_world_model(dataset, SMALL, longer, path, recording=tmp_path / "wm.rrd", progress=False)
+    assert load_checkpoint(path, "rssm_world_model")["step"] == 6
+    assert (tmp_path / "wm.from-step-4.rrd").exists() and (tmp_path / "wm.rrd").exists()
+    other = collect_dubins_dataset(
+        tmp_path / "other", {"train": 8}, DubinsCarParams(image_size=32), seed=2, progress=False
+    )
+    with pytest.raises(CheckpointError, match="another dataset"):
+        train_world_model(other, SMALL, longer, path, progress=False)
+    with pytest.raises(CheckpointError, match="past the 4 steps"):
+        train_world_model(dataset, SMALL, TINY_TRAINING, path, progress=False)
+
+
 def test_wrong_or_partial_checkpoints_fail_loudly(dataset, tmp_path):
     path = tmp_path / "wm.pt"
     train_world_model(dataset, SMALL, TINY_TRAINING, path, progress=False)
@@ -227,7 +245,7 @@ def test_wrong_or_partial_checkpoints_fail_loudly(dataset, tmp_path):
         "rssm_world_model",
         {k: v for k, v in payload.items() if k not in ("format", "kind")},
     )
-    with pytest.raises(CheckpointError, match="missing keys"):
+    with pytest.raises(CheckpointError, match="Missing key"):
         load_world_model(tmp_path / "prefixed.pt")
     payload = load_checkpoint(path, "rssm_world_model")
     payload["model_config"]["stoch_dim"] = 7
@@ -236,7 +254,7 @@ def test_wrong_or_partial_checkpoints_fail_loudly(dataset, tmp_path):
         "rssm_world_model",
         {k: v for k, v in payload.items() if k not in ("format", "kind")},
     )
-    with pytest.raises(CheckpointError, match="saved"):
+    with pytest.raises(CheckpointError, match="size mismatch"):
         load_world_model(tmp_path / "reshaped.pt")
     (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):

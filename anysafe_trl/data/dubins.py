@@ -127,7 +127,8 @@ def collect_dubins_dataset(
         episodes: number of episodes per split, e.g. ``{"train": 1000, "val": 100}``.
         params: benchmark parameters; defaults to :class:`~anysafe_trl.envs.DubinsCarParams`.
         seed: seed of the whole collection.
-        num_envs: cars simulated at once.
+        num_envs: cars simulated at once (the episodes depend on it: each batch of cars gets
+            one seed; it is recorded in the metadata).
         render_batch: images rendered at once.
         progress: show tqdm bars.
 
@@ -181,8 +182,11 @@ def collect_dubins_dataset(
         "env": "DubinsCar",
         "env_params": asdict(params),
         "seed": seed,
+        "num_envs": num_envs,
         "episodes_per_split": dict(episodes),
         "policy": "uniform random turn commands",
         "library_version": anysafe_trl.__version__,
     }
-    return write_offline_dataset(path, splits, metadata, fill=render_pixels)
+    return write_offline_dataset(
+        path, splits, metadata, placeholders=["pixels"], fill=render_pixels
+    )

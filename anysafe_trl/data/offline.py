@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-import shutil
-import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
+
+from anysafe_trl._io import atomic_path
 
 __all__ = ["DatasetError", "OfflineDataset", "window_replay_buffer", "write_offline_dataset"]
 
@@ -56,6 +57,12 @@ class OfflineDataset:
         self.path = path
         self.metadata = metadata
         self._splits = splits
+
+    @property
+    def fingerprint(self) -> str:
+        """A hash of the metadata: two datasets with the same fingerprint hold the same data."""
+        canonical = json.dumps(self.metadata, sort_keys=True).encode()
+        return hashlib.sha1(canonical).hexdigest()[:16]
 
     @property
     def split_names(self) -> list[str]:
@@ -220,6 +227,7 @@ def write_offline_dataset(
     splits: Mapping[str, TensorDictBase],
     metadata: Mapping[str, Any],
     *,
+    placeholders: Sequence[str] = (),
     fill: Callable[[str, TensorDictBase], None] | None = None,
 ) -> OfflineDataset:
     """Write splits and metadata to ``path`` atomically.
@@ -231,11 +239,14 @@ def write_offline_dataset(
     Args:
         path: destination folder; it must not exist yet.
         splits: one tensordict per split, with one row per observation and an ``"episode"``
-            entry. Entries may be lazily expanded placeholders that ``fill`` writes.
+            entry.
         metadata: JSON-serialisable description stored in ``metadata.json``; ``format`` and the
             per-split ``episodes`` and ``rows`` are added.
-        fill: optional ``fill(name, memmapped_split)`` called after each split's files exist,
-            to write large entries in chunks (for example rendered pixels).
+        placeholders: keys whose entries only give shape and dtype (an ``expand``-ed zero,
+            say): their files are allocated but written by ``fill``, not copied.
+        fill: ``fill(name, memmapped_split)``, called once each split's files exist, to write
+            the placeholders in chunks (for example rendered pixels); required with
+            placeholders.
 
     Returns:
         The written dataset, opened with :meth:`OfflineDataset.load`.
@@ -245,9 +256,9 @@ def write_offline_dataset(
         raise FileExistsError(
             f"Dataset folder {path} already exists; remove it to write a new one."
         )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    if placeholders and fill is None:
+        raise ValueError(f"write_offline_dataset: placeholders {list(placeholders)} need a fill.")
+    with atomic_path(path, directory=True) as staging:
         split_info = {}
         for name, data in splits.items():
             if "episode" not in data.keys():
@@ -258,21 +269,16 @@ def write_offline_dataset(
                     f"got batch size {tuple(data.batch_size)}."
                 )
             stored = data.memmap_like(staging / name)
-            stored.update_(data.exclude(*_lazy_keys(data)))
+            stored.update_(data.exclude(*placeholders))
             if fill is not None:
                 fill(name, stored)
-            episodes = torch.unique_consecutive(data["episode"]).tolist()
             split_info[name] = {
                 "rows": data.batch_size[0],
-                "episodes": episodes,
+                "episodes": torch.unique_consecutive(data["episode"]).tolist(),
                 "files": _file_sizes(staging / name),
             }
         full = dict(metadata, format=FORMAT, splits=split_info)
         (staging / METADATA_FILE).write_text(json.dumps(full, indent=2))
-        os.replace(staging, path)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return OfflineDataset.load(path)
 
 
@@ -305,10 +311,3 @@ def _check_file_sizes(folder: Path, recorded: Mapping[str, int], split: str) -> 
                 f"Split {split!r} of dataset {folder.parent} is truncated or corrupt: "
                 f"{folder / file} is {state}."
             )
-
-
-def _lazy_keys(data: TensorDictBase) -> list:
-    """Keys of entries that are zero-stride placeholders (``tensor.expand``) to be filled later."""
-    return [
-        key for key, value in data.items(True, True) if 0 in value.stride() and value.numel() > 1
-    ]

@@ -26,7 +26,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     ``"belief"`` and ``"step_count"``. The action is bounded in ``[-1, 1]^action_dim``.
 
     Args:
-        world_model: the (frozen) world model.
+        world_model: the world model; it is used without gradients and left unchanged.
         start_latents: bank of start latents with ``"state"`` and ``"belief"`` entries.
         num_envs: imagined rollouts in the batch.
         max_steps: imagination horizon.
@@ -74,8 +74,6 @@ class LatentImaginationEnv(ModelBasedEnvBase):
                     f"LatentImaginationEnv: start_latents needs {key!r} of shape [N, {size}], "
                     f"got {found}."
                 )
-        for parameter in world_model.parameters():
-            parameter.requires_grad_(False)
         device = next(world_model.parameters()).device
         super().__init__(
             RSSMImagination(world_model, sample=sample),
@@ -159,6 +157,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
                 raise ValueError(f"LatentImaginationEnv.reset: {key} contains NaN or inf.")
         return start
 
+    @torch.no_grad()
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super()._step(tensordict)
         step_count = tensordict["step_count"] + 1

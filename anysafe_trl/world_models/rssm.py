@@ -262,9 +262,11 @@ class RSSMWorldModel(nn.Module):
             if restart is not None:
                 keep = (~restart[..., t, :]).to(state.dtype)
                 state, belief, action = state * keep, belief * keep, action * keep
-            prior_mean, prior_std, _, belief = self.prior(state, belief, action)
-            post_mean, post_std, sampled = self.posterior(belief, embedding[..., t, :])
-            state = sampled if sample else post_mean
+            prior_mean, prior_std, _, belief = self.prior(
+                state, belief, action, noise=self._no_noise(state)
+            )
+            noise = None if sample else self._no_noise(state)
+            post_mean, post_std, state = self.posterior(belief, embedding[..., t, :], noise=noise)
             outputs.append((state, belief, post_mean, post_std, prior_mean, prior_std))
         names = ("state", "belief", "post_mean", "post_std", "prior_mean", "prior_std")
         columns = zip(*outputs, strict=True)
@@ -291,11 +293,13 @@ class RSSMWorldModel(nn.Module):
                 f"RSSMWorldModel: action must have {self.config.action_dim} entries, "
                 f"got shape {tuple(action.shape)}."
             )
-        prior_mean, prior_std, sampled, belief = self.prior(
-            _get(tensordict, "state"), _get(tensordict, "belief"), action
+        state = _get(tensordict, "state")
+        noise = None if sample else self._no_noise(state)
+        prior_mean, prior_std, next_state, belief = self.prior(
+            state, _get(tensordict, "belief"), action, noise=noise
         )
         return TensorDict(
-            state=sampled if sample else prior_mean,
+            state=next_state,
             belief=belief,
             latent=torch.cat((prior_mean, belief), -1),
             prior_mean=prior_mean,
@@ -367,6 +371,11 @@ class RSSMWorldModel(nn.Module):
             pieces.extend(latents[i, :n] for i, n in enumerate(chunk))
             start += sum(chunk)
         return torch.cat(pieces)
+
+    @staticmethod
+    def _no_noise(state: torch.Tensor) -> torch.Tensor:
+        """Zero noise: torchrl's prior and posterior then return their means and draw nothing."""
+        return torch.zeros_like(state)
 
     def _observation_keys(self) -> list[str]:
         return ["pixels", "proprio"] if self.config.proprio_dim else ["pixels"]

@@ -107,9 +107,9 @@ def train_world_model(
     step = 0
     if output.exists():
         checkpoint = load_checkpoint(output, CHECKPOINT_KIND)
-        _check_same_run(checkpoint, output, model_config, training)
+        _check_same_run(checkpoint, output, model_config, training, dataset.fingerprint)
         load_state_strict(model, checkpoint["model"], output)
-        if checkpoint["complete"]:
+        if checkpoint["step"] == training.steps:
             return model.eval()
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng_state"])
@@ -117,47 +117,47 @@ def train_world_model(
     buffer = dataset.replay_buffer(
         split, batch_size=training.batch_size, slice_len=training.slice_len
     )
-    recorder = (
-        RerunRecorder(recording, "anysafe_trl/world_model") if recording is not None else None
-    )
+    recorder = None
+    if recording is not None:
+        # A resumed run records into a file of its own, so the earlier part is kept.
+        recording = Path(recording)
+        if step:
+            recording = recording.with_name(f"{recording.stem}.from-step-{step}{recording.suffix}")
+        recorder = RerunRecorder(recording, "anysafe_trl/world_model")
     bar = tqdm(total=training.steps, initial=step, desc="world model", disable=not progress)
     model.train()
-    while step < training.steps:
-        window = buffer.sample()
-        losses = loss_module(window)
-        total = losses["loss_kl"] + losses["loss_pixels"] + losses.get("loss_proprio", 0.0)
-        if not torch.isfinite(total):
-            raise FloatingPointError(f"World-model loss became {total.item()} at step {step}.")
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
-        optimizer.step()
-        step += 1
-        bar.update()
-        if step % training.log_every == 0 or step == training.steps:
-            values = {f"world_model/{key}": value.item() for key, value in losses.items()}
-            values["world_model/grad_norm"] = grad_norm.item()
-            bar.set_postfix(
-                pixels=f"{values['world_model/loss_pixels']:.1f}",
-                kl=f"{values['world_model/kl']:.2f}",
-            )
-            if recorder is not None:
-                recorder.scalars(step, values)
-        if recorder is not None and (step % training.image_every == 0 or step == training.steps):
-            _record_reconstructions(recorder, step, model, window)
-        if step % training.checkpoint_every == 0 or step == training.steps:
-            _save(
-                output,
-                model,
-                optimizer,
-                step,
-                model_config,
-                training,
-                complete=step == training.steps,
-            )
-    bar.close()
-    if recorder is not None:
-        recorder.close()
+    try:
+        while step < training.steps:
+            window = buffer.sample()
+            losses = loss_module(window)
+            total = sum(value for key, value in losses.items() if key.startswith("loss_"))
+            if not torch.isfinite(total):
+                raise FloatingPointError(f"World-model loss became {total.item()} at step {step}.")
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
+            optimizer.step()
+            step += 1
+            bar.update()
+            if step % training.log_every == 0 or step == training.steps:
+                values = {f"world_model/{key}": value.item() for key, value in losses.items()}
+                values["world_model/grad_norm"] = grad_norm.item()
+                bar.set_postfix(
+                    pixels=f"{values['world_model/loss_pixels']:.1f}",
+                    kl=f"{values['world_model/kl']:.2f}",
+                )
+                if recorder is not None:
+                    recorder.scalars(step, values)
+            if recorder is not None and (
+                step % training.image_every == 0 or step == training.steps
+            ):
+                _record_reconstructions(recorder, step, model, window)
+            if step % training.checkpoint_every == 0 or step == training.steps:
+                _save(output, model, optimizer, step, model_config, training, dataset.fingerprint)
+    finally:
+        bar.close()
+        if recorder is not None:
+            recorder.close()
     return model.eval()
 
 
@@ -178,7 +178,7 @@ def load_world_model(path: str | os.PathLike) -> RSSMWorldModel:
     return model.eval()
 
 
-def _save(output, model, optimizer, step, model_config, training, *, complete: bool) -> None:
+def _save(output, model, optimizer, step, model_config, training, dataset_fingerprint) -> None:
     save_checkpoint(
         output,
         CHECKPOINT_KIND,
@@ -187,17 +187,25 @@ def _save(output, model, optimizer, step, model_config, training, *, complete: b
             "optimizer": optimizer.state_dict(),
             "rng_state": torch.get_rng_state(),
             "step": step,
-            "complete": complete,
+            "complete": step == training.steps,
             "model_config": asdict(model_config),
             "training": asdict(training),
+            "dataset": dataset_fingerprint,
         },
     )
 
 
-def _check_same_run(checkpoint, output, model_config, training) -> None:
+# Settings that do not change the weights a run produces up to a given step.
+_BOOKKEEPING = {"steps", "checkpoint_every", "log_every", "image_every"}
+
+
+def _check_same_run(checkpoint, output, model_config, training, dataset_fingerprint) -> None:
+    """Raise unless the checkpoint continues this run: same model, data and optimisation."""
+    saved_training = {k: v for k, v in checkpoint["training"].items() if k not in _BOOKKEEPING}
+    wanted_training = {k: v for k, v in asdict(training).items() if k not in _BOOKKEEPING}
     for name, saved, wanted in (
         ("model_config", checkpoint["model_config"], asdict(model_config)),
-        ("training", checkpoint["training"], asdict(training)),
+        ("training", saved_training, wanted_training),
     ):
         if saved != wanted:
             changed = sorted(key for key in wanted if saved.get(key) != wanted[key])
@@ -205,6 +213,16 @@ def _check_same_run(checkpoint, output, model_config, training) -> None:
                 f"Checkpoint {output} was made with another {name} (differs in {changed}); "
                 "delete it or write to another file."
             )
+    if checkpoint["dataset"] != dataset_fingerprint:
+        raise CheckpointError(
+            f"Checkpoint {output} was trained on another dataset (fingerprint "
+            f"{checkpoint['dataset']}, this one {dataset_fingerprint}); delete it to retrain."
+        )
+    if checkpoint["step"] > training.steps:
+        raise CheckpointError(
+            f"Checkpoint {output} is at step {checkpoint['step']}, past the {training.steps} "
+            "steps asked for."
+        )
 
 
 @torch.no_grad()

@@ -15,29 +15,38 @@ from anysafe_trl.world_models import train_world_model
 from recipes.dubins.config import DubinsRecipeConfig
 
 
-def collect(config: DubinsRecipeConfig) -> Path:
-    """Collect the world-model dataset into ``run_dir/dataset``, or check the cached one."""
-    path = config.run_dir / "dataset"
-    expect = {
+def dataset_expectations(config: DubinsRecipeConfig) -> dict:
+    """The metadata a cached dataset must have to serve this configuration."""
+    return {
         "env_params": asdict(config.env),
         "episodes_per_split": config.collect.episodes(),
         "seed": config.collect.seed,
+        "num_envs": config.collect.num_envs,
     }
+
+
+def collect(config: DubinsRecipeConfig) -> Path:
+    """Collect the world-model dataset into ``run_dir/dataset``, or check the cached one."""
+    path = config.run_dir / "dataset"
     if path.exists() and not config.redo:
-        OfflineDataset.load(path, expect=expect)
+        OfflineDataset.load(path, expect=dataset_expectations(config))
         print(f"[collect] reusing {path}")
         return path
-    if path.exists():
-        shutil.rmtree(path)
+    # A redo writes beside the old dataset and swaps only once the new one is complete.
+    target = path.with_name(path.name + ".redo") if path.exists() else path
+    shutil.rmtree(target, ignore_errors=True)
     start = time.perf_counter()
     dataset = collect_dubins_dataset(
-        path,
+        target,
         config.collect.episodes(),
         config.env,
         seed=config.collect.seed,
         num_envs=config.collect.num_envs,
         progress=config.progress,
     )
+    if target != path:
+        shutil.rmtree(path)
+        target.rename(path)
     rows = {name: dataset[name].shape[0] for name in dataset.split_names}
     print(f"[collect] wrote {path} in {time.perf_counter() - start:.1f} s: rows per split {rows}")
     return path
@@ -69,7 +78,7 @@ def world_model(config: DubinsRecipeConfig) -> Path:
     path = config.run_dir / "world_model.pt"
     if config.redo:
         path.unlink(missing_ok=True)
-    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     model_config = dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
     start = time.perf_counter()
     train_world_model(

@@ -1,0 +1,56 @@
+"""Atomic writes: a file or folder appears under its name only once it is complete."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator[Path]:
+    """Yield a staging path beside ``path`` and rename it to ``path`` when the block succeeds.
+
+    The staging file or folder gets the usual permissions (``0o666`` or ``0o777`` less the
+    umask) and is synced to disk before the rename; on any exception it is removed and ``path``
+    is left as it was.
+
+    Args:
+        path: the final file or folder.
+        directory: stage a folder instead of a file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if directory:
+        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    else:
+        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        os.close(handle)
+        staging = Path(name)
+    try:
+        yield staging
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(staging, (0o777 if directory else 0o666) & ~umask)
+        for item in staging.rglob("*") if directory else [staging]:
+            if item.is_file():
+                _fsync(item)
+        os.replace(staging, path)
+        _fsync(path.parent)
+    except BaseException:
+        if directory:
+            shutil.rmtree(staging, ignore_errors=True)
+        else:
+            staging.unlink(missing_ok=True)
+        raise
+
+
+def _fsync(path: Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
