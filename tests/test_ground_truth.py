@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 
+from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet
 
 EPS = 0.5
@@ -102,16 +103,18 @@ def test_cache_solves_once_and_reloads(tmp_path, monkeypatch):
     other = DubinsAvoidSet.cached(tmp_path, 0.3, grid=grid)
     assert other.eps == 0.3 and len(list(tmp_path.iterdir())) == 2
     cached_file.write_bytes(cached_file.read_bytes()[:200])
-    with pytest.raises(ValueError, match="truncated or corrupt"):
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
         DubinsAvoidSet.cached(tmp_path, EPS, grid=grid)
+    strict = DubinsAvoidSet.cached(tmp_path, EPS, grid=grid, tolerance=1e-8)
+    assert strict.info["tolerance"] == 1e-8 and len(list(tmp_path.iterdir())) == 3
 
 
 def test_loading_with_other_parameters_raises(tmp_path):
     grid = AvoidGrid(extent=2.4, num_xy=41, num_theta=16)
     DubinsAvoidSet.solve(EPS, grid=grid).save(tmp_path / "set.pt")
-    with pytest.raises(ValueError, match="requested"):
+    with pytest.raises(CheckpointError, match="requested"):
         DubinsAvoidSet.load(tmp_path / "set.pt", expect={"eps": 0.4})
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(CheckpointError, match="No checkpoint"):
         DubinsAvoidSet.load(tmp_path / "missing.pt")
 
 

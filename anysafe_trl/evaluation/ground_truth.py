@@ -6,7 +6,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,9 +15,11 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
+
 __all__ = ["AvoidGrid", "DubinsAvoidSet"]
 
-_FORMAT = "anysafe_trl.dubins_avoid/1"
+_CHECKPOINT_KIND = "dubins_avoid_set"
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class DubinsAvoidSet:
     away, a car can always turn away. The constructor checks it.
 
     Args:
-        values: ``V`` on the grid, shaped ``[num_theta, num_xy (y), num_xy (x)]``.
+        values: ``V`` on the grid (float32), shaped ``[num_theta, num_xy (y), num_xy (x)]``.
         eps: radius of the disk.
         speed: forward speed of the car.
         max_turn_rate: largest turn rate.
@@ -127,12 +128,8 @@ class DubinsAvoidSet:
     @property
     def parameters(self) -> dict[str, Any]:
         """The parameters that define this solve (the cache key)."""
-        return {
-            "eps": self.eps,
-            "speed": self.speed,
-            "max_turn_rate": self.max_turn_rate,
-            "grid": asdict(self.grid),
-        }
+        tolerance = self.info.get("tolerance")
+        return _parameters(self.eps, self.speed, self.max_turn_rate, self.grid, tolerance)
 
     @classmethod
     def solve(
@@ -199,7 +196,9 @@ class DubinsAvoidSet:
             "time_step": step,
             "seconds": time.perf_counter() - start,
         }
-        return cls(value, eps=eps, speed=speed, max_turn_rate=max_turn_rate, grid=grid, info=info)
+        return cls(
+            value.float(), eps=eps, speed=speed, max_turn_rate=max_turn_rate, grid=grid, info=info
+        )
 
     def value(self, states: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
         """The safety value of states with respect to disks at ``centres``.
@@ -261,54 +260,37 @@ class DubinsAvoidSet:
         return self.value(states, centres) > 0
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the solved set to ``path`` atomically (a temporary file renamed when complete)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
-            "format": _FORMAT,
-            "parameters": self.parameters,
-            "info": self.info,
-            "values": self.values.cpu(),
-        }
-        handle, staging = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        os.close(handle)
-        try:
-            torch.save(payload, staging)
-            os.replace(staging, path)
-        except BaseException:
-            Path(staging).unlink(missing_ok=True)
-            raise
+        """Write the solved set to ``path`` atomically, as a library checkpoint."""
+        payload = {"parameters": self.parameters, "info": self.info, "values": self.values.cpu()}
+        save_checkpoint(path, _CHECKPOINT_KIND, payload)
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike, *, expect: dict[str, Any] | None = None
+        cls,
+        path: str | os.PathLike,
+        *,
+        expect: dict[str, Any] | None = None,
+        device: torch.device | str | None = None,
     ) -> DubinsAvoidSet:
         """Read a set written by :meth:`save`.
 
         Args:
             path: the file.
             expect: parameters it must have been solved with (as in :attr:`parameters`).
+            device: device of the loaded values.
 
         Raises:
-            FileNotFoundError: no such file.
-            ValueError: the file is not a solved avoid set, is truncated, or has other parameters.
+            CheckpointError: the file is missing, truncated, not a solved avoid set, or was
+                solved with other parameters than ``expect``.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"No solved avoid set at {path}.")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise ValueError(
-                f"{path} is not a readable avoid-set file (truncated or corrupt): {err}"
-            ) from err
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise ValueError(f"{path} is not an avoid-set file of format {_FORMAT!r}.")
+        payload = load_checkpoint(path, _CHECKPOINT_KIND)
         parameters = payload["parameters"]
         if expect is not None and parameters != expect:
-            raise ValueError(f"{path} was solved with {parameters}, not the requested {expect}.")
+            raise CheckpointError(
+                f"{path} was solved with {parameters}, not the requested {expect}."
+            )
         return cls(
-            payload["values"],
+            payload["values"].to(device),
             eps=parameters["eps"],
             speed=parameters["speed"],
             max_turn_rate=parameters["max_turn_rate"],
@@ -325,13 +307,15 @@ class DubinsAvoidSet:
         speed: float = 1.0,
         max_turn_rate: float = 1.25,
         grid: AvoidGrid | None = None,
+        tolerance: float = 1e-6,
+        device: torch.device | str | None = None,
         progress: bool = False,
-        **solve_kwargs: Any,
     ) -> DubinsAvoidSet:
         """Load the set for these parameters from ``cache_dir``, solving and saving it if absent.
 
-        The file name is a hash of the parameters, so different problems never collide; a file
-        that exists but cannot be read raises rather than being silently replaced.
+        The file name is a hash of the parameters (tolerance included), so different problems
+        never collide; a file that exists but cannot be read raises rather than being silently
+        replaced.
 
         Args:
             cache_dir: folder of cached solves.
@@ -339,30 +323,39 @@ class DubinsAvoidSet:
             speed: forward speed of the car.
             max_turn_rate: largest turn rate.
             grid: the grid; :class:`AvoidGrid` defaults when ``None``.
+            tolerance: stopping tolerance of a solve (see :meth:`solve`).
+            device: device of the solve and of the returned values.
             progress: show a tqdm bar if a solve is needed.
-            **solve_kwargs: passed to :meth:`solve`.
         """
         grid = grid if grid is not None else AvoidGrid()
-        parameters = {
-            "eps": eps,
-            "speed": speed,
-            "max_turn_rate": max_turn_rate,
-            "grid": asdict(grid),
-        }
+        parameters = _parameters(eps, speed, max_turn_rate, grid, tolerance)
         key = hashlib.sha1(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:16]
         path = Path(cache_dir) / f"dubins_avoid_{key}.pt"
         if path.exists():
-            return cls.load(path, expect=parameters)
+            return cls.load(path, expect=parameters, device=device)
         solved = cls.solve(
             eps,
             speed=speed,
             max_turn_rate=max_turn_rate,
             grid=grid,
+            tolerance=tolerance,
+            device=device,
             progress=progress,
-            **solve_kwargs,
         )
         solved.save(path)
         return solved
+
+
+def _parameters(
+    eps: float, speed: float, max_turn_rate: float, grid: AvoidGrid, tolerance: float
+) -> dict[str, Any]:
+    return {
+        "eps": eps,
+        "speed": speed,
+        "max_turn_rate": max_turn_rate,
+        "grid": asdict(grid),
+        "tolerance": tolerance,
+    }
 
 
 class _Move:

@@ -6,14 +6,11 @@ import math
 import os
 from collections.abc import Callable, Sequence
 
-import matplotlib
+import torch
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from anysafe_trl.evaluation.ground_truth import DubinsAvoidSet  # noqa: E402
+from anysafe_trl.evaluation.ground_truth import DubinsAvoidSet
 
 __all__ = ["plot_heading_slices", "heading_slice_states"]
 
@@ -80,7 +77,9 @@ def plot_heading_slices(
     learned = None
     if learned_value is not None:
         learned = learned_value(states.reshape(-1, 3)).reshape(states.shape[:-1]).detach().cpu()
-    figure, axes = plt.subplots(1, len(headings), figsize=(3.2 * len(headings), 3.4), squeeze=False)
+    # A bare Figure (no pyplot): it uses no GUI backend and is freed with its last reference.
+    figure = Figure(figsize=(3.2 * len(headings), 3.4))
+    axes = figure.subplots(1, len(headings), squeeze=False)
     extent = (-half_width, half_width, -half_width, half_width)
     for panel, (ax, heading) in enumerate(zip(axes[0], headings, strict=True)):
         unsafe = (gt_value[panel] <= 0).float().numpy()
@@ -93,7 +92,7 @@ def plot_heading_slices(
             colors="black",
         )
         ax.add_patch(
-            plt.Circle(tuple(centre.tolist()), truth.eps, fill=False, color="tab:blue", ls="--")
+            Circle(tuple(centre.tolist()), truth.eps, fill=False, color="tab:blue", ls="--")
         )
         if learned is not None:
             ax.contour(
