@@ -75,8 +75,17 @@ def test_step_limit_truncates():
 
 def test_done_cars_are_reset_alone_during_rollouts():
     env = DubinsCarEnv(num_envs=2, from_pixels=False, max_steps=4, seed=0)
-    rollout = env.rollout(6, break_when_any_done=False)
-    assert rollout["step_count"].squeeze(-1).tolist() == [[0, 1, 2, 3, 0, 1]] * 2
+    start = reset_at(env, [[1.48, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+    def straight(td):
+        return td.set("action", torch.zeros(2, 1))
+
+    rollout = env.rollout(
+        6, straight, tensordict=start, auto_reset=False, break_when_any_done=False
+    )
+    # the first car leaves the arena at once and is reset; the second drives on to its limit
+    assert rollout["step_count"].squeeze(-1).tolist() == [[0, 0, 1, 2, 3, 0], [0, 1, 2, 3, 0, 1]]
+    torch.testing.assert_close(rollout["state"][1, 3, :2], torch.tensor([0.15, 0.0]))
 
 
 @pytest.mark.parametrize("from_pixels", [True, False])

@@ -146,3 +146,44 @@ def test_bad_queries_raise(truth):
 def test_a_solve_that_does_not_converge_raises():
     with pytest.raises(RuntimeError, match="did not converge in 2 iterations"):
         DubinsAvoidSet.solve(EPS, grid=AvoidGrid(2.4, 41, 16), max_iterations=2)
+
+
+def constant_turn(action, batch):
+    def policy(td):
+        return td.set("action", torch.full((batch, 1), action))
+
+    return policy
+
+
+def test_labels_hold_in_the_real_discrete_time_env(truth):
+    from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, dubins_step
+    from anysafe_trl.evaluation import check_rollouts
+
+    generator = torch.Generator().manual_seed(0)
+    states = (torch.rand(3000, 3, generator=generator) * 2 - 1) * torch.tensor([1.1, 1.1, math.pi])
+    value = truth.value(states, torch.zeros(2))
+    safe, unsafe = states[value > 0.05][:200], states[value < -0.05][:200]
+    params, turns = DubinsCarParams(), torch.tensor([-1.0, 0.0, 1.0])
+
+    def greedy(td):  # the turn whose next state has the largest ground-truth value
+        state = td["state"][:, None, :].expand(-1, 3, -1)
+        following = dubins_step(state, turns.view(1, 3, 1).expand(state.shape[0], 3, 1), params)
+        return td.set(
+            "action", turns[truth.value(following, torch.zeros(2)).argmax(-1)].unsqueeze(-1)
+        )
+
+    kept = check_rollouts(
+        DubinsCarEnv(num_envs=len(safe), from_pixels=False),
+        greedy,
+        safe,
+        torch.zeros(len(safe), 2),
+        EPS,
+    )
+    assert not kept["failed"].any()
+    doomed = torch.ones(len(unsafe), dtype=torch.bool)
+    env = DubinsCarEnv(num_envs=len(unsafe), from_pixels=False)
+    for turn in turns.tolist():
+        doomed &= check_rollouts(
+            env, constant_turn(turn, len(unsafe)), unsafe, torch.zeros(len(unsafe), 2), EPS
+        )["failed"]
+    assert doomed.all()

@@ -6,6 +6,7 @@ import pytest
 
 from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.evaluation import DubinsAvoidSet
+from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
 from recipes.dubins.__main__ import main
 
@@ -67,6 +68,8 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
         check=True,
     )
     assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
+    assert "[world_model]" in result.stdout
+    assert load_world_model(tmp_path / "world_model.pt").config.image_size == 64
     assert OfflineDataset.load(tmp_path / "dataset").split_names == [
         "train",
         "val",

@@ -72,11 +72,13 @@ def test_patch_renderer_matches_shading_every_pixel(size):
     assert (ours - full_grid_reference(states, size).int()).abs().max() <= 1
 
 
-def test_large_batches_are_rendered_in_chunks_identically():
-    states = torch.rand(700, 3) * 2 - 1
-    together = render_dubins(states, 128)
-    one_by_one = torch.stack([render_dubins(s, 128) for s in states[:5]])
-    assert torch.equal(together[:5], one_by_one)
+def test_large_batches_are_rendered_in_chunks_identically(monkeypatch):
+    from anysafe_trl.envs import rendering
+
+    states = torch.rand(40, 3) * 2 - 1
+    together = render_dubins(states, 64)
+    monkeypatch.setattr(rendering, "_PIXELS_PER_CHUNK", 3 * 24 * 24)  # a few cars per chunk
+    assert torch.equal(render_dubins(states, 64), together)
 
 
 @pytest.mark.parametrize(

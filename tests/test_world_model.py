@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from anysafe_trl.data import collect_dubins_dataset
 from anysafe_trl.envs import DubinsCarParams, LatentImaginationEnv
+from anysafe_trl.evaluation import dubins_probe_targets
 from anysafe_trl.world_models import (
     RSSMConfig,
     RSSMWorldModel,
@@ -323,3 +324,42 @@ def test_imagination_env_with_a_multidimensional_action_and_a_transform_added_ou
     torch.testing.assert_close(
         rollout["next", "margin"], rollout["next", "latent"].norm(dim=-1, keepdim=True)
     )
+
+
+class StateAsLatent:
+    """A stand-in world model whose latent is exactly the probe's target, stepped by the true
+    dynamics: a correct probe scores it near-perfectly."""
+
+    def eval(self):
+        return self
+
+    def observe(self, window, sample=False):
+        latent = dubins_probe_targets(window["state"])
+        return TensorDict(state=window["state"], latent=latent, batch_size=window.batch_size)
+
+    def imagine(self, td, sample=False):
+        from anysafe_trl.envs import dubins_step
+
+        following = dubins_step(td["state"], td["action"], DubinsCarParams())
+        latent = dubins_probe_targets(following)
+        return TensorDict(state=following, latent=latent, batch_size=td.batch_size)
+
+    def encode_single(self, observations):
+        return TensorDict(
+            latent=torch.zeros(*observations.batch_size, 4), batch_size=observations.batch_size
+        )
+
+
+def test_probe_scores_each_kind_of_latent_against_the_right_rows(dataset):
+    from anysafe_trl.evaluation import probe_world_model
+
+    reports = probe_world_model(
+        StateAsLatent(), dataset, prior_steps=(1, 3), observed=4, windows=64, probe_steps=600
+    )
+    assert set(reports) == {"posterior", "prior_1", "prior_3", "single"}
+    assert reports["posterior"].count == 64 * 4 and reports["prior_3"].count == 64
+    for name in ("posterior", "prior_1", "prior_3"):  # exact latents: a near-perfect probe
+        assert reports[name].r2 > 0.97 and reports[name].position_rmse < 0.1, name
+    assert reports["single"].r2 < 0.1  # a latent that holds nothing
+    with pytest.raises(ValueError, match="prior_steps"):
+        probe_world_model(StateAsLatent(), dataset, prior_steps=(0,))

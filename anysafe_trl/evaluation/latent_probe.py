@@ -17,7 +17,19 @@ __all__ = ["LatentProbeReport", "dubins_probe_targets", "probe_world_model"]
 
 
 def dubins_probe_targets(state: torch.Tensor) -> torch.Tensor:
-    """``(x, y, cos theta, sin theta)`` of Dubins states ``[..., 3]``."""
+    """``(x, y, cos theta, sin theta)`` of Dubins states.
+
+    Args:
+        state: ``(x, y, theta)`` of shape ``[..., 3]``.
+
+    Returns:
+        Targets of shape ``[..., 4]``.
+
+    Examples:
+        >>> import torch
+        >>> dubins_probe_targets(torch.tensor([[1.0, 2.0, 0.0]]))
+        tensor([[1., 2., 1., 0.]])
+    """
     return torch.stack((state[..., 0], state[..., 1], state[..., 2].cos(), state[..., 2].sin()), -1)
 
 
@@ -29,6 +41,10 @@ class LatentProbeReport:
         r2: coefficient of determination averaged over the targets.
         position_rmse: root mean squared error of the first two targets (the position).
         count: number of latents evaluated.
+
+    Examples:
+        >>> LatentProbeReport(r2=0.99, position_rmse=0.04, count=4096).position_rmse
+        0.04
     """
 
     r2: float
@@ -91,6 +107,10 @@ def probe_world_model(
     Returns:
         Reports under ``"posterior"``, ``"prior_<k>"`` and ``"single"``.
     """
+    if any(k < 1 for k in prior_steps):
+        raise ValueError(
+            f"probe_world_model: prior_steps must all be >= 1, got {list(prior_steps)}."
+        )
     horizon = max(prior_steps, default=0)
     model.eval()
     train_windows, train_latents, _ = _windows(

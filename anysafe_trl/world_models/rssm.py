@@ -355,21 +355,16 @@ class RSSMWorldModel(nn.Module):
         """
         lengths = torch.unique_consecutive(rows["episode"], return_counts=True)[1].tolist()
         keys = [*self._observation_keys(), "prev_action"]
-        pieces, start = [], 0
-        for first in range(0, len(lengths), episodes_per_chunk):
-            chunk = lengths[first : first + episodes_per_chunk]
-            longest = max(chunk)
-            padded = torch.stack(
-                [
-                    _pad_rows(
-                        rows[start + sum(chunk[:i]) :][:n].select(*keys).to_tensordict(), longest
-                    )
-                    for i, n in enumerate(chunk)
-                ]
-            )
-            latents = self.observe(padded, sample=False).select("state", "belief", "latent")
-            pieces.extend(latents[i, :n] for i, n in enumerate(chunk))
-            start += sum(chunk)
+        device = next(self.parameters()).device
+        episodes = rows.select(*keys).split(lengths)
+        pieces = []
+        for first in range(0, len(episodes), episodes_per_chunk):
+            chunk = episodes[first : first + episodes_per_chunk]
+            longest = max(episode.shape[0] for episode in chunk)
+            padded = torch.stack([_pad_rows(episode.to_tensordict(), longest) for episode in chunk])
+            latents = self.observe(padded.to(device), sample=False)
+            latents = latents.select("state", "belief", "latent")
+            pieces.extend(latents[i, : episode.shape[0]] for i, episode in enumerate(chunk))
         return torch.cat(pieces)
 
     @staticmethod
