@@ -89,6 +89,29 @@ def test_windows_never_cross_episodes(dataset):
         assert (windows["step"].diff(dim=1) == 1).all()
 
 
+def test_a_generator_makes_windows_reproducible_and_leaves_the_global_one_alone(dataset):
+    from anysafe_trl.data import window_replay_buffer
+
+    def windows(seed):
+        generator = torch.Generator().manual_seed(seed)
+        return window_replay_buffer(
+            dataset["train"], batch_size=8, slice_len=4, generator=generator
+        ).sample()
+
+    torch.manual_seed(0)
+    expected_draw = torch.rand(1)
+    torch.manual_seed(0)
+    first, again, other = windows(1), windows(1), windows(2)
+    assert torch.equal(torch.rand(1), expected_draw)
+    assert torch.equal(first["step"], again["step"]) and torch.equal(
+        first["episode"], again["episode"]
+    )
+    assert not (
+        torch.equal(first["step"], other["step"])
+        and torch.equal(first["episode"], other["episode"])
+    )
+
+
 def test_windows_longer_than_every_episode_raise(dataset):
     with pytest.raises(ValueError, match="no episode"):
         dataset.replay_buffer("train", batch_size=2, slice_len=PARAMS.max_steps + 2)

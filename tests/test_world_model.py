@@ -333,6 +333,9 @@ class StateAsLatent:
     def eval(self):
         return self
 
+    def parameters(self):
+        return iter([torch.zeros(0)])
+
     def observe(self, window, sample=False):
         latent = dubins_probe_targets(window["state"])
         return TensorDict(state=window["state"], latent=latent, batch_size=window.batch_size)

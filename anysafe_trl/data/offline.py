@@ -88,26 +88,19 @@ class OfflineDataset:
         batch_size: int,
         slice_len: int,
         device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
     ) -> ReplayBuffer:
-        """A replay buffer that samples ``[batch_size, slice_len]`` windows inside episodes.
+        """A replay buffer of ``[batch_size, slice_len]`` windows inside the episodes of a split.
 
-        Windows come from torchrl's :class:`~torchrl.data.SliceSampler` keyed on
-        ``"episode"``, so no window crosses an episode boundary; episodes shorter than
-        ``slice_len`` are never sampled.
-
-        Args:
-            split: the split to sample from.
-            batch_size: number of windows per sample.
-            slice_len: number of consecutive rows per window.
-            device: device the sampled batch is moved to.
-
-        Returns:
-            A :class:`~torchrl.data.ReplayBuffer` over the memory-mapped split whose
-            ``sample()`` returns a tensordict of shape ``[batch_size, slice_len]``.
+        See :func:`window_replay_buffer` for the arguments.
         """
         try:
             return window_replay_buffer(
-                self[split], batch_size=batch_size, slice_len=slice_len, device=device
+                self[split],
+                batch_size=batch_size,
+                slice_len=slice_len,
+                device=device,
+                generator=generator,
             )
         except ValueError as err:
             raise ValueError(f"Split {split!r} of dataset {self.path}: {err}") from None
@@ -178,6 +171,7 @@ def window_replay_buffer(
     batch_size: int,
     slice_len: int,
     device: torch.device | str | None = None,
+    generator: torch.Generator | None = None,
 ) -> ReplayBuffer:
     """A replay buffer over episode rows that samples ``[batch_size, slice_len]`` windows.
 
@@ -190,6 +184,8 @@ def window_replay_buffer(
         batch_size: number of windows per sample.
         slice_len: number of consecutive rows per window.
         device: device the sampled batch is moved to.
+        generator: random generator of the sampler, for reproducible windows that leave the
+            global generator alone; the global one when ``None``.
 
     Returns:
         A :class:`~torchrl.data.ReplayBuffer` whose ``sample()`` returns a tensordict of shape
@@ -219,6 +215,7 @@ def window_replay_buffer(
         sampler=SliceSampler(slice_len=slice_len, traj_key="episode", cache_values=True),
         batch_size=batch_size * slice_len,
         transform=to_windows,
+        generator=generator,
     )
 
 

@@ -57,10 +57,12 @@ def _windows(
     model: RSSMWorldModel, data: TensorDictBase, observed: int, imagined: int, count: int, seed: int
 ):
     """Posterior latents of ``observed`` rows, then ``imagined`` prior steps on true actions."""
-    buffer = window_replay_buffer(data, batch_size=count, slice_len=observed + imagined)
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        windows = buffer.sample()
+    generator = torch.Generator().manual_seed(seed)
+    length = observed + imagined
+    windows = window_replay_buffer(
+        data, batch_size=count, slice_len=length, generator=generator
+    ).sample()
+    windows = windows.to(next(model.parameters()).device)
     posterior = model.observe(windows[:, :observed], sample=False)
     current = posterior[:, -1]
     priors = []

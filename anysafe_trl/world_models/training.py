@@ -32,6 +32,10 @@ CHECKPOINT_KIND = "rssm_world_model"
 class WorldModelTrainingConfig:
     """Optimisation of the world model.
 
+    Examples:
+        >>> WorldModelTrainingConfig(steps=10_000, slice_len=64, lr=1e-4).batch_size
+        16
+
     Args:
         steps: gradient steps.
         batch_size: windows per step.
@@ -71,6 +75,7 @@ def train_world_model(
     *,
     split: str = "train",
     recording: str | os.PathLike | None = None,
+    device: torch.device | str | None = None,
     progress: bool = True,
 ) -> RSSMWorldModel:
     """Train a world model, resuming from ``output``'s partial checkpoint if there is one.
@@ -87,7 +92,9 @@ def train_world_model(
         training: optimisation settings.
         output: checkpoint file.
         split: the dataset split to train on.
-        recording: optional ``.rrd`` file for losses and reconstructions.
+        recording: optional ``.rrd`` file for losses and reconstructions; a resumed run writes
+            ``<name>.from-step-<N>.rrd`` beside it.
+        device: device of the model and of the sampled windows (CPU by default).
         progress: show a tqdm bar.
 
     Returns:
@@ -95,7 +102,7 @@ def train_world_model(
     """
     output = Path(output)
     torch.manual_seed(training.seed)
-    model = RSSMWorldModel(model_config)
+    model = RSSMWorldModel(model_config).to(device)
     loss_module = RSSMWorldModelLoss(
         model,
         free_nats=training.free_nats,
@@ -115,7 +122,7 @@ def train_world_model(
         torch.set_rng_state(checkpoint["rng_state"])
         step = checkpoint["step"]
     buffer = dataset.replay_buffer(
-        split, batch_size=training.batch_size, slice_len=training.slice_len
+        split, batch_size=training.batch_size, slice_len=training.slice_len, device=device
     )
     recorder = None
     if recording is not None:
@@ -161,8 +168,17 @@ def train_world_model(
     return model.eval()
 
 
-def load_world_model(path: str | os.PathLike) -> RSSMWorldModel:
+def load_world_model(
+    path: str | os.PathLike, device: torch.device | str | None = None
+) -> RSSMWorldModel:
     """Load a completely trained world model from a checkpoint of :func:`train_world_model`.
+
+    Args:
+        path: the checkpoint file.
+        device: device of the returned model (CPU by default).
+
+    Returns:
+        The model, in eval mode.
 
     Raises:
         CheckpointError: the file is missing, truncated, of another kind, incomplete, or its
@@ -175,7 +191,7 @@ def load_world_model(path: str | os.PathLike) -> RSSMWorldModel:
         )
     model = RSSMWorldModel(RSSMConfig(**checkpoint["model_config"]))
     load_state_strict(model, checkpoint["model"], path)
-    return model.eval()
+    return model.to(device).eval()
 
 
 def _save(output, model, optimizer, step, model_config, training, dataset_fingerprint) -> None:

@@ -91,6 +91,8 @@ class DubinsRecipeConfig:
         world_model: the world-model stage.
         stages: stages to run, in pipeline order.
         redo: recompute the selected stages even when their artefacts exist.
+        device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
+            available.
         progress: show progress bars.
     """
 
@@ -101,6 +103,7 @@ class DubinsRecipeConfig:
     world_model: WorldModelStageConfig = WorldModelStageConfig()
     stages: tuple[Stage, ...] = ("collect", "ground_truth", "world_model")
     redo: bool = False
+    device: str | None = None
     progress: bool = True
 
 

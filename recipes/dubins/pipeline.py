@@ -9,6 +9,8 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+import torch
+
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.evaluation import DubinsAvoidSet
 from anysafe_trl.world_models import train_world_model
@@ -23,6 +25,13 @@ def dataset_expectations(config: DubinsRecipeConfig) -> dict:
         "seed": config.collect.seed,
         "num_envs": config.collect.num_envs,
     }
+
+
+def training_device(config: DubinsRecipeConfig) -> torch.device:
+    """The configured device, or CUDA when available and none is configured."""
+    if config.device is not None:
+        return torch.device(config.device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def collect(config: DubinsRecipeConfig) -> Path:
@@ -87,6 +96,7 @@ def world_model(config: DubinsRecipeConfig) -> Path:
         config.world_model.training,
         path,
         recording=config.run_dir / "world_model.rrd",
+        device=training_device(config),
         progress=config.progress,
     )
     print(f"[world_model] {path} ready after {time.perf_counter() - start:.1f} s")
