@@ -105,6 +105,21 @@ def test_the_latent_at_t_has_seen_the_action_before_t_only(model, window):
     assert not torch.allclose(latents[:, 4], reference[:, 4])
 
 
+def test_a_window_from_a_zero_state_ignores_its_first_action(model, window):
+    reference = model.observe(window, sample=False)["latent"]
+    changed = window.clone()
+    changed["prev_action"][:, 0] += 0.5
+    torch.testing.assert_close(model.observe(changed, sample=False)["latent"], reference)
+    start = model.observe(window[:, :2], sample=False)[:, -1]
+    with_start = model.observe(window[:, 2:], start, sample=False)["latent"]
+    changed_start = changed[:, 2:].clone()
+    changed_start["prev_action"][:, 0] += 0.5
+    assert not torch.allclose(
+        model.observe(changed_start, start, sample=False)["latent"][:, 0], with_start[:, 0]
+    )
+    torch.testing.assert_close(with_start, reference[:, 2:])
+
+
 def test_is_init_restarts_from_a_zero_state(model, window):
     restarted = window.clone()
     restarted["is_init"][:] = False

@@ -236,7 +236,10 @@ class RSSMWorldModel(nn.Module):
         Args:
             window: ``"pixels"``, ``"proprio"`` (if configured), ``"prev_action"`` and
                 optionally ``"is_init"`` (restart from a zero state on those rows).
-            start: ``"state"`` and ``"belief"`` before the window's first row; zeros if ``None``.
+            start: ``"state"`` and ``"belief"`` before the window's first row. If ``None``, the
+                window starts from a zero state and its first row is filtered as an episode's
+                first row: its ``"prev_action"``, which acted on a state the window does not
+                hold, is ignored (so training windows match :meth:`encode_single`).
             sample: sample the stochastic states (training); ``False`` uses their means.
 
         Returns:
@@ -259,6 +262,8 @@ class RSSMWorldModel(nn.Module):
         outputs = []
         for t in range(steps):
             action = actions[..., t, :]
+            if t == 0 and start is None:
+                action = torch.zeros_like(action)
             if restart is not None:
                 keep = (~restart[..., t, :]).to(state.dtype)
                 state, belief, action = state * keep, belief * keep, action * keep
