@@ -130,7 +130,7 @@ def train_world_model(
         recording = Path(recording)
         if step:
             recording = recording.with_name(f"{recording.stem}.from-step-{step}{recording.suffix}")
-        recorder = RerunRecorder(recording, "anysafe_trl/world_model")
+        recorder = RerunRecorder(recording, "anysafe_trl_world_model")
     bar = tqdm(total=training.steps, initial=step, desc="world model", disable=not progress)
     model.train()
     try:
