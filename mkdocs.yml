@@ -20,6 +20,7 @@ nav:
       - anysafe_trl.data: api/data.md
       - anysafe_trl.evaluation: api/evaluation.md
       - anysafe_trl.world_models: api/world_models.md
+      - anysafe_trl.calibration: api/calibration.md
       - Checkpoints and recordings: api/utilities.md
 
 markdown_extensions:
