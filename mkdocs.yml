@@ -21,6 +21,7 @@ nav:
       - anysafe_trl.evaluation: api/evaluation.md
       - anysafe_trl.world_models: api/world_models.md
       - anysafe_trl.calibration: api/calibration.md
+      - anysafe_trl.modules: api/modules.md
       - Checkpoints and recordings: api/utilities.md
 
 markdown_extensions:

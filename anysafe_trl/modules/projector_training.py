@@ -1,0 +1,162 @@
+"""Training of the failure projector on latent pairs with ground-truth similarity labels."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from anysafe_trl.checkpoints import load_checkpoint, load_state_strict, save_checkpoint
+from anysafe_trl.modules.projector import FailureProjector, dubins_position_similarity
+
+__all__ = ["ProjectorTrainingConfig", "load_projector", "pair_correlation", "train_projector"]
+
+CHECKPOINT_KIND = "failure_projector"
+Similarity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class ProjectorTrainingConfig:
+    """Architecture and optimisation of the failure projector.
+
+    Args:
+        out_dim: size of the projection.
+        hidden: widths of the hidden layers.
+        steps: Adam steps.
+        batch_size: pairs per step.
+        lr: learning rate.
+        seed: seed of initialisation and pair sampling.
+
+    Examples:
+        >>> ProjectorTrainingConfig(steps=100).out_dim
+        32
+    """
+
+    out_dim: int = 32
+    hidden: tuple[int, ...] = (512,)
+    steps: int = 3000
+    batch_size: int = 512
+    lr: float = 1e-3
+    seed: int = 0
+
+
+def _pairs(
+    rows: TensorDictBase, count: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    first = torch.randint(rows.shape[0], (count,), generator=generator)
+    second = torch.randint(rows.shape[0], (count,), generator=generator)
+    return first, second
+
+
+def pair_correlation(
+    projector: torch.nn.Module,
+    rows: TensorDictBase,
+    *,
+    similarity: Similarity = dubins_position_similarity,
+    num_pairs: int = 8192,
+    seed: int = 0,
+) -> float:
+    """Pearson correlation between ``cos(P z_i, P z_j)`` and the labels of random row pairs.
+
+    Args:
+        projector: the projector (``nn.Identity()`` for raw latents).
+        rows: ``"latent"`` and ``"state"`` entries.
+        similarity: ground-truth similarity of two states.
+        num_pairs: pairs drawn.
+        seed: seed of the draw.
+
+    Returns:
+        The correlation, in ``[-1, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> state = torch.rand(500, 3)
+        >>> rows = TensorDict(latent=torch.cat((state[:, :2], torch.ones(500, 1)), -1), state=state,
+        ...                   batch_size=[500])
+        >>> pair_correlation(torch.nn.Identity(), rows) > 0.5  # raw xy already carries position
+        True
+    """
+    first, second = _pairs(rows, num_pairs, torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        cosine = F.cosine_similarity(
+            projector(rows["latent"][first]), projector(rows["latent"][second]), dim=-1
+        )
+    label = similarity(rows["state"][first], rows["state"][second])
+    return float(torch.corrcoef(torch.stack((cosine, label)))[0, 1])
+
+
+def train_projector(
+    train_rows: TensorDictBase,
+    config: ProjectorTrainingConfig,
+    output: str | os.PathLike | None = None,
+    *,
+    similarity: Similarity = dubins_position_similarity,
+    progress: bool = True,
+) -> FailureProjector:
+    """Fit ``cos(P(z_i), P(z_j))`` to ``similarity(s_i, s_j)`` by mean squared error.
+
+    The world model is frozen: the rows hold precomputed latents (for example from
+    :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes` on the training split).
+    Pairs are drawn uniformly from the rows at every step.
+
+    Args:
+        train_rows: ``"latent"`` and ``"state"`` entries.
+        config: architecture and optimisation.
+        output: optional checkpoint file, written atomically at the end.
+        similarity: ground-truth similarity of two states (the label function).
+        progress: show a tqdm bar.
+
+    Returns:
+        The trained projector, in eval mode.
+    """
+    for key in ("latent", "state"):
+        if key not in train_rows.keys():
+            raise KeyError(f"train_projector: the rows have no {key!r} entry.")
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    latents, states = train_rows["latent"].float(), train_rows["state"]
+    projector = FailureProjector(latents.shape[-1], config.out_dim, config.hidden)
+    optimizer = torch.optim.Adam(projector.parameters(), lr=config.lr)
+    for _ in tqdm(range(config.steps), desc="failure projector", disable=not progress):
+        first, second = _pairs(train_rows, config.batch_size, generator)
+        cosine = F.cosine_similarity(projector(latents[first]), projector(latents[second]), dim=-1)
+        loss = (cosine - similarity(states[first], states[second])).pow(2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    projector.eval()
+    if output is not None:
+        save_checkpoint(
+            output,
+            CHECKPOINT_KIND,
+            {
+                "model": projector.state_dict(),
+                "config": asdict(config),
+                "latent_dim": latents.shape[-1],
+            },
+        )
+    return projector
+
+
+def load_projector(path: str | os.PathLike) -> FailureProjector:
+    """Load a projector written by :func:`train_projector`.
+
+    Args:
+        path: the checkpoint file.
+
+    Raises:
+        CheckpointError: the file is missing, truncated, of another kind or does not fit.
+    """
+    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
+    config = ProjectorTrainingConfig(
+        **{**checkpoint["config"], "hidden": tuple(checkpoint["config"]["hidden"])}
+    )
+    projector = FailureProjector(checkpoint["latent_dim"], config.out_dim, config.hidden)
+    load_state_strict(projector, checkpoint["model"], path)
+    return projector.eval()

@@ -1,0 +1,89 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from anysafe_trl.checkpoints import CheckpointError
+from anysafe_trl.modules import (
+    CosineMargin,
+    FailureProjector,
+    ProjectorTrainingConfig,
+    dubins_position_similarity,
+    load_projector,
+    pair_correlation,
+    similarity_margin,
+    train_projector,
+)
+
+
+def synthetic_rows(count=2000, seed=0):
+    """Latents that hold the position nonlinearly, mixed with distractor dimensions."""
+    generator = torch.Generator().manual_seed(seed)
+    state = (torch.rand(count, 3, generator=generator) * 2 - 1) * torch.tensor([1.4, 1.4, math.pi])
+    features = torch.cat(
+        (torch.sin(2 * state[:, :2]), torch.cos(2 * state[:, :2]), state[:, :2] ** 2), -1
+    )
+    distractors = torch.randn(count, 10, generator=generator)
+    return TensorDict(
+        latent=torch.cat((features, distractors), -1), state=state, batch_size=[count]
+    )
+
+
+def test_projector_architecture_and_shapes():
+    projector = FailureProjector(latent_dim=16, out_dim=8, hidden=(32, 24))
+    kinds = [type(layer).__name__ for layer in projector.layers]
+    assert kinds == [
+        "Linear",
+        "LayerNorm",
+        "SiLU",
+        "Linear",
+        "LayerNorm",
+        "SiLU",
+        "Linear",
+        "LayerNorm",
+    ]
+    assert projector(torch.randn(2, 5, 16)).shape == (2, 5, 8)
+    with pytest.raises(ValueError, match="sizes"):
+        FailureProjector(latent_dim=0)
+
+
+def test_margin_is_minus_the_cosine_and_reads_configurable_keys():
+    margin = CosineMargin(torch.nn.Identity())
+    assert margin(torch.tensor([1.0, 0.0]), torch.tensor([0.0, 3.0])).item() == pytest.approx(0.0)
+    assert margin(torch.tensor([1.0, 0.0]), torch.tensor([-2.0, 0.0])).item() == pytest.approx(1.0)
+    module = similarity_margin(torch.nn.Identity(), latent_key="z", constraint_key="c", out_key="l")
+    td = module(
+        TensorDict(z=torch.tensor([[1.0, 1.0]]), c=torch.tensor([[1.0, 1.0]]), batch_size=[1])
+    )
+    assert td["l"].item() == pytest.approx(-1.0)
+
+
+def test_dubins_similarity_uses_the_plain_distance_and_clips():
+    origin = torch.zeros(3)
+    assert dubins_position_similarity(
+        origin, torch.tensor([0.5, 0.0, 2.0])
+    ).item() == pytest.approx(1 - 0.5 / math.sqrt(2))
+    assert dubins_position_similarity(origin, torch.tensor([5.0, 5.0, 0.0])).item() == -1.0
+
+
+def test_training_aligns_cosines_with_the_labels_on_held_out_rows(tmp_path):
+    train, held_out = synthetic_rows(seed=0), synthetic_rows(seed=1)
+    before = pair_correlation(FailureProjector(16), held_out)
+    projector = train_projector(
+        train, ProjectorTrainingConfig(steps=600, hidden=(64,)), tmp_path / "p.pt", progress=False
+    )
+    after = pair_correlation(projector, held_out)
+    assert after > 0.9 and after > before + 0.3
+    reloaded = load_projector(tmp_path / "p.pt")
+    torch.testing.assert_close(reloaded(held_out["latent"]), projector(held_out["latent"]))
+
+
+def test_missing_keys_and_bad_checkpoints_raise(tmp_path):
+    with pytest.raises(KeyError, match="state"):
+        train_projector(
+            TensorDict(latent=torch.zeros(4, 3), batch_size=[4]), ProjectorTrainingConfig(steps=1)
+        )
+    (tmp_path / "p.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_projector(tmp_path / "p.pt")
