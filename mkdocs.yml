@@ -22,6 +22,7 @@ nav:
       - anysafe_trl.world_models: api/world_models.md
       - anysafe_trl.calibration: api/calibration.md
       - anysafe_trl.modules: api/modules.md
+      - anysafe_trl.transforms: api/transforms.md
       - Checkpoints and recordings: api/utilities.md
 
 markdown_extensions:
