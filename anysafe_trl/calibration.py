@@ -3,10 +3,27 @@
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
 
-__all__ = ["conformal_rank", "conformal_threshold"]
+from anysafe_trl.checkpoints import load_checkpoint, save_checkpoint
+
+__all__ = [
+    "CalibrationResult",
+    "ThresholdTransform",
+    "conformal_rank",
+    "conformal_threshold",
+    "similar_pair_scores",
+]
+
+_CHECKPOINT_KIND = "calibration_result"
 
 
 def conformal_rank(num_scores: int, alpha: float) -> int:
@@ -80,3 +97,180 @@ def conformal_threshold(scores: torch.Tensor, alpha: float) -> torch.Tensor:
         raise ValueError("conformal_threshold: scores contain NaN or inf.")
     rank = conformal_rank(scores.numel(), alpha)
     return scores.kthvalue(rank).values
+
+
+def similar_pair_scores(
+    rows: TensorDictBase,
+    margin: nn.Module,
+    *,
+    eps: float,
+    num_pairs: int,
+    similar: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    max_draws: int = 10_000_000,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Nonconformity scores ``l(z_j; z_j')`` of independently drawn pairs labelled similar.
+
+    Pairs of rows are drawn independently and uniformly; a pair is kept when ``similar`` says
+    its states are similar (Dubins default: true positions closer than ``eps``), until
+    ``num_pairs`` are kept. Each kept pair is its own independent draw, so the scores are
+    exchangeable with those of new similar pairs, as split conformal prediction requires.
+
+    Args:
+        rows: ``"latent"`` and ``"state"`` entries (a held-out split).
+        margin: maps ``(latent, constraint_latent)`` to margins ``[..., 1]``.
+        eps: similarity radius.
+        num_pairs: similar pairs to keep.
+        similar: ``similar(state, other) -> bool``; position distance below ``eps`` if ``None``.
+        max_draws: give up after drawing this many pairs.
+        seed: seed of the draws.
+
+    Returns:
+        The ``num_pairs`` scores, a 1-D tensor.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from anysafe_trl.modules import CosineMargin
+        >>> state = torch.rand(400, 3)
+        >>> rows = TensorDict(latent=state[:, :2] + 1.0, state=state, batch_size=[400])
+        >>> margin = CosineMargin(torch.nn.Identity())
+        >>> similar_pair_scores(rows, margin, eps=0.3, num_pairs=50).shape
+        torch.Size([50])
+    """
+    if not eps > 0 or num_pairs < 1:
+        raise ValueError(
+            f"similar_pair_scores: eps and num_pairs must be positive, got {eps}, {num_pairs}."
+        )
+    if similar is None:
+
+        def similar(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+            return (state[..., :2] - other[..., :2]).norm(dim=-1) < eps
+
+    generator = torch.Generator().manual_seed(seed)
+    latents, states, count = rows["latent"], rows["state"], rows.shape[0]
+    scores, draws, batch = [], 0, max(4 * num_pairs, 4096)
+    while sum(len(s) for s in scores) < num_pairs:
+        if draws >= max_draws:
+            raise RuntimeError(
+                f"similar_pair_scores: only {sum(len(s) for s in scores)} of {num_pairs} similar "
+                f"pairs in {draws} draws; use more rows or a larger eps."
+            )
+        first = torch.randint(count, (batch,), generator=generator)
+        second = torch.randint(count, (batch,), generator=generator)
+        keep = similar(states[first], states[second]) & (first != second)
+        with torch.no_grad():
+            scores.append(margin(latents[first[keep]], latents[second[keep]]).squeeze(-1))
+        draws += batch
+    return torch.cat(scores)[:num_pairs]
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """A calibrated threshold and what it was calibrated on.
+
+    Args:
+        delta: the threshold; the failure set is ``{z : l(z; z_c) <= delta}``.
+        alpha: miscoverage level.
+        eps: similarity radius that labelled the calibration pairs.
+        num_scores: number of calibration scores ``n``.
+        split: dataset split of the calibration pairs.
+        projector: identifier of the projector the margins came from (for example its
+            checkpoint path).
+
+    Examples:
+        >>> import tempfile, torch
+        >>> result = CalibrationResult.fit(torch.arange(99.0), alpha=0.1, eps=0.5,
+        ...                                split="calibration", projector="p.pt")
+        >>> result.delta
+        89.0
+        >>> path = tempfile.mkdtemp() + "/delta.pt"
+        >>> result.save(path)
+        >>> CalibrationResult.load(path) == result
+        True
+    """
+
+    delta: float
+    alpha: float
+    eps: float
+    num_scores: int
+    split: str
+    projector: str
+
+    @classmethod
+    def fit(
+        cls, scores: torch.Tensor, *, alpha: float, eps: float, split: str, projector: str
+    ) -> CalibrationResult:
+        """Calibrate ``delta`` on ``scores`` with :func:`conformal_threshold`."""
+        delta = conformal_threshold(scores, alpha)
+        return cls(float(delta), alpha, eps, scores.numel(), split, projector)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the result atomically as a library checkpoint."""
+        save_checkpoint(path, _CHECKPOINT_KIND, {"result": asdict(self)})
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> CalibrationResult:
+        """Read a result written by :meth:`save`; a ``CheckpointError`` if it is not one."""
+        return cls(**load_checkpoint(path, _CHECKPOINT_KIND)["result"])
+
+
+class ThresholdTransform(Transform):
+    """Apply a calibrated threshold: ``unsafe = value <= delta`` and ``value - delta``.
+
+    Reads a margin or a safety value and writes a boolean ``unsafe`` flag and the signed
+    distance to the threshold (positive: outside the failure set). On an env it labels every
+    step; on a replay buffer, every sample.
+
+    Args:
+        result: the calibration (or any object with a ``delta``).
+        in_key: the value read (``"margin"`` or a safety value).
+        unsafe_key: key of the flag.
+        distance_key: key of the signed distance.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> result = CalibrationResult(-0.8, 0.1, 0.5, 100, "calibration", "p.pt")
+        >>> values = TensorDict(margin=torch.tensor([[-0.9], [0.2]]), batch_size=[2])
+        >>> out = ThresholdTransform(result)(values)
+        >>> out["unsafe"].squeeze(-1).tolist(), out["threshold_distance"].squeeze(-1)
+        ([True, False], tensor([-0.1000,  1.0000]))
+    """
+
+    def __init__(
+        self,
+        result: CalibrationResult,
+        *,
+        in_key: str = "margin",
+        unsafe_key: str = "unsafe",
+        distance_key: str = "threshold_distance",
+    ) -> None:
+        super().__init__(in_keys=[in_key], out_keys=[unsafe_key, distance_key])
+        self.result = result
+        self.register_buffer("delta", torch.tensor(float(result.delta)))
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        value = next_tensordict.get(self.in_keys[0])
+        distance = value - self.delta.to(value.device)
+        next_tensordict.set(self.out_keys[0], distance <= 0)
+        next_tensordict.set(self.out_keys[1], distance)
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Label sampled data (replay-buffer use)."""
+        return self._call(tensordict)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add the flag and the distance, shaped like the value read."""
+        value_spec = observation_spec[self.in_keys[0]]
+        observation_spec[self.out_keys[0]] = Categorical(
+            2, value_spec.shape, dtype=torch.bool, device=value_spec.device
+        )
+        observation_spec[self.out_keys[1]] = Unbounded(value_spec.shape, device=value_spec.device)
+        return observation_spec

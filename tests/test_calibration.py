@@ -45,3 +45,94 @@ def test_coverage_holds_for_exchangeable_scores():
 def test_bad_input_raises(scores, alpha, message):
     with pytest.raises(ValueError, match=message):
         conformal_threshold(scores, alpha)
+
+
+def test_threshold_is_the_brute_force_order_statistic_and_numpys_inverted_cdf():
+    import numpy as np
+
+    generator = torch.Generator().manual_seed(0)
+    for n, alpha in [(50, 0.1), (200, 0.05), (37, 0.3)]:
+        scores = torch.randn(n, generator=generator, dtype=torch.float64)
+        k = math.ceil((1 - alpha) * (n + 1))
+        assert conformal_threshold(scores, alpha).item() == sorted(scores.tolist())[k - 1]
+        with_infinity = np.append(scores.numpy(), np.inf)  # the standard split-conformal form
+        expected = np.quantile(
+            with_infinity, (1 - alpha) * (n + 1) / (n + 1), method="inverted_cdf"
+        )
+        assert conformal_threshold(scores, alpha).item() == expected
+
+
+def test_threshold_runs_on_the_scores_device():
+    scores = torch.arange(1.0, 100.0)
+    assert conformal_threshold(scores, 0.1).device == scores.device
+
+
+def test_similar_pairs_are_within_eps_and_exchangeable_draws():
+    from tensordict import TensorDict
+
+    from anysafe_trl.calibration import similar_pair_scores
+    from anysafe_trl.modules import CosineMargin
+
+    state = torch.rand(300, 3, generator=torch.Generator().manual_seed(1))
+    rows = TensorDict(
+        latent=torch.cat((state[:, :2], torch.ones(300, 1)), -1), state=state, batch_size=[300]
+    )
+    recorded = []
+
+    def recording_margin(latent, other):
+        recorded.append((latent[:, :2] - other[:, :2]).norm(dim=-1))
+        return CosineMargin(torch.nn.Identity())(latent, other)
+
+    scores = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=100, seed=0)
+    assert scores.shape == (100,) and (scores >= -1 - 1e-6).all() and (scores <= 1 + 1e-6).all()
+    assert (torch.cat(recorded) < 0.2).all()
+    again = similar_pair_scores(
+        rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=100, seed=0
+    )
+    torch.testing.assert_close(scores, again)
+    with pytest.raises(RuntimeError, match="similar pairs"):
+        similar_pair_scores(
+            rows, CosineMargin(torch.nn.Identity()), eps=1e-6, num_pairs=10, max_draws=10_000
+        )
+
+
+def test_calibration_result_round_trip_and_threshold_transform_on_env_and_buffer(tmp_path):
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import check_env_specs
+
+    from anysafe_trl.calibration import CalibrationResult, ThresholdTransform
+    from anysafe_trl.checkpoints import CheckpointError
+    from anysafe_trl.envs import LatentImaginationEnv
+    from anysafe_trl.modules import CosineMargin
+    from anysafe_trl.transforms import ConstraintRelabel
+    from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+
+    result = CalibrationResult.fit(
+        torch.linspace(-1, 0, 99), alpha=0.1, eps=0.5, split="calibration", projector="none"
+    )
+    result.save(tmp_path / "delta.pt")
+    assert CalibrationResult.load(tmp_path / "delta.pt") == result
+    with pytest.raises(CheckpointError):
+        CalibrationResult.load(tmp_path / "absent.pt")
+
+    model = RSSMWorldModel(
+        RSSMConfig(image_size=32, stoch_dim=4, deter_dim=6, hidden_dim=8, channels=4)
+    )
+    starts = model.initial_state(torch.Size([10])).apply(torch.randn_like)
+    bank = torch.randn(20, 10)
+    env = TransformedEnv(LatentImaginationEnv(model, starts, num_envs=3, max_steps=4, seed=0))
+    env.append_transform(ConstraintRelabel(bank, CosineMargin(torch.nn.Identity()), seed=0))
+    env.append_transform(ThresholdTransform(result))
+    check_env_specs(env)
+    rollout = env.rollout(4)
+    assert torch.equal(rollout["next", "unsafe"], rollout["next", "margin"] <= result.delta)
+    torch.testing.assert_close(
+        rollout["next", "threshold_distance"], rollout["next", "margin"] - result.delta
+    )
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(12), batch_size=6, transform=ThresholdTransform(result)
+    )
+    buffer.extend(rollout.reshape(-1).select("margin").to_tensordict())
+    sample = buffer.sample()
+    assert torch.equal(sample["unsafe"], sample["margin"] <= result.delta)

@@ -87,3 +87,16 @@ def test_missing_keys_and_bad_checkpoints_raise(tmp_path):
     (tmp_path / "p.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError):
         load_projector(tmp_path / "p.pt")
+
+
+def test_margin_is_symmetric_and_bounded():
+    generator = torch.Generator().manual_seed(0)
+    projector = FailureProjector(16, out_dim=8, hidden=(32,))
+    margin = CosineMargin(projector)
+    a, b = torch.randn(100, 16, generator=generator), torch.randn(100, 16, generator=generator)
+    with torch.no_grad():
+        forward, backward = margin(a, b), margin(b, a)
+    torch.testing.assert_close(forward, backward)
+    assert (forward >= -1 - 1e-6).all() and (forward <= 1 + 1e-6).all()
+    with torch.no_grad():
+        torch.testing.assert_close(margin(a, a), torch.full((100, 1), -1.0))
