@@ -100,3 +100,21 @@ def test_margin_is_symmetric_and_bounded():
     assert (forward >= -1 - 1e-6).all() and (forward <= 1 + 1e-6).all()
     with torch.no_grad():
         torch.testing.assert_close(margin(a, a), torch.full((100, 1), -1.0))
+
+
+def test_kmeans_finds_separated_clusters_and_nearest_prototype_maps_to_them():
+    from anysafe_trl.modules import NearestPrototype, kmeans_prototypes
+
+    generator = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    points = torch.cat(
+        [centre + 0.1 * torch.randn(100, 2, generator=generator) for centre in centres]
+    )
+    found = kmeans_prototypes(points, 3, seed=1)
+    matched = torch.cdist(centres, found).amin(1)
+    assert (matched < 0.1).all()
+    nearest = NearestPrototype(found)
+    mapped = nearest(points)
+    assert torch.equal(mapped, found[torch.cdist(points, found).argmin(1)])
+    with pytest.raises(ValueError, match="k"):
+        kmeans_prototypes(points, 0)

@@ -1,4 +1,4 @@
-"""Modules that carry the constraint: the failure projector and the similarity margin."""
+"""Modules that carry the constraint: failure projector, similarity margin, prototypes."""
 
 from anysafe_trl.modules.projector import (
     CosineMargin,
@@ -12,12 +12,15 @@ from anysafe_trl.modules.projector_training import (
     pair_correlation,
     train_projector,
 )
+from anysafe_trl.modules.prototypes import NearestPrototype, kmeans_prototypes
 
 __all__ = [
     "CosineMargin",
     "FailureProjector",
+    "NearestPrototype",
     "ProjectorTrainingConfig",
     "dubins_position_similarity",
+    "kmeans_prototypes",
     "load_projector",
     "pair_correlation",
     "similarity_margin",
