@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.evaluation import DubinsAvoidSet
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
@@ -70,6 +71,9 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
     assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
     assert "[world_model]" in result.stdout
     assert load_world_model(tmp_path / "world_model.pt").config.image_size == 64
+    assert "[projector] wrote" in result.stdout and "[calibrate] wrote" in result.stdout
+    calibration = CalibrationResult.load(tmp_path / "calibration.pt")
+    assert (calibration.alpha, calibration.eps, calibration.num_scores) == (0.1, 0.5, 50)
     assert OfflineDataset.load(tmp_path / "dataset").split_names == [
         "train",
         "val",

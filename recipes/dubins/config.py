@@ -8,9 +8,10 @@ from typing import Literal
 
 from anysafe_trl.envs import DubinsCarParams
 from anysafe_trl.evaluation import AvoidGrid
+from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 
-Stage = Literal["collect", "ground_truth", "world_model"]
+Stage = Literal["collect", "ground_truth", "world_model", "projector", "calibrate"]
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,19 @@ class WorldModelStageConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """Conformal calibration of the threshold.
+
+    Args:
+        alpha: miscoverage level (the paper: 0.005).
+        pairs: similar pairs drawn from the calibration split (the paper: 3000 images).
+    """
+
+    alpha: float = 0.005
+    pairs: int = 3000
+
+
+@dataclass(frozen=True)
 class DubinsRecipeConfig:
     """The whole Dubins recipe.
 
@@ -89,6 +103,8 @@ class DubinsRecipeConfig:
         collect: the dataset stage.
         ground_truth: the ground-truth stage.
         world_model: the world-model stage.
+        projector: the failure projector's training.
+        calibration: the calibration stage (its ``eps`` is the ground truth's).
         stages: stages to run, in pipeline order.
         redo: recompute the selected stages even when their artefacts exist.
         device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
@@ -101,7 +117,9 @@ class DubinsRecipeConfig:
     collect: CollectConfig = CollectConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     world_model: WorldModelStageConfig = WorldModelStageConfig()
-    stages: tuple[Stage, ...] = ("collect", "ground_truth", "world_model")
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    stages: tuple[Stage, ...] = ("collect", "ground_truth", "world_model", "projector", "calibrate")
     redo: bool = False
     device: str | None = None
     progress: bool = True
@@ -129,6 +147,8 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
                     steps=4, batch_size=4, slice_len=8, checkpoint_every=2, image_every=2
                 ),
             ),
+            projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
+            calibration=CalibrationConfig(alpha=0.1, pairs=50),
         ),
     ),
     "quick": (

@@ -11,9 +11,11 @@ from pathlib import Path
 
 import torch
 
+from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.evaluation import DubinsAvoidSet
-from anysafe_trl.world_models import train_world_model
+from anysafe_trl.modules import CosineMargin, load_projector, pair_correlation, train_projector
+from anysafe_trl.world_models import load_world_model, train_world_model
 from recipes.dubins.config import DubinsRecipeConfig
 
 
@@ -103,10 +105,53 @@ def world_model(config: DubinsRecipeConfig) -> Path:
     return path
 
 
+def _posterior_rows(config: DubinsRecipeConfig, split: str):
+    """Posterior latents of a split's episodes, with the privileged state for labels."""
+    model = load_world_model(config.run_dir / "world_model.pt")
+    rows = OfflineDataset.load(config.run_dir / "dataset")[split]
+    return model.observe_episodes(rows).set("state", rows["state"][:])
+
+
+def projector(config: DubinsRecipeConfig) -> Path:
+    """Train the failure projector into ``run_dir/projector.pt`` on train-split latents."""
+    path = config.run_dir / "projector.pt"
+    if path.exists() and not config.redo:
+        print(f"[projector] reusing {path}")
+        return path
+    trained = train_projector(
+        _posterior_rows(config, "train"), config.projector, path, progress=config.progress
+    )
+    correlation = pair_correlation(trained, _posterior_rows(config, "test"))
+    print(f"[projector] wrote {path}: correlation with the label on test pairs {correlation:.3f}")
+    return path
+
+
+def calibrate(config: DubinsRecipeConfig) -> Path:
+    """Calibrate ``delta`` on similar calibration-split pairs into ``run_dir/calibration.pt``."""
+    path = config.run_dir / "calibration.pt"
+    if path.exists() and not config.redo:
+        print(f"[calibrate] reusing {path}")
+        return path
+    projector_path = config.run_dir / "projector.pt"
+    margin = CosineMargin(load_projector(projector_path))
+    eps, settings = config.ground_truth.eps, config.calibration
+    scores = similar_pair_scores(
+        _posterior_rows(config, "calibration"), margin, eps=eps, num_pairs=settings.pairs
+    )
+    result = CalibrationResult.fit(
+        scores, alpha=settings.alpha, eps=eps, split="calibration", projector=str(projector_path)
+    )
+    result.save(path)
+    print(f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {result.alpha}, eps {eps})")
+    return path
+
+
 STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
     "collect": collect,
     "ground_truth": ground_truth,
     "world_model": world_model,
+    "projector": projector,
+    "calibrate": calibrate,
 }
 
 
