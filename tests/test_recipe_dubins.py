@@ -4,8 +4,8 @@ import sys
 
 import pytest
 
-from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.calibration import CalibrationResult
+from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.evaluation import DubinsAvoidSet
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
