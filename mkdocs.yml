@@ -23,6 +23,7 @@ nav:
       - anysafe_trl.calibration: api/calibration.md
       - anysafe_trl.modules: api/modules.md
       - anysafe_trl.transforms: api/transforms.md
+      - anysafe_trl.objectives: api/objectives.md
       - Checkpoints and recordings: api/utilities.md
 
 markdown_extensions:

@@ -1,0 +1,182 @@
+"""Reach-avoid (safety) Bellman targets for TorchRL's DDPG and TD3 losses."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import DDPGLoss
+from torchrl.objectives.value import TD0Estimator
+
+__all__ = ["DiscountSchedule", "ReachAvoidDDPGLoss", "ReachAvoidTD0Estimator"]
+
+
+class ReachAvoidTD0Estimator(TD0Estimator):
+    """One-step target of the discounted safety Bellman equation (min over time, not a sum).
+
+    ``y = (1 - g) l + g min(l, V')`` with ``V' = Q_target(z', pi_target(z'))``; on terminated
+    transitions ``y = l``; truncated ones bootstrap as usual. The margin ``l`` is read from the
+    estimator's reward key (set it with ``loss.set_keys(reward="margin")``): by default the
+    next state's margin ``("next", reward)`` as in the public reference, or with
+    ``next_margin=False`` the current state's margin at the root, as in the Bellman equation
+    ``V(z) = (1 - g) l(z) + g min(l(z), max_a V(f(z, a)))``.
+
+    Plug it into :class:`~torchrl.objectives.DDPGLoss` (``value_network=loss.actor_critic``) or
+    :class:`~torchrl.objectives.TD3Loss` (``value_network=None``, which computes ``V'`` itself)
+    with ``loss.make_value_estimator(estimator)``.
+
+    Args:
+        gamma: the discount ``g`` in ``[0, 1)``.
+        value_network: the actor-critic used for ``V'`` (``None`` for TD3).
+        next_margin: read the next state's margin (``True``) or the current one's.
+        **kwargs: passed to :class:`~torchrl.objectives.value.TD0Estimator`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> estimator = ReachAvoidTD0Estimator(gamma=0.5, value_network=None)
+        >>> estimator.set_keys(reward="margin")
+        >>> flags = torch.tensor([[False], [False], [True]])
+        >>> step = TensorDict(margin=torch.ones(3, 1), done=flags, terminated=flags, batch_size=[3])
+        >>> td = TensorDict(next=step, batch_size=[3])
+        >>> estimator.value_estimate(td, next_value=torch.tensor([[3.0], [-2.0], [-2.0]]))
+        tensor([[ 1.0000],
+                [-0.5000],
+                [ 1.0000]])
+    """
+
+    def __init__(self, *, gamma: float, value_network, next_margin: bool = True, **kwargs) -> None:
+        if not 0.0 <= float(gamma) < 1.0:
+            raise ValueError(f"ReachAvoidTD0Estimator: gamma must be in [0, 1), got {gamma}.")
+        super().__init__(gamma=gamma, value_network=value_network, **kwargs)
+        self.next_margin = next_margin
+
+    def value_estimate(
+        self,
+        tensordict: TensorDictBase,
+        target_params: TensorDictBase | None = None,
+        next_value: torch.Tensor | None = None,
+        **kwargs,
+    ) -> torch.Tensor:
+        """The reach-avoid target ``y`` of each transition."""
+        key = self.tensor_keys.reward
+        margin = tensordict.get(("next", key) if self.next_margin else key)
+        if next_value is None:
+            next_value = self._next_value(tensordict, target_params, kwargs=kwargs)
+        gamma = self.gamma.to(margin.device)
+        target = (1 - gamma) * margin + gamma * torch.minimum(margin, next_value)
+        done = tensordict.get(("next", self.tensor_keys.done))
+        terminated = tensordict.get(("next", self.tensor_keys.terminated), default=done)
+        return torch.where(terminated, margin, target)
+
+
+class ReachAvoidDDPGLoss(DDPGLoss):
+    """:class:`~torchrl.objectives.DDPGLoss` whose critic learns the safety value.
+
+    The same loss as DDPG (critic regression and ``-Q(z, pi(z))`` for the actor) with the
+    target of :class:`ReachAvoidTD0Estimator`, reading the margin from ``margin_key``.
+
+    Args:
+        actor_network: the actor ``pi(z; c)``.
+        value_network: the critic ``Q(z, a; c)``.
+        gamma: the initial discount (a :class:`DiscountSchedule` can change it).
+        margin_key: key of the margin.
+        next_margin: see :class:`ReachAvoidTD0Estimator`.
+        **kwargs: passed to :class:`~torchrl.objectives.DDPGLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> actor = TensorDictModule(torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()),
+        ...                          in_keys=["observation"], out_keys=["action"])
+        >>> critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+        >>> from torchrl.objectives import SoftUpdate
+        >>> loss = ReachAvoidDDPGLoss(actor, critic, gamma=0.9)
+        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> batch = TensorDict(observation=torch.randn(8, 3), action=torch.rand(8, 1),
+        ...     next=TensorDict(observation=torch.randn(8, 3), margin=torch.randn(8, 1),
+        ...                     done=torch.zeros(8, 1, dtype=torch.bool),
+        ...                     terminated=torch.zeros(8, 1, dtype=torch.bool), batch_size=[8]),
+        ...     batch_size=[8])
+        >>> sorted(key for key in loss(batch).keys() if key.startswith("loss"))
+        ['loss_actor', 'loss_value']
+    """
+
+    def __init__(
+        self,
+        actor_network,
+        value_network,
+        *,
+        gamma: float = 0.0,
+        margin_key: str = "margin",
+        next_margin: bool = True,
+        **kwargs,
+    ) -> None:
+        super().__init__(actor_network, value_network, **kwargs)
+        self.make_value_estimator(
+            ReachAvoidTD0Estimator(
+                gamma=gamma, value_network=self.actor_critic, next_margin=next_margin
+            )
+        )
+        self.set_keys(reward=margin_key)
+
+
+class DiscountSchedule:
+    """The discount ``g`` over training, written into a loss's value estimator.
+
+    Two forms, as in the paper and the public code: ``warmup_steps`` at ``g = 0`` then
+    ``final`` (the public code's warm-up then 0.9999), and/or an anneal from ``initial`` to
+    ``final`` over ``anneal_steps`` (the paper's 0.85 to 0.9999), linear in ``log(1 - g)``.
+
+    Args:
+        loss: the loss whose ``value_estimator.gamma`` is set.
+        initial: ``g`` at the start of the anneal.
+        final: ``g`` after it.
+        anneal_steps: steps of the anneal (0: jump straight to ``final``).
+        warmup_steps: steps at ``g = 0`` before anything else.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> loss = SimpleNamespace(value_estimator=SimpleNamespace(gamma=torch.tensor(0.0)))
+        >>> schedule = DiscountSchedule(
+        ...     loss, initial=0.85, final=0.9999, anneal_steps=2, warmup_steps=1)
+        >>> [round(schedule.step(), 4) for _ in range(4)]
+        [0.0, 0.85, 0.9961, 0.9999]
+    """
+
+    def __init__(
+        self, loss, *, initial: float, final: float, anneal_steps: int = 0, warmup_steps: int = 0
+    ) -> None:
+        if not (0 <= initial < 1 and 0 <= final < 1):
+            raise ValueError(
+                f"DiscountSchedule: discounts must be in [0, 1), got {initial} and {final}."
+            )
+        if anneal_steps < 0 or warmup_steps < 0:
+            raise ValueError("DiscountSchedule: step counts must be >= 0.")
+        self.loss = loss
+        self.initial, self.final = initial, final
+        self.anneal_steps, self.warmup_steps = anneal_steps, warmup_steps
+        self.steps_done = 0
+
+    def value(self, step: int) -> float:
+        """The discount at a given step."""
+        if step < self.warmup_steps:
+            return 0.0
+        progress = step - self.warmup_steps
+        if self.anneal_steps == 0 or progress >= self.anneal_steps:
+            return self.final
+        fraction = progress / self.anneal_steps
+        log_start, log_end = (
+            torch.log1p(torch.tensor(-self.initial)),
+            torch.log1p(torch.tensor(-self.final)),
+        )
+        return float(1 - torch.exp(log_start + fraction * (log_end - log_start)))
+
+    def step(self) -> float:
+        """Set the discount of the current step in the loss and advance; returns it."""
+        gamma = self.value(self.steps_done)
+        self.loss.value_estimator.gamma.fill_(gamma)
+        self.steps_done += 1
+        return gamma

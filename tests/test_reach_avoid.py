@@ -1,0 +1,138 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import HardUpdate, SoftUpdate, TD3Loss
+
+from anysafe_trl.objectives import DiscountSchedule, ReachAvoidDDPGLoss, ReachAvoidTD0Estimator
+
+
+def transitions(margin, next_margin, done, terminated):
+    column = lambda values, dtype=torch.float32: torch.tensor(values, dtype=dtype).unsqueeze(-1)  # noqa: E731
+    step = TensorDict(
+        margin=column(next_margin),
+        done=column(done, torch.bool),
+        terminated=column(terminated, torch.bool),
+        batch_size=[len(margin)],
+    )
+    return TensorDict(margin=column(margin), next=step, batch_size=[len(margin)])
+
+
+def test_target_formula_on_hand_made_rows():
+    estimator = ReachAvoidTD0Estimator(gamma=0.9, value_network=None)
+    estimator.set_keys(reward="margin")
+    # rows: safe next value, unsafe next value, truncated (bootstraps), terminated (y = l')
+    batch = transitions(
+        [0.0] * 4, [0.5, 0.5, 0.5, 0.5], [False, False, True, True], [False, False, False, True]
+    )
+    next_value = torch.tensor([[2.0], [-1.0], [-1.0], [-1.0]])
+    target = estimator.value_estimate(batch, next_value=next_value)
+    expected = [0.1 * 0.5 + 0.9 * 0.5, 0.1 * 0.5 + 0.9 * -1.0, 0.1 * 0.5 + 0.9 * -1.0, 0.5]
+    torch.testing.assert_close(target.squeeze(-1), torch.tensor(expected))
+
+
+def test_current_margin_variant_reads_the_root():
+    estimator = ReachAvoidTD0Estimator(gamma=0.5, value_network=None, next_margin=False)
+    estimator.set_keys(reward="margin")
+    batch = transitions([0.2], [5.0], [False], [False])
+    target = estimator.value_estimate(batch, next_value=torch.tensor([[1.0]]))
+    torch.testing.assert_close(target, torch.tensor([[0.5 * 0.2 + 0.5 * 0.2]]))
+
+
+def test_bad_gamma_raises():
+    with pytest.raises(ValueError, match="gamma"):
+        ReachAvoidTD0Estimator(gamma=1.0, value_network=None)
+
+
+def chain_values(margins, gamma):
+    """Exact fixed point on a chain 0 -> 1 -> ... -> N-1 (terminal), next-state margins."""
+    values = torch.zeros(len(margins) - 1)
+    following = None
+    for state in reversed(range(len(margins) - 1)):
+        margin = margins[state + 1]
+        if state + 1 == len(margins) - 1:
+            values[state] = margin
+        else:
+            values[state] = (1 - gamma) * margin + gamma * min(margin, following)
+        following = values[state]
+    return values
+
+
+def test_critic_training_converges_to_the_exact_min_over_time_value():
+    torch.manual_seed(0)
+    margins = [0.9, 0.7, 0.8, -0.3, 0.6, 0.9, 0.4, 1.0]
+    gamma, states = 0.8, len(margins) - 1
+    eye = torch.eye(len(margins))
+    actor = TensorDictModule(
+        torch.nn.Sequential(torch.nn.Linear(len(margins), 1), torch.nn.Tanh()),
+        ["observation"],
+        ["action"],
+    )
+    torch.nn.init.zeros_(actor.module[0].weight)
+    torch.nn.init.zeros_(actor.module[0].bias)  # a fixed policy, a = 0 everywhere
+    critic = ValueOperator(MLP(len(margins) + 1, 1, depth=0), in_keys=["observation", "action"])
+    loss = ReachAvoidDDPGLoss(actor, critic, gamma=gamma)
+    updater = HardUpdate(loss, value_network_update_interval=200)  # fitted value iteration
+    optimizer = torch.optim.Adam(loss.value_network_params.values(True, True), lr=0.02)
+    index = torch.arange(states)
+    batch = TensorDict(
+        observation=eye[index],
+        action=torch.zeros(states, 1),
+        next=TensorDict(
+            observation=eye[index + 1],
+            margin=torch.tensor(margins[1:]).unsqueeze(-1),
+            done=(index + 1 == states).unsqueeze(-1),
+            terminated=(index + 1 == states).unsqueeze(-1),
+            batch_size=[states],
+        ),
+        batch_size=[states],
+    )
+    for _ in range(3000):
+        value_loss, _ = loss.loss_value(batch.clone())
+        optimizer.zero_grad()
+        value_loss.backward()
+        optimizer.step()
+        updater.step()
+    with torch.no_grad():
+        learned = critic(batch.select("observation", "action").clone())[
+            "state_action_value"
+        ].squeeze(-1)
+    # with a one-hot state and a fixed policy the linear critic can represent the exact values
+    torch.testing.assert_close(learned, chain_values(margins, gamma), atol=5e-3, rtol=0)
+
+
+def test_the_estimator_also_serves_td3():
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()), ["observation"], ["action"]
+    )
+    critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+    from torchrl.data import Bounded
+
+    loss = TD3Loss(actor, critic, action_spec=Bounded(-1.0, 1.0, (1,)))
+    loss.make_value_estimator(ReachAvoidTD0Estimator(gamma=0.9, value_network=None))
+    loss.set_keys(reward="margin")
+    SoftUpdate(loss, tau=0.01)
+    batch = transitions([0.0] * 5, [0.1, 0.2, 0.3, 0.4, 0.5], [False] * 5, [False] * 5)
+    batch["observation"] = torch.randn(5, 3)
+    batch["action"] = torch.rand(5, 1)
+    batch["next", "observation"] = torch.randn(5, 3)
+    losses = loss(batch)
+    assert torch.isfinite(losses["loss_qvalue"]) and torch.isfinite(losses["loss_actor"])
+
+
+def test_discount_schedule_warms_up_then_anneals_into_the_loss():
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()), ["observation"], ["action"]
+    )
+    critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+    loss = ReachAvoidDDPGLoss(actor, critic)
+    schedule = DiscountSchedule(loss, initial=0.85, final=0.9999, anneal_steps=10, warmup_steps=3)
+    values = [schedule.step() for _ in range(15)]
+    assert values[:3] == [0.0, 0.0, 0.0] and values[3] == pytest.approx(0.85)
+    assert all(a <= b for a, b in zip(values[3:], values[4:], strict=False))
+    assert values[-1] == pytest.approx(
+        0.9999
+    ) and loss.value_estimator.gamma.item() == pytest.approx(0.9999)
+    with pytest.raises(ValueError, match="discounts"):
+        DiscountSchedule(loss, initial=0.85, final=1.0)
