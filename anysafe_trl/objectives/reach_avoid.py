@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDictBase
-from torchrl.objectives import DDPGLoss
+from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives import DDPGLoss, LossModule
 from torchrl.objectives.value import TD0Estimator
 
 __all__ = ["DiscountSchedule", "ReachAvoidDDPGLoss", "ReachAvoidTD0Estimator"]
@@ -44,7 +47,14 @@ class ReachAvoidTD0Estimator(TD0Estimator):
                 [ 1.0000]])
     """
 
-    def __init__(self, *, gamma: float, value_network, next_margin: bool = True, **kwargs) -> None:
+    def __init__(
+        self,
+        *,
+        gamma: float,
+        value_network: TensorDictModuleBase | None,
+        next_margin: bool = True,
+        **kwargs: Any,
+    ) -> None:
         if not 0.0 <= float(gamma) < 1.0:
             raise ValueError(f"ReachAvoidTD0Estimator: gamma must be in [0, 1), got {gamma}.")
         super().__init__(gamma=gamma, value_network=value_network, **kwargs)
@@ -105,13 +115,13 @@ class ReachAvoidDDPGLoss(DDPGLoss):
 
     def __init__(
         self,
-        actor_network,
-        value_network,
+        actor_network: TensorDictModuleBase,
+        value_network: TensorDictModuleBase,
         *,
         gamma: float = 0.0,
         margin_key: str = "margin",
         next_margin: bool = True,
-        **kwargs,
+        **kwargs: Any,
     ) -> None:
         super().__init__(actor_network, value_network, **kwargs)
         self.make_value_estimator(
@@ -147,7 +157,13 @@ class DiscountSchedule:
     """
 
     def __init__(
-        self, loss, *, initial: float, final: float, anneal_steps: int = 0, warmup_steps: int = 0
+        self,
+        loss: LossModule,
+        *,
+        initial: float,
+        final: float,
+        anneal_steps: int = 0,
+        warmup_steps: int = 0,
     ) -> None:
         if not (0 <= initial < 1 and 0 <= final < 1):
             raise ValueError(
