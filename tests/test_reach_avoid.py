@@ -136,3 +136,33 @@ def test_discount_schedule_warms_up_then_anneals_into_the_loss():
     ) and loss.value_estimator.gamma.item() == pytest.approx(0.9999)
     with pytest.raises(ValueError, match="discounts"):
         DiscountSchedule(loss, initial=0.85, final=1.0)
+
+
+def test_constraint_conditioned_actor_and_critic_train_on_relabelled_imagination():
+    from torchrl.envs import TransformedEnv
+
+    from anysafe_trl.envs import LatentImaginationEnv
+    from anysafe_trl.modules import CosineMargin, make_constraint_actor, make_constraint_critic
+    from anysafe_trl.transforms import ConstraintRelabel
+    from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+
+    torch.manual_seed(0)
+    model = RSSMWorldModel(
+        RSSMConfig(image_size=32, stoch_dim=4, deter_dim=6, hidden_dim=8, channels=4)
+    )
+    starts = model.initial_state(torch.Size([20])).apply(torch.randn_like)
+    env = TransformedEnv(
+        LatentImaginationEnv(model, starts, num_envs=8, max_steps=4, seed=0),
+        ConstraintRelabel(torch.randn(30, 10), CosineMargin(torch.nn.Identity()), seed=0),
+    )
+    actor = make_constraint_actor(10, 10, 1, hidden=(16, 16), constraint_embed=8)
+    critic = make_constraint_critic(10, 10, 1, hidden=(16, 16), constraint_embed=8)
+    batch = env.rollout(4, actor).reshape(-1)
+    loss = ReachAvoidDDPGLoss(actor, critic, gamma=0.9, delay_actor=True)
+    SoftUpdate(loss, tau=0.01)
+    losses = loss(batch)
+    (losses["loss_actor"] + losses["loss_value"]).backward()
+    assert all(p.grad is not None for p in actor.parameters())
+    assert all(p.grad is not None for p in critic.parameters())
+    with pytest.raises(ValueError, match="equal widths"):
+        make_constraint_actor(10, 10, 1, hidden=(16, 8))

@@ -1,5 +1,10 @@
 """Modules that carry the constraint: failure projector, similarity margin, prototypes."""
 
+from anysafe_trl.modules.conditioned import (
+    ConstraintConditionedMLP,
+    make_constraint_actor,
+    make_constraint_critic,
+)
 from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
@@ -15,6 +20,7 @@ from anysafe_trl.modules.projector_training import (
 from anysafe_trl.modules.prototypes import NearestPrototype, kmeans_prototypes
 
 __all__ = [
+    "ConstraintConditionedMLP",
     "CosineMargin",
     "FailureProjector",
     "NearestPrototype",
@@ -22,6 +28,8 @@ __all__ = [
     "dubins_position_similarity",
     "kmeans_prototypes",
     "load_projector",
+    "make_constraint_actor",
+    "make_constraint_critic",
     "pair_correlation",
     "similarity_margin",
     "train_projector",

@@ -1,0 +1,169 @@
+"""Constraint-conditioned actor ``pi(z; c)`` and critic ``Q(z, a; c)``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, ValueOperator
+
+__all__ = ["ConstraintConditionedMLP", "make_constraint_actor", "make_constraint_critic"]
+
+
+class ConstraintConditionedMLP(nn.Module):
+    """An MLP on ``[inputs | E(c)]``, where ``E`` is one linear layer embedding the constraint.
+
+    Hidden layers are Linear, LayerNorm and SiLU (torchrl's :class:`~torchrl.modules.MLP`).
+
+    Args:
+        input_dim: total size of the non-constraint inputs (``z``, or ``z`` and ``a``).
+        constraint_dim: size of the constraint representation ``c``.
+        out_dim: output size.
+        hidden: widths of the hidden layers, all equal (the paper: four of 512).
+        constraint_embed: width of the constraint embedding (the public code: 512).
+        squash: apply ``tanh`` to the output (actors).
+
+    Examples:
+        >>> import torch
+        >>> net = ConstraintConditionedMLP(10, 6, 1, hidden=(32, 32), constraint_embed=16)
+        >>> net(torch.randn(4, 10), constraint=torch.randn(4, 6)).shape
+        torch.Size([4, 1])
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        constraint_dim: int,
+        out_dim: int,
+        *,
+        hidden: Sequence[int] = (512, 512, 512, 512),
+        constraint_embed: int = 512,
+        squash: bool = False,
+    ) -> None:
+        super().__init__()
+        if not hidden or len(set(hidden)) != 1:
+            raise ValueError(
+                f"ConstraintConditionedMLP: hidden must be equal widths, got {tuple(hidden)}."
+            )
+        self.constraint_encoder = nn.Linear(constraint_dim, constraint_embed)
+        self.body = MLP(
+            in_features=input_dim + constraint_embed,
+            out_features=out_dim,
+            num_cells=list(hidden),
+            activation_class=nn.SiLU,
+            norm_class=nn.LayerNorm,
+            norm_kwargs={"normalized_shape": hidden[0]},
+        )
+        self.squash = squash
+
+    def forward(self, *inputs: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
+        """Outputs for the concatenated ``inputs`` under ``constraint``."""
+        features = torch.cat((*inputs, self.constraint_encoder(constraint)), -1)
+        out = self.body(features)
+        return out.tanh() if self.squash else out
+
+
+class _Critic(nn.Module):
+    def __init__(self, network: ConstraintConditionedMLP) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(
+        self, latent: torch.Tensor, action: torch.Tensor, constraint: torch.Tensor
+    ) -> torch.Tensor:
+        return self.network(latent, action, constraint=constraint)
+
+
+class _Actor(nn.Module):
+    def __init__(self, network: ConstraintConditionedMLP) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, latent: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
+        return self.network(latent, constraint=constraint)
+
+
+def make_constraint_actor(
+    latent_dim: int,
+    constraint_dim: int,
+    action_dim: int,
+    *,
+    hidden: Sequence[int] = (512, 512, 512, 512),
+    constraint_embed: int = 512,
+    latent_key: str = "latent",
+    constraint_key: str = "constraint",
+    action_key: str = "action",
+) -> TensorDictModule:
+    """The actor ``pi(z; c)`` in ``[-1, 1]^action_dim`` as a TensorDict module.
+
+    Args:
+        latent_dim: size of ``z``.
+        constraint_dim: size of ``c``.
+        action_dim: size of the action.
+        hidden: hidden widths.
+        constraint_embed: width of the constraint embedding.
+        latent_key: key of ``z``.
+        constraint_key: key of ``c``.
+        action_key: key the action is written to.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = make_constraint_actor(12, 12, 2, hidden=(16, 16), constraint_embed=8)
+        >>> z, c = torch.randn(5, 12), torch.randn(5, 12)
+        >>> actor(TensorDict(latent=z, constraint=c, batch_size=[5]))["action"].abs().max() <= 1
+        tensor(True)
+    """
+    network = ConstraintConditionedMLP(
+        latent_dim,
+        constraint_dim,
+        action_dim,
+        hidden=hidden,
+        constraint_embed=constraint_embed,
+        squash=True,
+    )
+    return TensorDictModule(
+        _Actor(network), in_keys=[latent_key, constraint_key], out_keys=[action_key]
+    )
+
+
+def make_constraint_critic(
+    latent_dim: int,
+    constraint_dim: int,
+    action_dim: int,
+    *,
+    hidden: Sequence[int] = (512, 512, 512, 512),
+    constraint_embed: int = 512,
+    latent_key: str = "latent",
+    constraint_key: str = "constraint",
+    action_key: str = "action",
+) -> ValueOperator:
+    """The critic ``Q(z, a; c)`` as a torchrl :class:`~torchrl.modules.ValueOperator`.
+
+    It writes ``"state_action_value"``, the key DDPG and TD3 losses read.
+
+    Args:
+        latent_dim: size of ``z``.
+        constraint_dim: size of ``c``.
+        action_dim: size of the action.
+        hidden: hidden widths.
+        constraint_embed: width of the constraint embedding.
+        latent_key: key of ``z``.
+        constraint_key: key of ``c``.
+        action_key: key of the action.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = make_constraint_critic(12, 12, 2, hidden=(16, 16), constraint_embed=8)
+        >>> td = TensorDict(latent=torch.randn(5, 12), constraint=torch.randn(5, 12),
+        ...                 action=torch.rand(5, 2), batch_size=[5])
+        >>> critic(td)["state_action_value"].shape
+        torch.Size([5, 1])
+    """
+    network = ConstraintConditionedMLP(
+        latent_dim + action_dim, constraint_dim, 1, hidden=hidden, constraint_embed=constraint_embed
+    )
+    return ValueOperator(_Critic(network), in_keys=[latent_key, action_key, constraint_key])
