@@ -78,7 +78,7 @@ class OfflineDataset:
 
     def episode_ids(self, split: str) -> list[int]:
         """The episode ids of a split, as recorded in the metadata."""
-        self[split]
+        self[split]  # an unknown split raises a KeyError that lists the known ones
         return list(self.metadata["splits"][split]["episodes"])
 
     def replay_buffer(

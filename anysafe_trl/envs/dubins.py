@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -193,11 +193,6 @@ class DubinsCarEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
-
-    @property
-    def config(self) -> dict:
-        """The parameters that define this benchmark, as a JSON-friendly dict."""
-        return asdict(self.params)
 
     def render(self, state: torch.Tensor) -> torch.Tensor:
         """Render any batch of ``(x, y, theta)`` states with this environment's settings.

@@ -105,11 +105,14 @@ def world_model(config: DubinsRecipeConfig) -> Path:
     return path
 
 
-def _posterior_rows(config: DubinsRecipeConfig, split: str):
-    """Posterior latents of a split's episodes, with the privileged state for labels."""
+def _posterior_rows(config: DubinsRecipeConfig, *splits: str) -> list:
+    """Posterior latents of each split's episodes, with the privileged state for labels."""
     model = load_world_model(config.run_dir / "world_model.pt")
-    rows = OfflineDataset.load(config.run_dir / "dataset")[split]
-    return model.observe_episodes(rows).set("state", rows["state"][:])
+    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    return [
+        model.observe_episodes(dataset[split]).set("state", dataset[split]["state"][:])
+        for split in splits
+    ]
 
 
 def projector(config: DubinsRecipeConfig) -> Path:
@@ -118,10 +121,9 @@ def projector(config: DubinsRecipeConfig) -> Path:
     if path.exists() and not config.redo:
         print(f"[projector] reusing {path}")
         return path
-    trained = train_projector(
-        _posterior_rows(config, "train"), config.projector, path, progress=config.progress
-    )
-    correlation = pair_correlation(trained, _posterior_rows(config, "test"))
+    train_rows, test_rows = _posterior_rows(config, "train", "test")
+    trained = train_projector(train_rows, config.projector, path, progress=config.progress)
+    correlation = pair_correlation(trained, test_rows)
     print(f"[projector] wrote {path}: correlation with the label on test pairs {correlation:.3f}")
     return path
 
@@ -135,9 +137,8 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
     eps, settings = config.ground_truth.eps, config.calibration
-    scores = similar_pair_scores(
-        _posterior_rows(config, "calibration"), margin, eps=eps, num_pairs=settings.pairs
-    )
+    [calibration_rows] = _posterior_rows(config, "calibration")
+    scores = similar_pair_scores(calibration_rows, margin, eps=eps, num_pairs=settings.pairs)
     result = CalibrationResult.fit(
         scores, alpha=settings.alpha, eps=eps, split="calibration", projector=str(projector_path)
     )
