@@ -13,6 +13,7 @@ nav:
   - Home: index.md
   - Guides:
       - World models and imagination: world_models.md
+      - Safety filters: filters.md
   - Benchmarks:
       - Dubins car: dubins.md
   - API reference:

@@ -1,12 +1,18 @@
 import dataclasses
+import json
 import subprocess
 import sys
 
 import pytest
+import torch
+from PIL import Image
+from torchrl.envs import TransformedEnv
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.envs import DubinsCarEnv
 from anysafe_trl.evaluation import DubinsAvoidSet
+from anysafe_trl.modules import latent_safety_filter
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
 from recipes.dubins.__main__ import main
@@ -39,11 +45,11 @@ def test_cached_dataset_of_another_configuration_is_refused(tmp_path):
 def test_ground_truth_stage_solves_once(tmp_path, capsys):
     config = smoke(tmp_path, stages=("ground_truth",))
     folder = run(config)["ground_truth"]
-    [solved] = folder.iterdir()
-    written = solved.stat().st_mtime_ns
+    solved = sorted(folder.iterdir())
+    written = [path.stat().st_mtime_ns for path in solved]
     run(config)
-    assert solved.stat().st_mtime_ns == written
-    assert DubinsAvoidSet.load(solved).eps == config.ground_truth.eps
+    assert [path.stat().st_mtime_ns for path in solved] == written
+    assert sorted(DubinsAvoidSet.load(path).eps for path in solved) == [0.3, 0.4, 0.5]
     assert not (tmp_path / "dataset").exists()
 
 
@@ -80,6 +86,58 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
         "calibration",
         "test",
     ]
+    assert "[filter] anysafe trained" in result.stdout and "[report] wrote" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    anysafe = metrics["variants"]["anysafe"]
+    assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
+    assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]
+    report = (tmp_path / "report.md").read_text()
+    assert "AnySafe (Z x Z) (paper) | 0.082" in report and "Table III" in report
+    for name in metrics["figures"]:
+        assert name in report
+        with Image.open(tmp_path / name) as image:
+            assert image.format == "PNG" and min(image.size) > 100
+    assert (tmp_path / "rollouts.rrd").stat().st_size > 1000
+    assert json.loads((tmp_path / "config.json").read_text())["filter"]["variants"] == ["anysafe"]
+    # a filter from the saved run in a few lines: a constraint image in, a filtered policy out
+    env = DubinsCarEnv(num_envs=3, seed=0)
+    constraint = env.reset()[0].select("pixels", "proprio")
+    tracker, shield = latent_safety_filter(
+        lambda td: td.set("action", torch.zeros(3, 1)),
+        constraint,
+        world_model=tmp_path / "world_model.pt",
+        networks=tmp_path / "filters" / "anysafe.pt",
+        calibration=tmp_path / "calibration.pt",
+    )
+    rollout = TransformedEnv(env, tracker).rollout(4, shield)
+    assert rollout["filtered"].dtype == torch.bool and rollout["action"].shape == (3, 4, 1)
+    # the same seed gives the same numbers
+    again = tmp_path / "again"
+    subprocess.run(
+        [sys.executable, "-m", "recipes.dubins", "smoke", "--run-dir", str(again), "--no-progress"],
+        capture_output=True,
+        check=True,
+    )
+    repeat = json.loads((again / "metrics.json").read_text())
+    for result_ in (metrics, repeat):
+        result_.pop("seconds"), result_.pop("run_dir")
+    assert repeat == metrics
+
+
+def test_a_changed_input_remakes_what_depends_on_it(tmp_path, capsys):
+    stages = ("collect", "world_model", "projector", "calibrate", "filter")
+    config = smoke(tmp_path, stages=stages)
+    run(config)
+    capsys.readouterr()
+    run(config)
+    out = capsys.readouterr().out
+    assert "[projector] reusing" in out and "[filter] reusing" in out
+    changed = dataclasses.replace(config, projector=dataclasses.replace(config.projector, steps=7))
+    run(changed)
+    out = capsys.readouterr().out
+    assert "projector.pt was made from other inputs or settings" in out
+    assert "calibration.pt was made from other inputs" in out
+    assert "[filter] anysafe trained" in out
 
 
 def test_command_line_without_a_preset_runs_quick_with_overrides(tmp_path, capsys):
@@ -88,8 +146,9 @@ def test_command_line_without_a_preset_runs_quick_with_overrides(tmp_path, capsy
         + ["--ground-truth.grid.num-xy", "41", "--ground-truth.grid.num-theta", "16"]
     )
     assert "[ground_truth] eps 0.5" in capsys.readouterr().out
-    [solved] = (tmp_path / "ground_truth").iterdir()
-    assert DubinsAvoidSet.load(solved).grid.num_xy == 41
+    solved = [DubinsAvoidSet.load(path) for path in (tmp_path / "ground_truth").iterdir()]
+    assert sorted(truth.eps for truth in solved) == [0.3, 0.4, 0.5]
+    assert all(truth.grid.num_xy == 41 for truth in solved)
 
 
 def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):

@@ -8,12 +8,14 @@ from anysafe_trl.evaluation.latent_probe import (
 )
 from anysafe_trl.evaluation.metrics import SafetyConfusion, rollout_metrics
 from anysafe_trl.evaluation.plots import heading_slice_states, plot_heading_slices
+from anysafe_trl.evaluation.protocol import PursuitPolicy, sample_safe_starts
 from anysafe_trl.evaluation.rollouts import check_rollouts
 
 __all__ = [
     "AvoidGrid",
     "DubinsAvoidSet",
     "LatentProbeReport",
+    "PursuitPolicy",
     "SafetyConfusion",
     "check_rollouts",
     "dubins_probe_targets",
@@ -21,4 +23,5 @@ __all__ = [
     "plot_heading_slices",
     "probe_world_model",
     "rollout_metrics",
+    "sample_safe_starts",
 ]

@@ -1,4 +1,4 @@
-"""Modules that carry the constraint: failure projector, similarity margin, prototypes."""
+"""Modules that carry the constraint: projector, margin, prototypes, networks and the filter."""
 
 from anysafe_trl.modules.conditioned import (
     ConstraintConditionedMLP,
@@ -13,20 +13,25 @@ from anysafe_trl.modules.projector import (
 )
 from anysafe_trl.modules.projector_training import (
     ProjectorTrainingConfig,
+    labelled_latents,
     load_projector,
     pair_correlation,
     train_projector,
 )
 from anysafe_trl.modules.prototypes import NearestPrototype, kmeans_prototypes
+from anysafe_trl.modules.safety_filter import LeastRestrictiveFilter, latent_safety_filter
 
 __all__ = [
     "ConstraintConditionedMLP",
     "CosineMargin",
     "FailureProjector",
+    "LeastRestrictiveFilter",
     "NearestPrototype",
     "ProjectorTrainingConfig",
     "dubins_position_similarity",
     "kmeans_prototypes",
+    "labelled_latents",
+    "latent_safety_filter",
     "load_projector",
     "make_constraint_actor",
     "make_constraint_critic",

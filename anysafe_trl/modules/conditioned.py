@@ -47,6 +47,7 @@ class ConstraintConditionedMLP(nn.Module):
             raise ValueError(
                 f"ConstraintConditionedMLP: hidden must be equal widths, got {tuple(hidden)}."
             )
+        self.input_dim = input_dim
         self.constraint_encoder = nn.Linear(constraint_dim, constraint_embed)
         self.body = MLP(
             in_features=input_dim + constraint_embed,
@@ -60,6 +61,18 @@ class ConstraintConditionedMLP(nn.Module):
 
     def forward(self, *inputs: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
         """Outputs for the concatenated ``inputs`` under ``constraint``."""
+        expected = self.constraint_encoder.in_features
+        if constraint.shape[-1] != expected:
+            raise ValueError(
+                f"ConstraintConditionedMLP: the constraint has {constraint.shape[-1]} entries, "
+                f"the network was built for {expected}."
+            )
+        size = sum(part.shape[-1] for part in inputs)
+        if size != self.input_dim:
+            raise ValueError(
+                f"ConstraintConditionedMLP: the inputs have {size} entries in all, the network "
+                f"was built for {self.input_dim}."
+            )
         features = torch.cat((*inputs, self.constraint_encoder(constraint)), -1)
         out = self.body(features)
         return out.tanh() if self.squash else out

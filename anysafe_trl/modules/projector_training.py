@@ -5,16 +5,26 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from anysafe_trl.checkpoints import load_checkpoint, load_state_strict, save_checkpoint
 from anysafe_trl.modules.projector import FailureProjector, dubins_position_similarity
 
-__all__ = ["ProjectorTrainingConfig", "load_projector", "pair_correlation", "train_projector"]
+if TYPE_CHECKING:
+    from anysafe_trl.world_models import RSSMWorldModel
+
+__all__ = [
+    "ProjectorTrainingConfig",
+    "labelled_latents",
+    "load_projector",
+    "pair_correlation",
+    "train_projector",
+]
 
 CHECKPOINT_KIND = "failure_projector"
 Similarity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -89,6 +99,65 @@ def pair_correlation(
         )
     label = similarity(rows["state"][first], rows["state"][second])
     return float(torch.corrcoef(torch.stack((cosine, label)))[0, 1])
+
+
+@torch.no_grad()
+def labelled_latents(
+    world_model: RSSMWorldModel,
+    rows: TensorDictBase,
+    *,
+    single_images: bool = True,
+    label_key: str = "state",
+    chunk: int = 2048,
+) -> TensorDict:
+    """Latents of dataset rows with their labels, to train or calibrate a projector on.
+
+    Every row gives its posterior latent (with the episode's history,
+    :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes`) and, with
+    ``single_images``, also the latent of its image alone
+    (:meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`). Constraint images and
+    evaluation grids are single images, so a projector and a threshold that should serve them
+    need both kinds.
+
+    Args:
+        world_model: the frozen world model.
+        rows: whole episodes with the observation keys, ``"prev_action"``, ``"episode"`` and
+            ``label_key``.
+        single_images: add the single-image latents.
+        label_key: the label carried along (for the similarity).
+        chunk: single images encoded at once.
+
+    Returns:
+        ``"latent"``, ``label_key`` and ``"single_image"`` (``True`` on single-image rows), the
+        posterior rows first.
+    """
+    labels = rows[label_key][:]
+    posterior = world_model.observe_episodes(rows)["latent"]
+    parts = [(posterior, False)]
+    if single_images:
+        keys = ["pixels", "proprio"] if world_model.config.proprio_dim else ["pixels"]
+        single = torch.cat(
+            [
+                world_model.encode_single(rows[i : i + chunk].select(*keys).to_tensordict())[
+                    "latent"
+                ]
+                for i in range(0, rows.shape[0], chunk)
+            ]
+        )
+        parts.append((single, True))
+    return torch.cat(
+        [
+            TensorDict(
+                {
+                    "latent": latent,
+                    label_key: labels,
+                    "single_image": torch.full((len(latent),), flag),
+                },
+                batch_size=[len(latent)],
+            )
+            for latent, flag in parts
+        ]
+    )
 
 
 def train_projector(

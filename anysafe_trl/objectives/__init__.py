@@ -1,9 +1,25 @@
-"""Losses: the reach-avoid (safety) Bellman target for DDPG and TD3."""
+"""Losses: the reach-avoid (safety) Bellman target for DDPG and TD3, and its training."""
 
 from anysafe_trl.objectives.reach_avoid import (
     DiscountSchedule,
     ReachAvoidDDPGLoss,
     ReachAvoidTD0Estimator,
 )
+from anysafe_trl.objectives.training import (
+    ReachAvoidTrainingConfig,
+    SafetyNetworks,
+    check_reach_avoid_batch,
+    load_safety_networks,
+    train_reach_avoid,
+)
 
-__all__ = ["DiscountSchedule", "ReachAvoidDDPGLoss", "ReachAvoidTD0Estimator"]
+__all__ = [
+    "DiscountSchedule",
+    "ReachAvoidDDPGLoss",
+    "ReachAvoidTD0Estimator",
+    "ReachAvoidTrainingConfig",
+    "SafetyNetworks",
+    "check_reach_avoid_batch",
+    "load_safety_networks",
+    "train_reach_avoid",
+]

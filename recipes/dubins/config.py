@@ -4,14 +4,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from anysafe_trl.envs import DubinsCarParams
 from anysafe_trl.evaluation import AvoidGrid
 from anysafe_trl.modules import ProjectorTrainingConfig
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
+from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
 
-Stage = Literal["collect", "ground_truth", "world_model", "projector", "calibrate"]
+Stage = Literal[
+    "collect",
+    "ground_truth",
+    "world_model",
+    "projector",
+    "calibrate",
+    "filter",
+    "evaluate",
+    "report",
+]
 
 
 @dataclass(frozen=True)
@@ -86,10 +97,75 @@ class CalibrationConfig:
     Args:
         alpha: miscoverage level (the paper: 0.005).
         pairs: similar pairs drawn from the calibration split (the paper: 3000 images).
+        eps_values: radii of the calibration sets (Table III); one threshold each. The ground
+            truth's ``eps`` must be among them: it is the filter's main threshold.
     """
 
     alpha: float = 0.005
     pairs: int = 3000
+    eps_values: tuple[float, ...] = (0.3, 0.4, 0.5)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """The paper's evaluation protocol.
+
+    Args:
+        constraints: constraint images (held-out test states with ``|x|, |y| <= 0.5``).
+        headings: headings of the grid, ``k pi / 4`` for ``k < headings``.
+        half_width: the grid covers ``[-half_width, half_width]^2``.
+        grid_resolution: grid nodes per axis.
+        rollouts: closed-loop rollouts from ground-truth-safe starts.
+        facing: if set, starts head at their constraint up to this error (radians); any
+            heading if ``None`` (the paper's protocol).
+        hard_facing: heading error of an extra, harder set of rollouts whose starts all head at
+            their constraint (the pursuit policy alone fails every one); ``None`` skips it.
+        switch_margin: margin above ``delta`` before the filter trusts the task policy (the
+            paper's runtime filter uses 0.1).
+        seed: seed of the constraint choice.
+    """
+
+    constraints: int = 50
+    headings: int = 6
+    half_width: float = 1.1
+    grid_resolution: int = 41
+    rollouts: int = 250
+    facing: float | None = None
+    hard_facing: float | None = 0.3
+    switch_margin: float = 0.1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class FilterStageConfig:
+    """Training of the safety filters in imagination.
+
+    Args:
+        training: networks and reach-avoid DDPG settings.
+        variants: filters to train and evaluate (``anysafe`` is the method; the others are
+            Table I's baselines and Table II's conditioning ablations; ``all`` is every one).
+        imagined_envs: imagined rollouts stepped as one batch.
+        horizon: imagination horizon (the public code: 16).
+        constraint_half_width: constraints are dataset states with ``|x|, |y|`` at most this
+            (the public code: 0.5).
+        constraint_bank: constraint images drawn from the training split.
+        single_image_starts: start latents encoded from single images, added to the posterior
+            latents of the training episodes (states the filter is queried at from one image).
+    """
+
+    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig()
+    variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
+    imagined_envs: int = 256
+    horizon: int = 16
+    constraint_half_width: float = 0.5
+    constraint_bank: int = 4096
+    single_image_starts: int = 16_384
+
+    def selected(self) -> tuple[Variant, ...]:
+        """The variants to run, with ``all`` expanded, in report order."""
+        if "all" in self.variants:
+            return tuple(dict.fromkeys((*TABLE_I, *TABLE_II)))
+        return tuple(dict.fromkeys(self.variants))
 
 
 @dataclass(frozen=True)
@@ -105,6 +181,8 @@ class DubinsRecipeConfig:
         world_model: the world-model stage.
         projector: the failure projector's training.
         calibration: the calibration stage (its ``eps`` is the ground truth's).
+        filter: the safety filters' training.
+        evaluation: the evaluation protocol.
         stages: stages to run, in pipeline order.
         redo: recompute the selected stages even when their artefacts exist.
         device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
@@ -119,7 +197,9 @@ class DubinsRecipeConfig:
     world_model: WorldModelStageConfig = WorldModelStageConfig()
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig()
     calibration: CalibrationConfig = CalibrationConfig()
-    stages: tuple[Stage, ...] = ("collect", "ground_truth", "world_model", "projector", "calibrate")
+    filter: FilterStageConfig = FilterStageConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    stages: tuple[Stage, ...] = get_args(Stage)
     redo: bool = False
     device: str | None = None
     progress: bool = True
@@ -149,6 +229,25 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
             calibration=CalibrationConfig(alpha=0.1, pairs=50),
+            evaluation=EvaluationConfig(constraints=3, grid_resolution=9, rollouts=6),
+            filter=FilterStageConfig(
+                training=ReachAvoidTrainingConfig(
+                    updates=20,
+                    batch_size=32,
+                    frames_per_batch=64,
+                    updates_per_batch=10,
+                    random_frames=64,
+                    hidden=(16, 16),
+                    constraint_embed=8,
+                    gamma_anneal_updates=10,
+                    checkpoint_every=10,
+                    log_every=5,
+                ),
+                imagined_envs=16,
+                horizon=4,
+                constraint_bank=64,
+                single_image_starts=64,
+            ),
         ),
     ),
     "quick": (

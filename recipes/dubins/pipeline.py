@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import time
 from collections.abc import Callable
@@ -10,13 +11,51 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
+from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
+from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
+from anysafe_trl.envs import render_dubins
 from anysafe_trl.evaluation import DubinsAvoidSet
-from anysafe_trl.modules import CosineMargin, load_projector, pair_correlation, train_projector
-from anysafe_trl.world_models import load_world_model, train_world_model
+from anysafe_trl.modules import (
+    CosineMargin,
+    labelled_latents,
+    load_projector,
+    pair_correlation,
+    train_projector,
+)
+from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
+from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
 from recipes.dubins.config import DubinsRecipeConfig
+from recipes.dubins.evaluate import (
+    EvaluationContext,
+    calibration_name,
+    closed_loop,
+    evaluation_grid,
+    example_rollouts,
+    grid_confusion,
+    pick_constraints,
+    thresholds,
+)
+from recipes.dubins.filters import (
+    FIXED_CENTRE,
+    PRIVILEGED,
+    TABLE_I,
+    TABLE_II,
+    VariantParts,
+    training_env,
+    variant_parts,
+)
+from recipes.dubins.report import (
+    calibrated_sets_figure,
+    record_rollouts,
+    trajectories_figure,
+    value_slices_figure,
+    write_report,
+)
+from recipes.provenance import is_current, record_inputs
 
 
 def dataset_expectations(config: DubinsRecipeConfig) -> dict:
@@ -63,24 +102,34 @@ def collect(config: DubinsRecipeConfig) -> Path:
     return path
 
 
-def ground_truth(config: DubinsRecipeConfig) -> Path:
-    """Solve the failure disk's avoid set into ``run_dir/ground_truth``, or reuse the cached one."""
-    folder = config.run_dir / "ground_truth"
-    if config.redo and folder.exists():
-        shutil.rmtree(folder)
-    solved = DubinsAvoidSet.cached(
-        folder,
-        config.ground_truth.eps,
+def truth_radii(config: DubinsRecipeConfig) -> list[float]:
+    """Failure radii with a ground truth: the main one and each calibration radius."""
+    return sorted({config.ground_truth.eps, *config.calibration.eps_values})
+
+
+def load_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
+    """The cached ground truth of radius ``eps`` (solved if missing)."""
+    return DubinsAvoidSet.cached(
+        config.run_dir / "ground_truth",
+        eps,
         speed=config.env.speed,
         max_turn_rate=config.env.max_turn_rate,
         grid=config.ground_truth.grid,
         progress=config.progress,
     )
-    info = solved.info
-    print(
-        f"[ground_truth] eps {solved.eps}: {info['iterations']} iterations, "
-        f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s"
-    )
+
+
+def ground_truth(config: DubinsRecipeConfig) -> Path:
+    """Solve the failure disks' avoid sets into ``run_dir/ground_truth``, or reuse them."""
+    folder = config.run_dir / "ground_truth"
+    if config.redo and folder.exists():
+        shutil.rmtree(folder)
+    for eps in truth_radii(config):
+        info = load_truth(config, eps).info
+        print(
+            f"[ground_truth] eps {eps}: {info['iterations']} iterations, "
+            f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s"
+        )
     return folder
 
 
@@ -105,45 +154,338 @@ def world_model(config: DubinsRecipeConfig) -> Path:
     return path
 
 
-def _posterior_rows(config: DubinsRecipeConfig, *splits: str) -> list:
-    """Posterior latents of each split's episodes, with the privileged state for labels."""
+def _latent_rows(config: DubinsRecipeConfig, *splits: str) -> list:
+    """Posterior and single-image latents of each split's rows, with the privileged state."""
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset")
-    return [
-        model.observe_episodes(dataset[split]).set("state", dataset[split]["state"][:])
-        for split in splits
-    ]
+    return [labelled_latents(model, dataset[split]) for split in splits]
+
+
+def _reuse(stage: str, path: Path, inputs: list[Path], settings, config) -> bool:
+    """Whether a stage may reuse its artefact; says why it does not when one exists."""
+    if not config.redo and is_current(path, inputs, settings):
+        print(f"[{stage}] reusing {path}")
+        return True
+    if path.exists() and not config.redo:
+        print(f"[{stage}] {path} was made from other inputs or settings: remaking it")
+    return False
 
 
 def projector(config: DubinsRecipeConfig) -> Path:
     """Train the failure projector into ``run_dir/projector.pt`` on train-split latents."""
     path = config.run_dir / "projector.pt"
-    if path.exists() and not config.redo:
-        print(f"[projector] reusing {path}")
+    inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
+    if _reuse("projector", path, inputs, asdict(config.projector), config):
         return path
-    train_rows, test_rows = _posterior_rows(config, "train", "test")
+    path.unlink(missing_ok=True)
+    train_rows, test_rows = _latent_rows(config, "train", "test")
     trained = train_projector(train_rows, config.projector, path, progress=config.progress)
-    correlation = pair_correlation(trained, test_rows)
-    print(f"[projector] wrote {path}: correlation with the label on test pairs {correlation:.3f}")
+    record_inputs(path, inputs, asdict(config.projector))
+    single = test_rows["single_image"]
+    print(
+        f"[projector] wrote {path}: correlation with the label on test pairs "
+        f"{pair_correlation(trained, test_rows[~single]):.3f} (posterior latents), "
+        f"{pair_correlation(trained, test_rows[single]):.3f} (single images)"
+    )
     return path
 
 
 def calibrate(config: DubinsRecipeConfig) -> Path:
-    """Calibrate ``delta`` on similar calibration-split pairs into ``run_dir/calibration.pt``."""
+    """Calibrate ``delta`` on similar calibration-split pairs, one file per radius."""
     path = config.run_dir / "calibration.pt"
-    if path.exists() and not config.redo:
-        print(f"[calibrate] reusing {path}")
+    if config.ground_truth.eps not in config.calibration.eps_values:
+        raise ValueError(
+            f"calibration.eps_values {config.calibration.eps_values} must include the ground "
+            f"truth's eps {config.ground_truth.eps}."
+        )
+    paths = {
+        eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
+    }
+    inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
+    if _reuse("calibrate", path, inputs, asdict(config.calibration), config):
         return path
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
-    eps, settings = config.ground_truth.eps, config.calibration
-    [calibration_rows] = _posterior_rows(config, "calibration")
-    scores = similar_pair_scores(calibration_rows, margin, eps=eps, num_pairs=settings.pairs)
-    result = CalibrationResult.fit(
-        scores, alpha=settings.alpha, eps=eps, split="calibration", projector=str(projector_path)
+    [calibration_rows] = _latent_rows(config, "calibration")
+    settings = config.calibration
+    for eps, target in paths.items():
+        scores = similar_pair_scores(calibration_rows, margin, eps=eps, num_pairs=settings.pairs)
+        result = CalibrationResult.fit(
+            scores,
+            alpha=settings.alpha,
+            eps=eps,
+            split="calibration",
+            projector=str(projector_path),
+        )
+        result.save(target)
+        print(
+            f"[calibrate] wrote {target}: delta {result.delta:.4f} "
+            f"(alpha {result.alpha}, eps {eps})"
+        )
+    record_inputs(path, inputs, asdict(config.calibration))
+    return path
+
+
+@torch.no_grad()
+def encode_rows(model: RSSMWorldModel, rows, chunk: int = 2048):
+    """Single-image latents (no history) of dataset rows, in chunks."""
+    keys = ["pixels", "proprio"] if model.config.proprio_dim else ["pixels"]
+    pieces = [
+        model.encode_single(rows[i : i + chunk].select(*keys).to_tensordict())
+        for i in range(0, rows.shape[0], chunk)
+    ]
+    return torch.cat(pieces)
+
+
+@torch.no_grad()
+def encode_states(model: RSSMWorldModel, states: torch.Tensor, config: DubinsRecipeConfig):
+    """Single-image latents of Dubins states ``[N, 3]``, rendered as the env renders them."""
+    from tensordict import TensorDict
+
+    pieces = []
+    for chunk in states.split(2048):
+        observation = TensorDict(
+            pixels=render_dubins(chunk, config.env.image_size, config.env.half_width),
+            proprio=torch.stack((chunk[:, 2].cos(), chunk[:, 2].sin()), -1),
+            batch_size=[len(chunk)],
+        )
+        pieces.append(model.encode_single(observation)["latent"])
+    return torch.cat(pieces)
+
+
+def filter_parts(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset) -> dict:
+    """Constraint bank and fixed constraint shared by every variant (seeded, reproducible)."""
+    settings = config.filter
+    generator = torch.Generator().manual_seed(config.filter.training.seed)
+    train = dataset["train"]
+    positions = train["state"][:, :2]
+    inside = (positions.abs() <= settings.constraint_half_width).all(-1).nonzero().squeeze(-1)
+    chosen = inside[torch.randperm(len(inside), generator=generator)[: settings.constraint_bank]]
+    chosen = chosen.sort().values
+    fixed_state = torch.tensor([[*FIXED_CENTRE, 0.0]])
+    return {
+        "constraint_latents": encode_rows(model, train[chosen])["latent"],
+        "constraint_centres": positions[chosen],
+        "fixed_latent": encode_states(model, fixed_state, config)[0],
+    }
+
+
+def filter_path(config: DubinsRecipeConfig, variant: str) -> Path:
+    """Checkpoint of one filter variant."""
+    return config.run_dir / "filters" / f"{variant}.pt"
+
+
+def build_variant(config: DubinsRecipeConfig, variant: str, shared: dict) -> VariantParts:
+    """The parts of one variant from the run's projector and the shared constraint bank."""
+    return variant_parts(
+        variant,
+        projector=load_projector(config.run_dir / "projector.pt"),
+        eps=config.ground_truth.eps,
+        seed=config.filter.training.seed,
+        **shared,
     )
-    result.save(path)
-    print(f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {result.alpha}, eps {eps})")
+
+
+def train_filters(config: DubinsRecipeConfig) -> Path:
+    """Train each configured filter variant into ``run_dir/filters/<variant>.pt``."""
+    folder = config.run_dir / "filters"
+    # The threshold is applied after training, so the filters do not depend on calibration.
+    inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
+    settings = asdict(dataclasses.replace(config.filter, variants=()))
+    todo = []
+    for variant in config.filter.selected():
+        path = filter_path(config, variant)
+        if config.redo or not is_current(path, inputs, settings):
+            if path.exists():
+                print(f"[filter] {path} was made from other inputs or settings: retraining")
+            path.unlink(missing_ok=True)
+        try:
+            load_safety_networks(path)
+            print(f"[filter] reusing {path}")
+        except CheckpointError:
+            todo.append(variant)
+    if not todo:
+        return folder
+    model = load_world_model(config.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
+    shared = filter_parts(config, model, dataset)
+    starts = None
+    if any(variant not in PRIVILEGED for variant in todo):
+        train = dataset["train"]
+        generator = torch.Generator().manual_seed(config.filter.training.seed + 1)
+        single = torch.randperm(train.shape[0], generator=generator)
+        single = single[: config.filter.single_image_starts].sort().values
+        starts = torch.cat(
+            (
+                model.observe_episodes(train).select("state", "belief"),
+                encode_rows(model, train[single]).select("state", "belief"),
+            )
+        )
+    delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
+    for variant in todo:
+        parts = build_variant(config, variant, shared)
+        env = training_env(
+            parts,
+            privileged=variant in PRIVILEGED,
+            world_model=model,
+            start_latents=starts,
+            env_params=config.env,
+            num_envs=config.filter.imagined_envs,
+            horizon=config.filter.horizon,
+            seed=config.filter.training.seed,
+        )
+        start = time.perf_counter()
+        record_inputs(filter_path(config, variant), inputs, settings)
+        train_reach_avoid(
+            env,
+            config.filter.training,
+            filter_path(config, variant),
+            latent_key=parts.latent_key,
+            recording=folder / f"{variant}.rrd",
+            unsafe_threshold=0.0 if variant in PRIVILEGED else delta,
+            metadata={"variant": variant},
+            progress=config.progress,
+        )
+        print(f"[filter] {variant} trained in {time.perf_counter() - start:.1f} s")
+    return folder
+
+
+def evaluation_context(
+    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset
+) -> EvaluationContext:
+    """Constraints from held-out test images, the encoded grid, ground truths and thresholds."""
+    test = dataset["test"]
+    chosen = pick_constraints(config, test["state"][:])
+    grid = evaluation_grid(config).reshape(-1, 3)
+    return EvaluationContext(
+        world_model=model,
+        centres=test["state"][chosen][:, :2],
+        constraint_latents=encode_rows(model, test[chosen])["latent"],
+        fixed_latent=encode_states(model, torch.tensor([[*FIXED_CENTRE, 0.0]]), config)[0],
+        grid_states=grid,
+        grid_latents=encode_states(model, grid, config),
+        truths={eps: load_truth(config, eps) for eps in truth_radii(config)},
+        thresholds=thresholds(config),
+    )
+
+
+def evaluate(config: DubinsRecipeConfig) -> Path:
+    """Evaluate every trained filter into ``run_dir/metrics.json``, figures and a recording."""
+    path = config.run_dir / "metrics.json"
+    inputs = [
+        *(config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values),
+        *(filter_path(config, variant) for variant in config.filter.selected()),
+    ]
+    settings = {"evaluation": asdict(config.evaluation), "variants": config.filter.selected()}
+    if _reuse("evaluate", path, inputs, settings, config):
+        return path
+    start = time.perf_counter()
+    torch.manual_seed(config.evaluation.seed)
+    model = load_world_model(config.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
+    context = evaluation_context(config, model, dataset)
+    shared = filter_parts(config, model, dataset)
+    eps = config.ground_truth.eps
+    metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
+    variants = tqdm(config.filter.selected(), desc="evaluate", disable=not config.progress)
+    for variant in variants:
+        networks = load_safety_networks(filter_path(config, variant))
+        parts = build_variant(config, variant, shared)
+        confusion = grid_confusion(variant, parts, networks, context, eps)
+        rollouts, _ = closed_loop(config, variant, parts, networks, context, eps)
+        metrics["variants"][variant] = {**confusion.summary(), **rollouts}
+        print(f"[evaluate] {variant}: {metrics['variants'][variant]}")
+    parts = build_variant(config, "anysafe", shared)
+    metrics["no_filter"], _ = closed_loop(config, "anysafe", parts, None, context, eps)
+    if "anysafe" in config.filter.selected():
+        networks = load_safety_networks(filter_path(config, "anysafe"))
+        if config.evaluation.hard_facing is not None:
+            hard = dataclasses.replace(
+                config,
+                evaluation=dataclasses.replace(
+                    config.evaluation, facing=config.evaluation.hard_facing
+                ),
+            )
+            metrics["hard_starts"] = {
+                "facing": config.evaluation.hard_facing,
+                "anysafe": closed_loop(hard, "anysafe", parts, networks, context, eps)[0],
+                "no_filter": closed_loop(hard, "anysafe", parts, None, context, eps)[0],
+            }
+        for radius in config.calibration.eps_values:
+            confusion = grid_confusion("anysafe", parts, networks, context, radius)
+            rollouts, _ = closed_loop(config, "anysafe", parts, networks, context, radius)
+            metrics["calibration"][str(radius)] = {
+                "delta": context.thresholds[radius],
+                **confusion.summary(),
+                **rollouts,
+            }
+        metrics["figures"] = _figures(config, parts, networks, context)
+    metrics.update(
+        run_dir=str(config.run_dir),
+        table_i=list(TABLE_I),
+        table_ii=list(TABLE_II),
+        seconds=time.perf_counter() - start,
+        protocol=(
+            f"{len(context.centres)} constraints from held-out test images, "
+            f"{config.evaluation.grid_resolution}x{config.evaluation.grid_resolution} xy grid "
+            f"of [-{config.evaluation.half_width}, {config.evaluation.half_width}]^2 at "
+            f"{config.evaluation.headings} headings (k pi/4), images rendered and encoded; "
+            f"{config.evaluation.rollouts} closed-loop rollouts from ground-truth-safe starts "
+            "under a pursuit task policy, latents tracked from the real images every step, "
+            f"switch margin {config.evaluation.switch_margin}."
+        ),
+    )
+    with atomic_path(path) as staging:
+        staging.write_text(json.dumps(metrics, indent=2))
+    record_inputs(path, inputs, settings)
+    print(f"[evaluate] wrote {path} in {metrics['seconds']:.1f} s")
+    return path
+
+
+def _figures(config, parts, networks, context) -> list[str]:
+    """Value slices for two constraints, calibrated sets, example trajectories, a recording."""
+    eps = config.ground_truth.eps
+    names = []
+
+    def value_of(constraint):
+        def value(states: torch.Tensor) -> torch.Tensor:
+            latents = encode_states(context.world_model, states, config)
+            return networks.value(parts.network_inputs(latents, constraint)).squeeze(-1)
+
+        return value
+
+    for i in range(min(2, len(context.centres))):
+        name = f"value_slices_constraint{i}.png"
+        value_slices_figure(
+            context.truths[eps],
+            context.centres[i],
+            value_of(context.constraint_latents[i]),
+            context.thresholds[eps],
+            config.run_dir / name,
+        )
+        names.append(name)
+    truths = {radius: context.truths[radius] for radius in config.calibration.eps_values}
+    calibrated_sets_figure(
+        truths,
+        context.centres[0],
+        value_of(context.constraint_latents[0]),
+        context.thresholds,
+        config.run_dir / "calibrated_sets.png",
+    )
+    rollout = example_rollouts(config, "anysafe", parts, networks, context, eps)
+    trajectories_figure(rollout, eps, config.run_dir / "trajectories.png")
+    record_rollouts(rollout, config.run_dir / "rollouts.rrd")
+    return [*names, "calibrated_sets.png", "trajectories.png"]
+
+
+def report(config: DubinsRecipeConfig) -> Path:
+    """Write ``run_dir/report.md`` and ``run_dir/config.json`` from ``metrics.json``."""
+    metrics = json.loads((config.run_dir / "metrics.json").read_text())
+    config_text = json.dumps(asdict(config), indent=2, default=str)
+    (config.run_dir / "config.json").write_text(config_text)
+    path = config.run_dir / "report.md"
+    write_report(metrics, config_text, path)
+    print(f"[report] wrote {path}")
     return path
 
 
@@ -153,6 +495,9 @@ STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
     "world_model": world_model,
     "projector": projector,
     "calibrate": calibrate,
+    "filter": train_filters,
+    "evaluate": evaluate,
+    "report": report,
 }
 
 
