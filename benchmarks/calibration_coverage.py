@@ -1,10 +1,11 @@
 """Coverage of conformally calibrated failure sets on a disjoint test split.
 
 Run from the repository root after the recipe's world-model stage:
-``python -m benchmarks.calibration_coverage --run-dir runs/dubins-quick``. A projector is
-trained on train-split posterior latents, ``delta`` is calibrated on similar pairs of the
-calibration split, and the recall of the failure set (similar pairs with ``l <= delta``) is
-measured on similar pairs of the test split, with a 95% Clopper-Pearson interval.
+``python -m benchmarks.calibration_coverage --run-dir runs/dubins-quick``. The run's projector
+is used (trained on train-split posterior and single-image latents), ``delta`` is calibrated on
+similar pairs of the calibration split's latents of both kinds, and the recall of the failure
+set (similar pairs with ``l <= delta``) is measured on similar pairs of the test split, with a
+95% Clopper-Pearson interval.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from scipy.stats import beta
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.modules import CosineMargin, ProjectorTrainingConfig, train_projector
+from anysafe_trl.modules import CosineMargin, labelled_latents, load_projector
 from anysafe_trl.world_models import load_world_model
 
 
@@ -38,11 +39,8 @@ def main() -> None:
     args = parser.parse_args()
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
-    rows = {
-        split: model.observe_episodes(dataset[split]).set("state", dataset[split]["state"][:])
-        for split in ("train", "calibration", "test")
-    }
-    margin = CosineMargin(train_projector(rows["train"], ProjectorTrainingConfig(), progress=False))
+    rows = {split: labelled_latents(model, dataset[split]) for split in ("calibration", "test")}
+    margin = CosineMargin(load_projector(args.run_dir / "projector.pt"))
     header = ("eps", "alpha", "delta", "test recall", "95% interval", "1 - alpha")
     print("{:>4} {:>6} {:>8} {:>12} {:>18} {:>9}".format(*header))
     for eps in args.eps:
@@ -52,7 +50,7 @@ def main() -> None:
         test = similar_pair_scores(rows["test"], margin, eps=eps, num_pairs=args.test_pairs, seed=1)
         for alpha in args.alphas:
             result = CalibrationResult.fit(
-                calibration, alpha=alpha, eps=eps, split="calibration", projector="trained here"
+                calibration, alpha=alpha, eps=eps, split="calibration", projector="the run's"
             )
             covered = int((test <= result.delta).sum())
             low, high = clopper_pearson(covered, len(test))

@@ -26,9 +26,9 @@ def main() -> None:
     start = time.perf_counter()
     reports = probe_world_model(model, dataset, windows=args.windows)
     print(f"probe of {args.run_dir / 'world_model.pt'} ({time.perf_counter() - start:.0f} s)")
-    print(f"{'latent':<12} {'R^2':>7} {'position RMSE (m)':>18} {'count':>7}")
+    print(f"{'latent':<17} {'R^2':>7} {'position RMSE (m)':>18} {'count':>7}")
     for name, report in reports.items():
-        print(f"{name:<12} {report.r2:>7.3f} {report.position_rmse:>18.3f} {report.count:>7}")
+        print(f"{name:<17} {report.r2:>7.3f} {report.position_rmse:>18.3f} {report.count:>7}")
 
 
 if __name__ == "__main__":

@@ -155,3 +155,17 @@ def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):
     run(smoke(tmp_path, stages=("collect",)))
     with pytest.raises(SystemExit, match="env_params"):
         main(["smoke", "--run-dir", str(tmp_path), "--no-progress", "--env.image-size", "32"])
+
+
+def test_every_filter_variant_trains_and_is_reported(tmp_path):
+    config = smoke(tmp_path)
+    config = dataclasses.replace(
+        config, filter=dataclasses.replace(config.filter, variants=("all",))
+    )
+    run(config)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(metrics["variants"]) == set(config.filter.selected())
+    assert len(config.filter.selected()) == 9
+    report = (tmp_path / "report.md").read_text()
+    for name in ("Privileged-Fix", "Latent-Fix (ours)", "Z~ x Z~ (ours)", "Z x P (9 prototypes)"):
+        assert name in report

@@ -345,6 +345,8 @@ class StateAsLatent:
     """A stand-in world model whose latent is exactly the probe's target, stepped by the true
     dynamics: a correct probe scores it near-perfectly."""
 
+    config = RSSMConfig()
+
     def eval(self):
         return self
 
@@ -374,10 +376,11 @@ def test_probe_scores_each_kind_of_latent_against_the_right_rows(dataset):
     reports = probe_world_model(
         StateAsLatent(), dataset, prior_steps=(1, 3), observed=4, windows=64, probe_steps=600
     )
-    assert set(reports) == {"posterior", "prior_1", "prior_3", "single"}
+    assert set(reports) == {"posterior", "prior_1", "prior_3", "single", "single_own_probe"}
     assert reports["posterior"].count == 64 * 4 and reports["prior_3"].count == 64
     for name in ("posterior", "prior_1", "prior_3"):  # exact latents: a near-perfect probe
         assert reports[name].r2 > 0.97 and reports[name].position_rmse < 0.1, name
     assert reports["single"].r2 < 0.1  # a latent that holds nothing
+    assert reports["single_own_probe"].r2 < 0.1
     with pytest.raises(ValueError, match="prior_steps"):
         probe_world_model(StateAsLatent(), dataset, prior_steps=(0,))

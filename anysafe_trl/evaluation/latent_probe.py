@@ -92,7 +92,10 @@ def probe_world_model(
     scored on the ``test_split``: on posterior latents, on prior latents after each of
     ``prior_steps`` imagined steps (from the posterior at the end of an observed window, with
     the true actions), and on :meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`
-    latents of single images. Positions (the first two targets) are in the state's units.
+    latents of single images. Single images are also scored by a probe of their own, fit on
+    single-image latents of the same training rows (``"single_own_probe"``): the first score
+    says whether single-image latents live where posteriors do, the second what they encode.
+    Positions (the first two targets) are in the state's units.
 
     Args:
         model: the world model.
@@ -107,7 +110,8 @@ def probe_world_model(
         seed: seed of window sampling and of the probe.
 
     Returns:
-        Reports under ``"posterior"``, ``"prior_<k>"`` and ``"single"``.
+        Reports under ``"posterior"``, ``"prior_<k>"``, ``"single"`` and
+        ``"single_own_probe"``.
     """
     if any(k < 1 for k in prior_steps):
         raise ValueError(
@@ -133,9 +137,15 @@ def probe_world_model(
     }
     for k in prior_steps:
         reports[f"prior_{k}"] = _score(probe, priors[:, k - 1], test_targets[:, observed + k - 1])
+    keys = ["pixels", "proprio"] if model.config.proprio_dim else ["pixels"]
     with torch.no_grad():
-        single = model.encode_single(test_windows[:, 0].select("pixels", "proprio"))["latent"]
+        single = model.encode_single(test_windows[:, 0].select(*keys))["latent"]
+        train_single = model.encode_single(train_windows[:, :observed].select(*keys).flatten(0, 1))[
+            "latent"
+        ]
     reports["single"] = _score(probe, single, test_targets[:, 0])
+    own_probe = _fit_probe(train_single, outputs, probe_steps, seed)
+    reports["single_own_probe"] = _score(own_probe, single, test_targets[:, 0])
     return reports
 
 

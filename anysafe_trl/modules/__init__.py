@@ -1,5 +1,6 @@
 """Modules that carry the constraint: projector, margin, prototypes, networks and the filter."""
 
+from anysafe_trl.modules.classifier import FailureClassifier, train_failure_classifier
 from anysafe_trl.modules.conditioned import (
     ConstraintConditionedMLP,
     make_constraint_actor,
@@ -24,6 +25,7 @@ from anysafe_trl.modules.safety_filter import LeastRestrictiveFilter, latent_saf
 __all__ = [
     "ConstraintConditionedMLP",
     "CosineMargin",
+    "FailureClassifier",
     "FailureProjector",
     "LeastRestrictiveFilter",
     "NearestPrototype",
@@ -37,5 +39,6 @@ __all__ = [
     "make_constraint_critic",
     "pair_correlation",
     "similarity_margin",
+    "train_failure_classifier",
     "train_projector",
 ]

@@ -256,7 +256,8 @@ def train_reach_avoid(
         "constraint_key": constraint_key,
     }
     actor, critic = _build_networks(dims)
-    actor, critic = actor.to(env.device), critic.to(env.device)
+    device = env.device if env.device is not None else torch.device("cpu")
+    actor, critic = actor.to(device), critic.to(device)
     loss = ReachAvoidDDPGLoss(
         actor,
         critic,
@@ -286,7 +287,7 @@ def train_reach_avoid(
         sigma_end=config.noise_end,
         annealing_num_steps=config.total_frames,
         safe=True,
-        device=env.device,
+        device=device,
     )
     fingerprint = {**dims, **_run_settings(config)}
     updates, frames = 0, 0
@@ -304,7 +305,7 @@ def train_reach_avoid(
         schedule.steps_done = updates
     compute_losses = torch.compile(loss) if config.compile else loss
     buffer = ReplayBuffer(
-        storage=LazyTensorStorage(config.buffer_size, device=env.device),
+        storage=LazyTensorStorage(config.buffer_size, device=device),
         sampler=RandomSampler(),
         batch_size=config.batch_size,
         transform=replay_transform,

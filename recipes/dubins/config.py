@@ -146,6 +146,8 @@ class FilterStageConfig:
             Table I's baselines and Table II's conditioning ablations; ``all`` is every one).
         imagined_envs: imagined rollouts stepped as one batch.
         horizon: imagination horizon (the public code: 16).
+        sample: sample the stochastic states in imagination; ``False`` follows the prior
+            means (the min over time of sampled margins is biased low).
         constraint_half_width: constraints are dataset states with ``|x|, |y|`` at most this
             (the public code: 0.5).
         constraint_bank: constraint images drawn from the training split.
@@ -157,6 +159,7 @@ class FilterStageConfig:
     variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
     imagined_envs: int = 256
     horizon: int = 16
+    sample: bool = True
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
     single_image_starts: int = 16_384

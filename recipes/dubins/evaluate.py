@@ -32,6 +32,7 @@ from recipes.dubins.filters import (
     FIXED,
     FIXED_CENTRE,
     PRIVILEGED,
+    UNCALIBRATED,
     ProjectLatent,
     StateFeatures,
     VariantParts,
@@ -95,6 +96,11 @@ def _inputs(
     return parts.network_inputs(context.grid_latents, constraint)
 
 
+def variant_threshold(variant: str, context: EvaluationContext, eps: float) -> float:
+    """``delta`` calibrated at ``eps``, or 0 where the margin's sign is the failure set."""
+    return 0.0 if variant in UNCALIBRATED else context.thresholds[eps]
+
+
 def _constraints(variant: str, context: EvaluationContext) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``(centres, representations)`` a variant is evaluated on."""
     if variant in FIXED or variant == "privileged_fix":
@@ -114,7 +120,7 @@ def grid_confusion(
 ) -> SafetyConfusion:
     """Predicted against true safety, summed over the constraints and the grid."""
     privileged = variant in PRIVILEGED
-    threshold = 0.0 if privileged else context.thresholds[eps]
+    threshold = variant_threshold(variant, context, eps)
     truth = context.truths[eps]
     centres, constraints = _constraints(variant, context)
     total = None
@@ -183,7 +189,7 @@ def closed_loop(
             task,
             networks.actor,
             networks.critic,
-            threshold=0.0 if variant in PRIVILEGED else context.thresholds[eps],
+            threshold=variant_threshold(variant, context, eps),
             switch_margin=config.evaluation.switch_margin,
             constraint=condition.detach(),
         )
@@ -236,7 +242,7 @@ def example_rollouts(
         PursuitPolicy(centres[pick]),
         networks.actor,
         networks.critic,
-        threshold=0.0 if variant in PRIVILEGED else context.thresholds[eps],
+        threshold=variant_threshold(variant, context, eps),
         switch_margin=config.evaluation.switch_margin,
         constraint=condition.detach(),
     )

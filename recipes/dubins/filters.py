@@ -24,6 +24,7 @@ from anysafe_trl.world_models import RSSMWorldModel
 
 Variant = Literal[
     "anysafe",
+    "latent_fix",
     "no_projector",
     "latent_fix_cont",
     "z_x_prototypes",
@@ -36,6 +37,7 @@ Variant = Literal[
 TABLE_I: tuple[Variant, ...] = (
     "privileged_fix",
     "privileged_any",
+    "latent_fix",
     "latent_fix_cont",
     "no_projector",
     "anysafe",
@@ -47,7 +49,9 @@ TABLE_II: tuple[Variant, ...] = (
     "projected_x_projected",
 )
 PRIVILEGED: tuple[Variant, ...] = ("privileged_any", "privileged_fix")
-FIXED: tuple[Variant, ...] = ("privileged_fix", "latent_fix_cont")
+FIXED: tuple[Variant, ...] = ("privileged_fix", "latent_fix", "latent_fix_cont")
+# Variants whose failure set is the margin's sign, not a calibrated threshold.
+UNCALIBRATED: tuple[Variant, ...] = ("privileged_any", "privileged_fix", "latent_fix")
 
 # The constraint of the single-constraint variants (the paper's centre disk).
 FIXED_CENTRE = (0.0, 0.0)
@@ -165,6 +169,7 @@ def variant_parts(
     constraint_centres: torch.Tensor,
     fixed_latent: torch.Tensor,
     eps: float,
+    classifier: nn.Module | None = None,
     prototypes: int = 9,
     seed: int = 0,
 ) -> VariantParts:
@@ -177,6 +182,7 @@ def variant_parts(
         constraint_centres: the positions of those states (the privileged constraint bank).
         fixed_latent: latent of the image of the fixed constraint (single-constraint variants).
         eps: failure-disk radius (privileged margins).
+        classifier: the fixed constraint's failure classifier (``latent_fix`` only).
         prototypes: k-means prototypes of the ``Z x P`` variant.
         seed: seed of k-means.
     """
@@ -190,6 +196,10 @@ def variant_parts(
         return VariantParts(margin, identity, None, constraint_latents)
     if variant == "no_projector":
         return VariantParts(CosineMargin(identity), identity, None, constraint_latents)
+    if variant == "latent_fix":
+        if classifier is None:
+            raise ValueError("The latent_fix variant needs its failure classifier.")
+        return VariantParts(classifier, identity, None, fixed_latent[None])
     if variant == "latent_fix_cont":
         return VariantParts(margin, identity, None, fixed_latent[None])
     if variant == "z_x_prototypes":
@@ -211,6 +221,7 @@ def training_env(
     env_params: DubinsCarParams,
     num_envs: int,
     horizon: int,
+    sample: bool,
     seed: int,
 ) -> EnvBase:
     """The env a variant trains on: imagination in the world model, or the true car."""
@@ -219,7 +230,7 @@ def training_env(
         base: EnvBase = DubinsCarEnv(num_envs, from_pixels=False, seed=seed, **asdict(env_params))
         return TransformedEnv(base, Compose(StateFeatures(), relabel))
     base = LatentImaginationEnv(
-        world_model, start_latents, num_envs=num_envs, max_steps=horizon, seed=seed
+        world_model, start_latents, num_envs=num_envs, max_steps=horizon, sample=sample, seed=seed
     )
     transforms = (
         [relabel] if parts.latent_map is None else [ProjectLatent(parts.latent_map), relabel]

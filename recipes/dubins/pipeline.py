@@ -11,19 +11,27 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from torch import nn
 from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.checkpoints import CheckpointError
+from anysafe_trl.checkpoints import (
+    CheckpointError,
+    load_checkpoint,
+    load_state_strict,
+    save_checkpoint,
+)
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.envs import render_dubins
 from anysafe_trl.evaluation import DubinsAvoidSet
 from anysafe_trl.modules import (
     CosineMargin,
+    FailureClassifier,
     labelled_latents,
     load_projector,
     pair_correlation,
+    train_failure_classifier,
     train_projector,
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
@@ -44,6 +52,7 @@ from recipes.dubins.filters import (
     PRIVILEGED,
     TABLE_I,
     TABLE_II,
+    UNCALIBRATED,
     VariantParts,
     training_env,
     variant_parts,
@@ -270,6 +279,28 @@ def filter_parts(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset) -> 
     }
 
 
+def fixed_classifier(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset) -> nn.Module:
+    """Latent-Fix's failure classifier for the fixed centre disk, trained once and cached."""
+    path = config.run_dir / "filters" / "latent_fix_classifier.pt"
+    inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
+    if is_current(path, inputs, config.ground_truth.eps):
+        checkpoint = load_checkpoint(path, "failure_classifier")
+        classifier = FailureClassifier(model.latent_dim, tuple(checkpoint["hidden"]))
+        load_state_strict(classifier, checkpoint["model"], path)
+        return classifier.eval()
+    rows = labelled_latents(model, dataset["train"])
+    centre = torch.tensor(FIXED_CENTRE)
+    rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
+    classifier = train_failure_classifier(rows, progress=config.progress)
+    save_checkpoint(
+        path,
+        "failure_classifier",
+        {"model": classifier.state_dict(), "hidden": list(classifier.hidden)},
+    )
+    record_inputs(path, inputs, config.ground_truth.eps)
+    return classifier
+
+
 def filter_path(config: DubinsRecipeConfig, variant: str) -> Path:
     """Checkpoint of one filter variant."""
     return config.run_dir / "filters" / f"{variant}.pt"
@@ -309,6 +340,8 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     shared = filter_parts(config, model, dataset)
+    if "latent_fix" in todo:
+        shared["classifier"] = fixed_classifier(config, model, dataset)
     starts = None
     if any(variant not in PRIVILEGED for variant in todo):
         train = dataset["train"]
@@ -332,6 +365,7 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
             env_params=config.env,
             num_envs=config.filter.imagined_envs,
             horizon=config.filter.horizon,
+            sample=config.filter.sample,
             seed=config.filter.training.seed,
         )
         start = time.perf_counter()
@@ -342,7 +376,7 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
             filter_path(config, variant),
             latent_key=parts.latent_key,
             recording=folder / f"{variant}.rrd",
-            unsafe_threshold=0.0 if variant in PRIVILEGED else delta,
+            unsafe_threshold=0.0 if variant in UNCALIBRATED else delta,
             metadata={"variant": variant},
             progress=config.progress,
         )
@@ -385,6 +419,8 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     context = evaluation_context(config, model, dataset)
     shared = filter_parts(config, model, dataset)
+    if "latent_fix" in config.filter.selected():
+        shared["classifier"] = fixed_classifier(config, model, dataset)
     eps = config.ground_truth.eps
     metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
     variants = tqdm(config.filter.selected(), desc="evaluate", disable=not config.progress)
