@@ -14,6 +14,7 @@ nav:
   - Guides:
       - World models and imagination: world_models.md
       - Safety filters: filters.md
+      - Use the components in your own TorchRL script: guide_own_env.md
   - Benchmarks:
       - Dubins car: dubins.md
   - API reference:

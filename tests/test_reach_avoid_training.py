@@ -3,6 +3,8 @@ import dataclasses
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.envs import LatentImaginationEnv
@@ -120,3 +122,36 @@ def test_the_constraint_size_is_checked_by_the_networks():
     td = TensorDict(latent=torch.randn(2, 10), constraint=torch.randn(2, 7), batch_size=[2])
     with pytest.raises(ValueError, match="constraint has 7 entries"):
         actor(td)
+
+
+def test_actions_outside_the_actors_range_and_mismatched_banks_are_refused(tmp_path):
+    from anysafe_trl.envs import DubinsCarEnv
+
+    class WideActions(DubinsCarEnv):
+        def __init__(self):
+            super().__init__(num_envs=2, from_pixels=False)
+            from torchrl.data import Bounded
+
+            self.set_spec_lock_(False)
+            self.action_spec = Bounded(-2.0, 2.0, (2, 1))
+            self.set_spec_lock_(True)
+
+    class StateLatent(Transform):
+        def _call(self, td):
+            return td.set("latent", td["state"])
+
+        def _reset(self, td, td_reset):
+            return self._call(td_reset)
+
+        def transform_observation_spec(self, spec):
+            spec["latent"] = spec["state"].clone()
+            return spec
+
+    def env(base, bank_dim):
+        relabel = ConstraintRelabel(torch.randn(4, bank_dim), CosineMargin(torch.nn.Identity()))
+        return TransformedEnv(base, Compose(StateLatent(), relabel))
+
+    with pytest.raises(ValueError, match=r"Bounded in \[-1, 1\]"):
+        train_reach_avoid(env(WideActions(), 3), CONFIG, tmp_path / "w.pt", progress=False)
+    with pytest.raises(ValueError, match="bank's latents have 5 entries"):
+        check_env_specs(env(DubinsCarEnv(num_envs=2, from_pixels=False), 5))

@@ -246,6 +246,14 @@ def train_reach_avoid(
                 f"train_reach_avoid: the env has no {key!r} observation (it has "
                 f"{sorted(map(str, specs.keys()))})."
             )
+    action_spec = env.action_spec
+    low, high = getattr(action_spec.space, "low", None), getattr(action_spec.space, "high", None)
+    if low is None or not (torch.all(low == -1) and torch.all(high == 1)):
+        raise ValueError(
+            "train_reach_avoid: the actor is squashed to [-1, 1], so the env's action must be "
+            f"Bounded in [-1, 1]; got {action_spec}. Rescale it with torchrl's ActionScaling or "
+            "a similar transform."
+        )
     dims = {
         "latent_dim": specs[latent_key].shape[-1],
         "constraint_dim": specs[constraint_key].shape[-1],
