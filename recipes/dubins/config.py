@@ -146,8 +146,9 @@ class FilterStageConfig:
             Table I's baselines and Table II's conditioning ablations; ``all`` is every one).
         imagined_envs: imagined rollouts stepped as one batch.
         horizon: imagination horizon (the public code: 16).
-        sample: sample the stochastic states in imagination; ``False`` follows the prior
-            means (the min over time of sampled margins is biased low).
+        sample: sample the stochastic states in imagination; ``False`` (the default) follows
+            the prior means: the min over time of sampled margins is biased low, and on
+            ``quick`` following the means gave a safe rate of 0.992 against 0.948.
         constraint_half_width: constraints are dataset states with ``|x|, |y|`` at most this
             (the public code: 0.5).
         constraint_bank: constraint images drawn from the training split.
@@ -159,7 +160,7 @@ class FilterStageConfig:
     variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
     imagined_envs: int = 256
     horizon: int = 16
-    sample: bool = True
+    sample: bool = False
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
     single_image_starts: int = 16_384
