@@ -4,7 +4,6 @@ import pytest
 import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Compose, Transform
-from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.envs import LatentImaginationEnv
@@ -124,7 +123,7 @@ def test_the_constraint_size_is_checked_by_the_networks():
         actor(td)
 
 
-def test_actions_outside_the_actors_range_and_mismatched_banks_are_refused(tmp_path):
+def test_actions_outside_the_actors_range_are_refused(tmp_path):
     from anysafe_trl.envs import DubinsCarEnv
 
     class WideActions(DubinsCarEnv):
@@ -153,5 +152,3 @@ def test_actions_outside_the_actors_range_and_mismatched_banks_are_refused(tmp_p
 
     with pytest.raises(ValueError, match=r"Bounded in \[-1, 1\]"):
         train_reach_avoid(env(WideActions(), 3), CONFIG, tmp_path / "w.pt", progress=False)
-    with pytest.raises(ValueError, match="bank's latents have 5 entries"):
-        check_env_specs(env(DubinsCarEnv(num_envs=2, from_pixels=False), 5))

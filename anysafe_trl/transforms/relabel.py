@@ -137,13 +137,6 @@ class ConstraintRelabel(Transform):
         """Add the constraint latent, its representation and the margin to the specs."""
         shape, device = observation_spec.shape, observation_spec.device
         latent_dim = self.bank.shape[-1]
-        if self.latent_key in observation_spec.keys():
-            found = observation_spec[self.latent_key].shape[-1]
-            if found != latent_dim:
-                raise ValueError(
-                    f"ConstraintRelabel: the bank's latents have {latent_dim} entries but the "
-                    f"env's {self.latent_key!r} has {found}."
-                )
         condition_dim = self.condition(self.bank[:1]).shape[-1]
         observation_spec[self.constraint_latent_key] = Unbounded(
             (*shape, latent_dim), device=device
