@@ -133,6 +133,17 @@ class SafetyNetworks:
         actor: writes the fallback action.
         critic: writes ``"state_action_value"``.
         metadata: what the caller stored with them (for example the constraint variant).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
+        >>> sizes = dict(hidden=(16,), constraint_embed=8)
+        >>> networks = SafetyNetworks(make_constraint_actor(6, 6, 1, **sizes),
+        ...                           make_constraint_critic(6, 6, 1, **sizes), {})
+        >>> td = TensorDict(latent=torch.randn(4, 6), constraint=torch.randn(4, 6), batch_size=[4])
+        >>> networks.value(td).shape
+        torch.Size([4, 1])
     """
 
     actor: TensorDictModule
