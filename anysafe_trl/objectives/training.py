@@ -408,7 +408,9 @@ def train_reach_avoid(
         bar.close()
         if recorder is not None:
             recorder.close()
-    return SafetyNetworks(actor.eval(), critic.eval(), dict(networks.metadata))
+    actor.eval()
+    critic.eval()
+    return networks
 
 
 def load_safety_networks(

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import asdict, dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose
 
@@ -103,7 +101,7 @@ def variant_threshold(variant: str, context: EvaluationContext, eps: float) -> f
 
 def _constraints(variant: str, context: EvaluationContext) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``(centres, representations)`` a variant is evaluated on."""
-    if variant in FIXED or variant == "privileged_fix":
+    if variant in FIXED:
         centre = torch.tensor([FIXED_CENTRE])
         return centre, centre if variant in PRIVILEGED else context.fixed_latent[None]
     if variant in PRIVILEGED:
@@ -134,10 +132,13 @@ def grid_confusion(
 
 
 def rollout_env(
-    config: DubinsRecipeConfig, variant: str, parts: VariantParts, context: EvaluationContext
+    config: DubinsRecipeConfig,
+    variant: str,
+    parts: VariantParts,
+    context: EvaluationContext,
+    num: int,
 ) -> EnvBase:
-    """The true env with what the variant's networks read: tracked latents or state features."""
-    num = config.evaluation.rollouts
+    """``num`` true cars with what the variant's networks read: tracked latents or features."""
     if variant in PRIVILEGED:
         return TransformedEnv(
             DubinsCarEnv(num, from_pixels=False, **asdict(config.env)), StateFeatures()
@@ -151,7 +152,7 @@ def rollout_env(
 def rollout_assignment(
     config: DubinsRecipeConfig, variant: str, context: EvaluationContext, eps: float
 ):
-    """Constraint index, centre and safe start of each rollout (seeded, shared by variants)."""
+    """Centre, constraint and safe start of each rollout (seeded, shared by variants)."""
     centres, constraints = _constraints(variant, context)
     index = torch.arange(config.evaluation.rollouts) % len(centres)
     generator = torch.Generator().manual_seed(config.evaluation.seed + len(centres))
@@ -162,7 +163,28 @@ def rollout_assignment(
         facing=config.evaluation.facing,
         generator=generator,
     )
-    return index, centres[index], constraints[index], starts
+    return centres[index], constraints[index], starts
+
+
+def shield(
+    config: DubinsRecipeConfig,
+    variant: str,
+    parts: VariantParts,
+    networks: SafetyNetworks,
+    context: EvaluationContext,
+    eps: float,
+    centres: torch.Tensor,
+    constraints: torch.Tensor,
+) -> LeastRestrictiveFilter:
+    """The variant's filter around the pursuit policy, one constraint per car."""
+    return LeastRestrictiveFilter(
+        PursuitPolicy(centres),
+        networks.actor,
+        networks.critic,
+        threshold=variant_threshold(variant, context, eps),
+        switch_margin=config.evaluation.switch_margin,
+        constraint=parts.condition(constraints).detach(),
+    )
 
 
 def closed_loop(
@@ -178,35 +200,25 @@ def closed_loop(
     With ``networks=None`` the task policy runs unfiltered (the reference for how often it
     would fail).
     """
-    _, centres, constraints, starts = rollout_assignment(config, variant, context, eps)
-    env = rollout_env(config, variant, parts, context)
-    task = PursuitPolicy(centres)
+    centres, constraints, starts = rollout_assignment(config, variant, context, eps)
+    env = rollout_env(config, variant, parts, context, config.evaluation.rollouts)
     if networks is None:
-        policy: nn.Module = task
-    else:
-        condition = constraints if variant in PRIVILEGED else parts.condition(constraints)
-        policy = LeastRestrictiveFilter(
-            task,
-            networks.actor,
-            networks.critic,
-            threshold=variant_threshold(variant, context, eps),
-            switch_margin=config.evaluation.switch_margin,
-            constraint=condition.detach(),
-        )
-    trace = []
+        results = check_rollouts(env, PursuitPolicy(centres), starts, centres, eps)
+        return rollout_metrics(results), results
+    policy = shield(config, variant, parts, networks, context, eps, centres, constraints)
+    switches = []
 
     def act(td: TensorDictBase) -> TensorDictBase:
         out = policy(td)
-        trace.append(out.select(*[k for k in ("filtered", "safety_value") if k in out.keys()]))
+        switches.append(out["filtered"])
         return out
 
     results = check_rollouts(env, act, starts, centres, eps)
     metrics = rollout_metrics(results)
-    if networks is not None:
-        filtered = torch.stack([step["filtered"] for step in trace], 1).squeeze(-1)
-        steps = results["steps"].clamp(min=1)
-        alive = torch.arange(filtered.shape[1])[None] < steps[:, None]
-        metrics["intervention_rate"] = (filtered & alive).sum().item() / alive.sum().item()
+    filtered = torch.stack(switches, 1).squeeze(-1)
+    steps = results["steps"].clamp(min=1)
+    alive = torch.arange(filtered.shape[1])[None] < steps[:, None]
+    metrics["intervention_rate"] = (filtered & alive).sum().item() / alive.sum().item()
     return metrics, results
 
 
@@ -233,18 +245,11 @@ def example_rollouts(
     count: int = 4,
 ) -> TensorDictBase:
     """A few filtered rollouts kept whole (images, states, values, switches) for figures."""
-    _, centres, constraints, starts = rollout_assignment(config, variant, context, eps)
+    centres, constraints, starts = rollout_assignment(config, variant, context, eps)
     pick = torch.linspace(0, config.evaluation.rollouts - 1, count).long()
-    settings = dataclasses.replace(config.evaluation, rollouts=count)
-    env = rollout_env(dataclasses.replace(config, evaluation=settings), variant, parts, context)
-    condition = constraints[pick] if variant in PRIVILEGED else parts.condition(constraints[pick])
-    policy = LeastRestrictiveFilter(
-        PursuitPolicy(centres[pick]),
-        networks.actor,
-        networks.critic,
-        threshold=variant_threshold(variant, context, eps),
-        switch_margin=config.evaluation.switch_margin,
-        constraint=condition.detach(),
+    env = rollout_env(config, variant, parts, context, count)
+    policy = shield(
+        config, variant, parts, networks, context, eps, centres[pick], constraints[pick]
     )
     initial = env.reset(TensorDict(state=starts[pick], batch_size=[count]), set_state=True)
     rollout = env.rollout(

@@ -24,7 +24,7 @@ from anysafe_trl.checkpoints import (
 )
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.envs import render_dubins
-from anysafe_trl.evaluation import DubinsAvoidSet
+from anysafe_trl.evaluation import DubinsAvoidSet, plot_heading_slices
 from anysafe_trl.modules import (
     CosineMargin,
     FailureClassifier,
@@ -61,7 +61,6 @@ from recipes.dubins.report import (
     calibrated_sets_figure,
     record_rollouts,
     trajectories_figure,
-    value_slices_figure,
     write_report,
 )
 from recipes.provenance import is_current, record_inputs
@@ -385,7 +384,7 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
 
 
 def evaluation_context(
-    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset
+    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset, fixed_latent: torch.Tensor
 ) -> EvaluationContext:
     """Constraints from held-out test images, the encoded grid, ground truths and thresholds."""
     test = dataset["test"]
@@ -395,7 +394,7 @@ def evaluation_context(
         world_model=model,
         centres=test["state"][chosen][:, :2],
         constraint_latents=encode_rows(model, test[chosen])["latent"],
-        fixed_latent=encode_states(model, torch.tensor([[*FIXED_CENTRE, 0.0]]), config)[0],
+        fixed_latent=fixed_latent,
         grid_states=grid,
         grid_latents=encode_states(model, grid, config),
         truths={eps: load_truth(config, eps) for eps in truth_radii(config)},
@@ -417,24 +416,29 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
     torch.manual_seed(config.evaluation.seed)
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
-    context = evaluation_context(config, model, dataset)
     shared = filter_parts(config, model, dataset)
+    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
     if "latent_fix" in config.filter.selected():
         shared["classifier"] = fixed_classifier(config, model, dataset)
     eps = config.ground_truth.eps
     metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
+    loaded = {}
     variants = tqdm(config.filter.selected(), desc="evaluate", disable=not config.progress)
     for variant in variants:
-        networks = load_safety_networks(filter_path(config, variant))
-        parts = build_variant(config, variant, shared)
+        loaded[variant] = parts, networks = (
+            build_variant(config, variant, shared),
+            load_safety_networks(filter_path(config, variant)),
+        )
         confusion = grid_confusion(variant, parts, networks, context, eps)
         rollouts, _ = closed_loop(config, variant, parts, networks, context, eps)
         metrics["variants"][variant] = {**confusion.summary(), **rollouts}
         print(f"[evaluate] {variant}: {metrics['variants'][variant]}")
-    parts = build_variant(config, "anysafe", shared)
+    if "anysafe" in loaded:
+        parts, networks = loaded["anysafe"]
+    else:  # the unfiltered reference only needs the env the AnySafe variant runs on
+        parts, networks = build_variant(config, "anysafe", shared), None
     metrics["no_filter"], _ = closed_loop(config, "anysafe", parts, None, context, eps)
-    if "anysafe" in config.filter.selected():
-        networks = load_safety_networks(filter_path(config, "anysafe"))
+    if networks is not None:
         if config.evaluation.hard_facing is not None:
             hard = dataclasses.replace(
                 config,
@@ -448,13 +452,13 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
                 "no_filter": closed_loop(hard, "anysafe", parts, None, context, eps)[0],
             }
         for radius in config.calibration.eps_values:
-            confusion = grid_confusion("anysafe", parts, networks, context, radius)
-            rollouts, _ = closed_loop(config, "anysafe", parts, networks, context, radius)
-            metrics["calibration"][str(radius)] = {
-                "delta": context.thresholds[radius],
-                **confusion.summary(),
-                **rollouts,
-            }
+            if radius == eps:  # the main threshold: measured above
+                measured = metrics["variants"]["anysafe"]
+            else:
+                confusion = grid_confusion("anysafe", parts, networks, context, radius)
+                rollouts, _ = closed_loop(config, "anysafe", parts, networks, context, radius)
+                measured = {**confusion.summary(), **rollouts}
+            metrics["calibration"][str(radius)] = {"delta": context.thresholds[radius], **measured}
         metrics["figures"] = _figures(config, parts, networks, context)
     metrics.update(
         run_dir=str(config.run_dir),
@@ -492,12 +496,13 @@ def _figures(config, parts, networks, context) -> list[str]:
 
     for i in range(min(2, len(context.centres))):
         name = f"value_slices_constraint{i}.png"
-        value_slices_figure(
+        plot_heading_slices(
             context.truths[eps],
             context.centres[i],
-            value_of(context.constraint_latents[i]),
-            context.thresholds[eps],
-            config.run_dir / name,
+            learned_value=value_of(context.constraint_latents[i]),
+            learned_level=context.thresholds[eps],
+            resolution=61,
+            path=config.run_dir / name,
         )
         names.append(name)
     truths = {radius: context.truths[radius] for radius in config.calibration.eps_values}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import torch
@@ -43,29 +42,6 @@ NAMES = {
 }
 COLUMNS = ("fpr", "recall", "precision", "f1", "balanced_accuracy", "safe_rate")
 HEADER = ("FPR", "Recall", "Precision", "F1", "B.Acc.", "Safe rate")
-
-
-def value_slices_figure(
-    truth: DubinsAvoidSet,
-    centre: torch.Tensor,
-    value_of_states,
-    threshold: float,
-    path: Path,
-    headings=(0.0, math.pi / 4, math.pi / 2),
-    resolution: int = 61,
-) -> None:
-    """Learned unsafe set (value at or below ``threshold``) over the ground truth."""
-    from anysafe_trl.evaluation import plot_heading_slices
-
-    plot_heading_slices(
-        truth,
-        centre,
-        headings=headings,
-        learned_value=value_of_states,
-        learned_level=threshold,
-        resolution=resolution,
-        path=path,
-    )
 
 
 def calibrated_sets_figure(
