@@ -19,7 +19,7 @@ def main() -> None:
     """Fit the probe on train-split posteriors and print its scores on the test split."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--run-dir", type=Path, default=Path("runs/dubins-quick"))
-    parser.add_argument("--windows", type=int, default=256)
+    parser.add_argument("--windows", type=int, default=1024)
     args = parser.parse_args()
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")

@@ -82,8 +82,8 @@ def probe_world_model(
     targets: Callable[[torch.Tensor], torch.Tensor] = dubins_probe_targets,
     prior_steps: Sequence[int] = (1, 5, 16),
     observed: int = 16,
-    windows: int = 256,
-    probe_steps: int = 1500,
+    windows: int = 1024,
+    probe_steps: int = 5000,
     seed: int = 0,
 ) -> dict[str, LatentProbeReport]:
     """Train an MLP probe from posterior latents to state targets and score it on held-out data.

@@ -10,6 +10,8 @@ from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
     dubins_position_similarity,
+    nearest_object_distance,
+    object_occupancy_similarity,
     similarity_margin,
 )
 from anysafe_trl.modules.projector_training import (
@@ -31,6 +33,8 @@ __all__ = [
     "NearestPrototype",
     "ProjectorTrainingConfig",
     "dubins_position_similarity",
+    "nearest_object_distance",
+    "object_occupancy_similarity",
     "kmeans_prototypes",
     "labelled_latents",
     "latent_safety_filter",

@@ -9,7 +9,14 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-__all__ = ["CosineMargin", "FailureProjector", "dubins_position_similarity", "similarity_margin"]
+__all__ = [
+    "CosineMargin",
+    "FailureProjector",
+    "dubins_position_similarity",
+    "nearest_object_distance",
+    "object_occupancy_similarity",
+    "similarity_margin",
+]
 
 
 class FailureProjector(nn.Module):
@@ -124,3 +131,69 @@ def dubins_position_similarity(state: torch.Tensor, other: torch.Tensor) -> torc
     """
     distance = (state[..., :2] - other[..., :2]).norm(dim=-1)
     return (1 - distance / 2**0.5).clamp(-1.0, 1.0)
+
+
+def _pairwise_kernel(first: torch.Tensor, second: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    squared = (first.unsqueeze(-2) - second.unsqueeze(-3)).pow(2).sum(-1)
+    return torch.exp(-squared / (4 * bandwidth**2)).sum((-1, -2))
+
+
+def object_occupancy_similarity(
+    state: torch.Tensor, other: torch.Tensor, *, bandwidth: float = 0.05
+) -> torch.Tensor:
+    """Similarity of two scenes of objects: the cosine of their occupancy maps, in ``[-1, 1]``.
+
+    Each scene is a set of object positions (for the Franka sweep task: the objects' pixel
+    centroids divided by the image size). Its occupancy map puts a Gaussian bump of width
+    ``bandwidth`` on every object; the label is ``2 cos(map, map') - 1``: ``1`` for the same
+    arrangement, ``-1`` when no object of one scene is near an object of the other, and in
+    between in proportion to how many objects share a place. It is a positive-definite kernel
+    of the two sets, so cosines of projected latents can fit it, and it rises as soon as any
+    one object comes near where the other scene's objects are (the failure "an object entered
+    that region").
+
+    Args:
+        state: flattened positions ``[..., 2 N]`` (``(x, y)`` per object).
+        other: the same for the other scene, broadcast against ``state``.
+        bandwidth: width of each object's bump, in the positions' units.
+
+    Returns:
+        Similarities of the broadcast batch shape.
+
+    Examples:
+        >>> import torch
+        >>> scene = torch.tensor([0.2, 0.2, 0.8, 0.8])
+        >>> object_occupancy_similarity(scene, scene).item()
+        1.0
+        >>> object_occupancy_similarity(scene, torch.tensor([0.5, 0.2, 0.5, 0.8])).item() < -0.99
+        True
+        >>> one_shared = torch.tensor([0.2, 0.2, 0.5, 0.5])
+        >>> round(object_occupancy_similarity(scene, one_shared).item(), 2)
+        0.0
+    """
+    if state.shape[-1] % 2 or other.shape[-1] % 2:
+        raise ValueError(
+            "object_occupancy_similarity: positions must be flattened (x, y) pairs, got sizes "
+            f"{state.shape[-1]} and {other.shape[-1]}."
+        )
+    first = state.unflatten(-1, (-1, 2))
+    second = other.unflatten(-1, (-1, 2))
+    cross = _pairwise_kernel(first, second, bandwidth)
+    norms = _pairwise_kernel(first, first, bandwidth) * _pairwise_kernel(second, second, bandwidth)
+    return (2 * cross / norms.sqrt() - 1).clamp(-1.0, 1.0)
+
+
+def nearest_object_distance(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """Distance between the closest pair of objects of two scenes (flattened ``[..., 2 N]``).
+
+    The positive-pair rule that goes with :func:`object_occupancy_similarity`: a scene is a
+    failure for a constraint scene when some object is within ``eps`` of one of its objects.
+
+    Examples:
+        >>> import torch
+        >>> nearest_object_distance(torch.tensor([0.0, 0.0, 1.0, 1.0]), torch.tensor([1.0, 1.5]))
+        tensor(0.5000)
+    """
+    first = state.unflatten(-1, (-1, 2))
+    second = other.unflatten(-1, (-1, 2))
+    return (first.unsqueeze(-2) - second.unsqueeze(-3)).norm(dim=-1).flatten(-2).min(-1).values

@@ -86,7 +86,7 @@ class WorldModelStageConfig:
         reconstruction_size=32,
     )
     training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=1200, foreground_weight=20.0
+        steps=1700, foreground_weight=20.0
     )
 
 
