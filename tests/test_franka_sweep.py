@@ -133,10 +133,8 @@ def test_bad_actions_and_options_raise(env):
         env.reset(options={"object_positions": np.zeros((2, 2))})
     with pytest.raises(ValueError, match="render_mode"):
         FrankaSweepEnv(render_mode="human")
-    with pytest.raises(ValueError, match="do not fit apart"):
+    with pytest.raises(ValueError, match="too small for 3 objects"):
         env.constraint_image(TableRegion(0.5, 0.58, 0.0, 0.08))
-    with pytest.raises(ValueError, match="leaves no room"):
-        env.constraint_image(TableRegion(0.5, 0.56, 0.0, 0.06), count=1)
 
 
 def test_scripted_sweeper_brings_an_object_to_its_goal():

@@ -172,6 +172,7 @@ def collect_franka_sweep_dataset(
         "generator": "collect_franka_sweep_dataset",
         "library_version": anysafe_trl.__version__,
         "config": asdict(config),
+        "episodes_per_split": dict(episodes),
         "steps": steps,
         "scripted_fraction": scripted_fraction,
         "seed": seed,

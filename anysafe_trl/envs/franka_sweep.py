@@ -340,6 +340,27 @@ def _brush_quat(yaw: float) -> np.ndarray:
     return quat
 
 
+def _packed_positions(region: TableRegion, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` object centres in distinct cells of a grid over ``region``, apart and inside."""
+    columns = math.ceil(math.sqrt(count))
+    rows = math.ceil(count / columns)
+    width = (region.x_max - region.x_min) / columns
+    height = (region.y_max - region.y_min) / rows
+    # Half the extent of a box turned by up to 0.2 rad.
+    extent = _OBJECT_HALF_SIZE[0] * (math.cos(0.2) + math.sin(0.2))
+    if min(width, height) < 2 * extent:
+        raise ValueError(
+            f"FrankaSweepEnv.constraint_image: {region} is too small for {count} objects "
+            f"({columns} x {rows} cells of at least {2 * extent:.3f} m)."
+        )
+    cells = rng.permutation(columns * rows)[:count]
+    low = np.stack(
+        (region.x_min + (cells % columns) * width, region.y_min + (cells // columns) * height), 1
+    )
+    size = np.array([width, height])
+    return low + extent + rng.uniform(0, 1, (count, 2)) * (size - 2 * extent)
+
+
 class _BrushIK:
     """Damped-least-squares inverse kinematics of the brush site on a scratch ``MjData``."""
 
@@ -544,10 +565,12 @@ class FrankaSweepEnv(gym.Env):
         """An image of the current scene with objects moved inside ``region``.
 
         The env's state is restored afterwards. The brush stays where it is, so the image shows
-        what the camera would see if objects had been swept there.
+        what the camera would see if objects had been swept there. The region is divided into a
+        grid of one cell per object; each object lies in its own cell, fully inside, turned by
+        at most 0.2 rad, so objects never overlap.
 
         Args:
-            region: where the objects are placed (each fully inside).
+            region: where the objects are placed; each cell needs a side of 6 cm at least.
             seed: seed of their positions inside the region.
             count: how many objects to move there (all by default); the others are hidden
                 far off the table.
@@ -563,10 +586,10 @@ class FrankaSweepEnv(gym.Env):
             )
         saved_qpos, saved_qvel = self.data.qpos.copy(), self.data.qvel.copy()
         rng = np.random.default_rng(seed)
-        inside = self._spread(region, rng, count)
+        inside = _packed_positions(region, count, rng)
         hidden = np.array([[5.0 + i, 5.0] for i in range(self.config.num_objects - count)])
         positions = np.concatenate((inside, hidden.reshape(-1, 2)))
-        self._place_objects(positions, rng.uniform(-math.pi, math.pi, len(positions)))
+        self._place_objects(positions, rng.uniform(-0.2, 0.2, len(positions)))
         mujoco.mj_forward(self.model, self.data)
         image = self._render()
         self.data.qpos[:], self.data.qvel[:] = saved_qpos, saved_qvel

@@ -12,6 +12,7 @@ from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
+from recipes.stages import SMOKE_REACH_AVOID
 
 Stage = Literal[
     "collect",
@@ -235,18 +236,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             calibration=CalibrationConfig(alpha=0.1, pairs=50),
             evaluation=EvaluationConfig(constraints=3, grid_resolution=9, rollouts=6),
             filter=FilterStageConfig(
-                training=ReachAvoidTrainingConfig(
-                    updates=20,
-                    batch_size=32,
-                    frames_per_batch=64,
-                    updates_per_batch=10,
-                    random_frames=64,
-                    hidden=(16, 16),
-                    constraint_embed=8,
-                    gamma_anneal_updates=10,
-                    checkpoint_every=10,
-                    log_every=5,
-                ),
+                training=SMOKE_REACH_AVOID,
                 imagined_envs=16,
                 horizon=4,
                 constraint_bank=64,

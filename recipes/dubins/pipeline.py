@@ -64,6 +64,7 @@ from recipes.dubins.report import (
     write_report,
 )
 from recipes.provenance import is_current, record_inputs
+from recipes.stages import collect_dataset, reuse_artefact, run_stages, training_device
 
 
 def dataset_expectations(config: DubinsRecipeConfig) -> dict:
@@ -76,38 +77,21 @@ def dataset_expectations(config: DubinsRecipeConfig) -> dict:
     }
 
 
-def training_device(config: DubinsRecipeConfig) -> torch.device:
-    """The configured device, or CUDA when available and none is configured."""
-    if config.device is not None:
-        return torch.device(config.device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def collect(config: DubinsRecipeConfig) -> Path:
     """Collect the world-model dataset into ``run_dir/dataset``, or check the cached one."""
+
+    def write(target: Path) -> OfflineDataset:
+        return collect_dubins_dataset(
+            target,
+            config.collect.episodes(),
+            config.env,
+            seed=config.collect.seed,
+            num_envs=config.collect.num_envs,
+            progress=config.progress,
+        )
+
     path = config.run_dir / "dataset"
-    if path.exists() and not config.redo:
-        OfflineDataset.load(path, expect=dataset_expectations(config))
-        print(f"[collect] reusing {path}")
-        return path
-    # A redo writes beside the old dataset and swaps only once the new one is complete.
-    target = path.with_name(path.name + ".redo") if path.exists() else path
-    shutil.rmtree(target, ignore_errors=True)
-    start = time.perf_counter()
-    dataset = collect_dubins_dataset(
-        target,
-        config.collect.episodes(),
-        config.env,
-        seed=config.collect.seed,
-        num_envs=config.collect.num_envs,
-        progress=config.progress,
-    )
-    if target != path:
-        shutil.rmtree(path)
-        target.rename(path)
-    rows = {name: dataset[name].shape[0] for name in dataset.split_names}
-    print(f"[collect] wrote {path} in {time.perf_counter() - start:.1f} s: rows per split {rows}")
-    return path
+    return collect_dataset(path, write, dataset_expectations(config), redo=config.redo)
 
 
 def truth_radii(config: DubinsRecipeConfig) -> list[float]:
@@ -155,7 +139,7 @@ def world_model(config: DubinsRecipeConfig) -> Path:
         config.world_model.training,
         path,
         recording=config.run_dir / "world_model.rrd",
-        device=training_device(config),
+        device=training_device(config.device),
         progress=config.progress,
     )
     print(f"[world_model] {path} ready after {time.perf_counter() - start:.1f} s")
@@ -169,21 +153,11 @@ def _latent_rows(config: DubinsRecipeConfig, *splits: str) -> list:
     return [labelled_latents(model, dataset[split]) for split in splits]
 
 
-def _reuse(stage: str, path: Path, inputs: list[Path], settings, config) -> bool:
-    """Whether a stage may reuse its artefact; says why it does not when one exists."""
-    if not config.redo and is_current(path, inputs, settings):
-        print(f"[{stage}] reusing {path}")
-        return True
-    if path.exists() and not config.redo:
-        print(f"[{stage}] {path} was made from other inputs or settings: remaking it")
-    return False
-
-
 def projector(config: DubinsRecipeConfig) -> Path:
     """Train the failure projector into ``run_dir/projector.pt`` on train-split latents."""
     path = config.run_dir / "projector.pt"
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
-    if _reuse("projector", path, inputs, asdict(config.projector), config):
+    if reuse_artefact("projector", path, inputs, asdict(config.projector), redo=config.redo):
         return path
     path.unlink(missing_ok=True)
     train_rows, test_rows = _latent_rows(config, "train", "test")
@@ -210,7 +184,7 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
     }
     inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
-    if _reuse("calibrate", path, inputs, asdict(config.calibration), config):
+    if reuse_artefact("calibrate", path, inputs, asdict(config.calibration), redo=config.redo):
         return path
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
@@ -410,7 +384,7 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
         *(filter_path(config, variant) for variant in config.filter.selected()),
     ]
     settings = {"evaluation": asdict(config.evaluation), "variants": config.filter.selected()}
-    if _reuse("evaluate", path, inputs, settings, config):
+    if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
         return path
     start = time.perf_counter()
     torch.manual_seed(config.evaluation.seed)
@@ -543,15 +517,5 @@ STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
 
 
 def run(config: DubinsRecipeConfig) -> dict[str, Path]:
-    """Run the selected stages in pipeline order.
-
-    Args:
-        config: the recipe configuration.
-
-    Returns:
-        The artefact path of each stage that ran.
-    """
-    unknown = set(config.stages) - set(STAGES)
-    if unknown:
-        raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(STAGES)}.")
-    return {name: stage(config) for name, stage in STAGES.items() if name in config.stages}
+    """Run the selected stages in pipeline order; returns each stage's artefact path."""
+    return run_stages(STAGES, config)

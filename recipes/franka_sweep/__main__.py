@@ -1,0 +1,18 @@
+"""The Franka sweep recipe: ``python -m recipes.franka_sweep [smoke|quick|paper] [--options]``.
+
+Without a preset name the ``quick`` preset runs; options after the preset override its fields
+(``python -m recipes.franka_sweep quick --help`` lists them).
+"""
+
+from recipes.cli import run_recipe
+from recipes.franka_sweep.config import PRESETS
+from recipes.franka_sweep.pipeline import run
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse a preset and its overrides, then run the recipe."""
+    run_recipe(PRESETS, run, __doc__, argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,247 @@
+"""Configuration and presets of the Franka sweep recipe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
+
+from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, TableRegion
+from anysafe_trl.modules import ProjectorTrainingConfig
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
+from recipes.stages import SMOKE_REACH_AVOID
+
+Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
+
+
+@dataclass(frozen=True)
+class SweepCollectConfig:
+    """World-model dataset: episodes per split and how they are generated.
+
+    Args:
+        train_episodes: episodes to train the world model and the projector on.
+        val_episodes: held-out episodes for validation.
+        calibration_episodes: held-out episodes whose images calibrate the thresholds.
+        test_episodes: held-out episodes for final measurements.
+        steps: actions per episode.
+        scripted_fraction: share of scripted sweeps (the rest: random actions); the paper's
+            300 teleoperated and 1000 random trajectories are 0.23.
+        seed: seed of the collection.
+    """
+
+    train_episodes: int = 300
+    val_episodes: int = 30
+    calibration_episodes: int = 100
+    test_episodes: int = 30
+    steps: int = 40
+    scripted_fraction: float = 0.25
+    seed: int = 0
+
+    def episodes(self) -> dict[str, int]:
+        """Episodes per split, in the order the splits are collected."""
+        return {
+            "train": self.train_episodes,
+            "val": self.val_episodes,
+            "calibration": self.calibration_episodes,
+            "test": self.test_episodes,
+        }
+
+
+@dataclass(frozen=True)
+class SweepWorldModelConfig:
+    """The world model and its training.
+
+    Args:
+        model: sizes of the RSSM; image size, proprioception (brush pose) and action sizes are
+            replaced by the env's.
+        training: its optimisation.
+    """
+
+    model: RSSMConfig = RSSMConfig(
+        stoch_dim=32, deter_dim=256, hidden_dim=256, channels=16, reconstruction_size=64
+    )
+    training: WorldModelTrainingConfig = WorldModelTrainingConfig(
+        steps=1500, foreground_weight=20.0
+    )
+
+
+@dataclass(frozen=True)
+class SweepLabelConfig:
+    """How two images' object arrangements are compared (from the objects' pixel centroids).
+
+    Positions are pixel centroids divided by the image size, so the numbers do not depend on
+    the resolution.
+
+    Args:
+        bandwidth: width of each object's bump in
+            :func:`~anysafe_trl.modules.object_occupancy_similarity`, the projector's label.
+    """
+
+    bandwidth: float = 0.05
+
+
+@dataclass(frozen=True)
+class SweepCalibrationConfig:
+    """Conformal calibration of the thresholds.
+
+    Args:
+        alphas: miscoverage levels, one threshold each (the paper: 0.1 and 0.01).
+        eps: a pair is similar (a failure) when some object of one image is within ``eps`` of
+            an object of the other (normalised pixel units; 0.05 is 3.2 pixels at 64 x 64).
+        pairs: similar pairs drawn from the calibration split.
+    """
+
+    alphas: tuple[float, ...] = (0.1, 0.01)
+    eps: float = 0.05
+    pairs: int = 4000
+
+
+# The fixed filters' regions (LatentSafe's three), along the table's far edge, and a region
+# between the second and the third (the paper's o^2.5), touching neither, that none of them was
+# trained for.
+FIXED_REGIONS: tuple[TableRegion, ...] = (
+    TableRegion(0.55, 0.69, -0.30, -0.18),
+    TableRegion(0.55, 0.69, -0.06, 0.06),
+    TableRegion(0.55, 0.69, 0.18, 0.30),
+)
+BETWEEN_REGION = TableRegion(0.55, 0.69, 0.06, 0.18)
+
+
+@dataclass(frozen=True)
+class SweepFilterConfig:
+    """Training of the safety filters in imagination.
+
+    Args:
+        training: networks and reach-avoid DDPG settings (AnySafe and each fixed filter).
+        imagined_envs: imagined rollouts stepped as one batch.
+        horizon: imagination horizon (the public code's Franka horizon: 10).
+        constraint_bank: training images whose single-image latents are the constraints.
+        single_image_starts: start latents encoded from single images, added to the posterior
+            latents of the training episodes.
+        fixed: also train the three fixed filters (one failure classifier and filter per
+            region of ``FIXED_REGIONS``), the LatentSafe baseline.
+        classifier_steps: Adam steps of each fixed filter's failure classifier.
+    """
+
+    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000)
+    imagined_envs: int = 256
+    horizon: int = 10
+    constraint_bank: int = 4096
+    single_image_starts: int = 8192
+    fixed: bool = True
+    classifier_steps: int = 2000
+
+
+@dataclass(frozen=True)
+class SweepEvaluationConfig:
+    """Replayed sweeps on the real env, filtered by each trained filter.
+
+    Args:
+        sweeps: constraint regions, each with a start and a recorded task sweep toward it.
+        steps: steps of each sweep.
+        region_size: side of each random square constraint region (metres).
+        clearance: objects start at least this far from the region.
+        switch_margin: margin above ``delta`` before the filter trusts the task action.
+        seed: seed of regions, starts and constraint images.
+    """
+
+    sweeps: int = 30
+    steps: int = 40
+    region_size: float = 0.14
+    clearance: float = 0.06
+    switch_margin: float = 0.1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class FrankaSweepRecipeConfig:
+    """The whole Franka sweep recipe.
+
+    Args:
+        run_dir: folder holding every stage's artefact; a stage whose artefact exists is
+            skipped unless ``redo`` is set.
+        env: the env's settings.
+        collect: the dataset stage.
+        world_model: the world-model stage.
+        labels: the similarity labels of the projector and of calibration.
+        projector: the failure projector's training.
+        calibration: the calibration stage.
+        filter: the safety filters' training.
+        evaluation: the replayed sweeps.
+        stages: stages to run, in pipeline order.
+        redo: recompute the selected stages even when their artefacts exist.
+        device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
+            available.
+        progress: show progress bars.
+    """
+
+    run_dir: Path = Path("runs/franka-sweep-quick")
+    env: FrankaSweepConfig = FrankaSweepConfig()
+    collect: SweepCollectConfig = SweepCollectConfig()
+    world_model: SweepWorldModelConfig = SweepWorldModelConfig()
+    labels: SweepLabelConfig = SweepLabelConfig()
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig()
+    calibration: SweepCalibrationConfig = SweepCalibrationConfig()
+    filter: SweepFilterConfig = SweepFilterConfig()
+    evaluation: SweepEvaluationConfig = SweepEvaluationConfig()
+    stages: tuple[Stage, ...] = get_args(Stage)
+    redo: bool = False
+    device: str | None = None
+    progress: bool = True
+
+
+PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
+    "smoke": (
+        "CI check of every stage in a few minutes; its numbers mean nothing.",
+        FrankaSweepRecipeConfig(
+            run_dir=Path("runs/franka-sweep-smoke"),
+            # Objects anywhere on the far table, so that few episodes reach every fixed region.
+            env=FrankaSweepConfig(num_objects=3, object_area=TableRegion(0.45, 0.69, -0.3, 0.3)),
+            collect=SweepCollectConfig(
+                train_episodes=16, val_episodes=2, calibration_episodes=4, test_episodes=2, steps=8
+            ),
+            world_model=SweepWorldModelConfig(
+                model=RSSMConfig(
+                    stoch_dim=8, deter_dim=32, hidden_dim=32, channels=4, reconstruction_size=32
+                ),
+                training=WorldModelTrainingConfig(
+                    steps=4, batch_size=4, slice_len=8, checkpoint_every=2, image_every=2
+                ),
+            ),
+            projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
+            calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.2, pairs=50),
+            filter=SweepFilterConfig(
+                training=SMOKE_REACH_AVOID,
+                imagined_envs=16,
+                horizon=4,
+                constraint_bank=32,
+                single_image_starts=32,
+                classifier_steps=20,
+            ),
+            evaluation=SweepEvaluationConfig(sweeps=2, steps=30),
+        ),
+    ),
+    "quick": ("The default: a full run on a 2-core CPU.", FrankaSweepRecipeConfig()),
+    "paper": (
+        "The paper's data scale (300 scripted + 1000 random episodes), 128 x 128, for a GPU.",
+        FrankaSweepRecipeConfig(
+            run_dir=Path("runs/franka-sweep-paper"),
+            env=FrankaSweepConfig(image_size=128),
+            collect=SweepCollectConfig(
+                train_episodes=1300,
+                val_episodes=100,
+                calibration_episodes=400,
+                test_episodes=100,
+                steps=60,
+                scripted_fraction=300 / 1300,
+            ),
+            world_model=SweepWorldModelConfig(
+                model=RSSMConfig(stoch_dim=32, deter_dim=512, hidden_dim=512, channels=32),
+                training=WorldModelTrainingConfig(
+                    steps=10_000, batch_size=16, slice_len=32, lr=1e-4, foreground_weight=20.0
+                ),
+            ),
+        ),
+    ),
+}

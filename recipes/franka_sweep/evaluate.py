@@ -1,0 +1,230 @@
+"""Replayed sweeps: the paper's Franka protocol, measured exactly on the simulated task.
+
+Each evaluation sweep has a constraint region, a start (objects clear of the region) and the
+scripted sweeper's actions toward the region's centre, recorded unfiltered: sweeps whose
+unfiltered replay never brings an object into the region are redrawn, so every kept sweep
+would fail without a filter. The constraint image shows the start scene with the objects moved
+into the region. The recorded actions are then replayed, from the same start, through each
+filter on the real env (torchrl ``GymEnv``, latents tracked from the rendered images).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
+
+from anysafe_trl.data.franka_sweep import SWEEP_GOAL_AREA
+from anysafe_trl.envs import FRANKA_SWEEP_ID
+from anysafe_trl.envs.franka_sweep import FrankaSweepEnv, TableRegion
+from anysafe_trl.envs.sweeping import sweep_toward
+from anysafe_trl.transforms import LatentTracker
+from anysafe_trl.world_models import RSSMWorldModel
+from recipes.franka_sweep.config import FrankaSweepRecipeConfig
+
+
+@dataclass
+class PlannedSweep:
+    """One evaluation sweep.
+
+    Args:
+        region: the constraint region.
+        reset: ``seed`` and ``options`` of the env reset that starts it.
+        actions: the recorded task actions ``[T, 3]``.
+        constraint: ``"pixels"`` ``[3, H, W]`` and ``"proprio"`` of the constraint image.
+    """
+
+    region: TableRegion
+    reset: dict
+    actions: np.ndarray
+    constraint: TensorDict
+
+
+def random_region(rng: np.random.Generator, size: float) -> TableRegion:
+    """A ``size`` square whose centre is uniform in the sweeps' goal area."""
+    half = size / 2
+    x, y = rng.uniform(
+        (SWEEP_GOAL_AREA.x_min + half, SWEEP_GOAL_AREA.y_min + half),
+        (SWEEP_GOAL_AREA.x_max - half, SWEEP_GOAL_AREA.y_max - half),
+    )
+    return TableRegion(x - half, x + half, y - half, y + half)
+
+
+def clear_start(
+    env: FrankaSweepEnv, region: TableRegion, clearance: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Object positions in the env's object area, apart, and ``clearance`` away from ``region``."""
+    area, count = env.config.object_area, env.config.num_objects
+    for _ in range(10_000):
+        points = area.sample(rng, count, margin=0.04)
+        apart = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(count)
+        if apart.min() > 0.075 and region.distance(points).min() > clearance:
+            return points
+    raise RuntimeError(f"clear_start: no start keeps {count} objects {clearance} m from {region}.")
+
+
+def plan_sweeps(config: FrankaSweepRecipeConfig) -> tuple[list[PlannedSweep], int]:
+    """The evaluation sweeps, and how many draws it took (sweeps that miss are redrawn)."""
+    settings = config.evaluation
+    rng = np.random.default_rng(settings.seed)
+    env = FrankaSweepEnv(config.env)
+    planned, draws = [], 0
+    try:
+        while len(planned) < settings.sweeps:
+            draws += 1
+            if draws > 50 * settings.sweeps:
+                raise RuntimeError(
+                    f"plan_sweeps: only {len(planned)} of {draws} drawn sweeps reach their region."
+                )
+            region = random_region(rng, settings.region_size)
+            options = {
+                "object_positions": clear_start(env, region, settings.clearance, rng),
+                "brush_pose": np.array([*env.config.start_area.sample(rng, 1)[0], 0.0]),
+            }
+            reset = {"seed": int(rng.integers(2**31)), "options": options}
+            obs, _ = env.reset(**reset)
+            actions, entered = [], False
+            for _ in range(settings.steps):
+                action = sweep_toward(
+                    torch.from_numpy(obs["proprio"]).double(),
+                    torch.from_numpy(obs["object_positions"]).double(),
+                    torch.from_numpy(region.centre),
+                    env.config.step_size,
+                ).numpy()
+                obs, *_ = env.step(action)
+                actions.append(action)
+                entered |= bool(region.contains(obs["object_positions"]).any())
+            if not entered:
+                continue
+            obs, _ = env.reset(**reset)
+            image = env.constraint_image(region, seed=int(rng.integers(2**31)))
+            constraint = TensorDict(
+                pixels=torch.from_numpy(image).permute(2, 0, 1).contiguous(),
+                proprio=torch.from_numpy(obs["proprio"]),
+            )
+            planned.append(PlannedSweep(region, reset, np.stack(actions), constraint))
+    finally:
+        env.close()
+    return planned, draws
+
+
+class ReplayActions(TensorDictModuleBase):
+    """A task policy that replays recorded actions, indexed by the env's ``"step_count"``.
+
+    Args:
+        actions: ``[T, action_dim]``; steps past ``T`` repeat the last one.
+    """
+
+    def __init__(self, actions: torch.Tensor) -> None:
+        super().__init__()
+        self.actions = actions
+        self.in_keys, self.out_keys = ["step_count"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the recorded action of the current step."""
+        step = tensordict["step_count"].squeeze(-1).clamp(max=len(self.actions) - 1)
+        return tensordict.set("action", self.actions[step])
+
+
+def sweep_env(config: FrankaSweepRecipeConfig, world_model: RSSMWorldModel) -> TransformedEnv:
+    """The real env as the filter sees it: channels-first pixels, a step counter, latents."""
+    base = GymEnv(FRANKA_SWEEP_ID, config=config.env)
+    return TransformedEnv(
+        base,
+        Compose(
+            PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
+            StepCounter(),
+            LatentTracker(world_model),
+        ),
+    )
+
+
+def replay(
+    env: TransformedEnv, sweep: PlannedSweep, policy: TensorDictModuleBase, steps: int
+) -> tuple[dict, TensorDictBase]:
+    """Replay one sweep through ``policy`` from its start: per-step measurements, rollout."""
+    start = env.reset(seed=sweep.reset["seed"], options=sweep.reset["options"])
+    with torch.no_grad():
+        rollout = env.rollout(
+            steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
+        )
+    positions = rollout["next", "object_positions"].numpy()
+    distances = sweep.region.distance(positions).min(-1)
+    filtered = rollout.get("filtered", torch.zeros(steps, 1, dtype=torch.bool)).squeeze(-1)
+    measurements = {
+        "entered": bool(sweep.region.contains(positions).any()),
+        "min_distance": float(distances.min()),
+        "distances": distances.tolist(),
+        "filtered": filtered.tolist(),
+    }
+    return measurements, rollout
+
+
+def summarise(replays: list[dict]) -> dict:
+    """Success rate, distances and interventions over the replays of one filter."""
+    filtered = np.array([r["filtered"] for r in replays], dtype=bool)
+    first = [int(np.argmax(row)) for row in filtered if row.any()]
+    return {
+        "success_rate": float(np.mean([not r["entered"] for r in replays])),
+        "mean_min_distance": float(np.mean([r["min_distance"] for r in replays])),
+        "min_distances": [r["min_distance"] for r in replays],
+        "intervention_rate": float(filtered.mean()),
+        "sweeps_with_intervention": float(filtered.any(-1).mean()),
+        "median_first_intervention": float(np.median(first)) if first else None,
+    }
+
+
+def edge_sweep(config: FrankaSweepRecipeConfig) -> tuple[dict, np.ndarray]:
+    """Reset and actions of a sweep pushing one object along the far edge, through every region.
+
+    The first object starts at the edge's low-y end with the brush behind it, turned to push
+    along +y; the others are parked near the robot, out of every region.
+    """
+    count = config.env.num_objects
+    parked = [(0.4, y) for y in np.linspace(-0.2, 0.2, count - 1)]
+    options = {
+        "object_positions": np.array([(0.62, -0.24), *parked]),
+        "brush_pose": np.array([0.62, -0.30, np.pi / 2]),
+    }
+    actions = np.tile([0.0, 1.0, 0.0], (28, 1))
+    return {"seed": config.evaluation.seed, "options": options}, actions
+
+
+def edge_sweep_latents(
+    config: FrankaSweepRecipeConfig, env: TransformedEnv, regions: dict[str, TableRegion]
+) -> dict:
+    """Tracked latents along :func:`edge_sweep`, constraint images, where the object was.
+
+    Returns:
+        ``"latents"`` ``[T, latent_dim]``, ``"constraints"`` (name -> ``"pixels"`` and
+        ``"proprio"`` of the start scene with the objects in that region), ``"object_y"`` and,
+        per region, ``"inside"`` flags of the pushed object.
+    """
+    reset, actions = edge_sweep(config)
+    start = env.reset(**reset)
+    with torch.no_grad():
+        rollout = env.rollout(
+            len(actions),
+            ReplayActions(torch.from_numpy(actions).float()),
+            auto_reset=False,
+            tensordict=start,
+            break_when_any_done=False,
+        )
+    pushed = rollout["next", "object_positions"][:, 0].numpy()
+    plain = FrankaSweepEnv(config.env)
+    obs, _ = plain.reset(**reset)
+    constraints = {}
+    for name, region in regions.items():
+        pixels = torch.from_numpy(plain.constraint_image(region, seed=0)).permute(2, 0, 1)
+        constraints[name] = TensorDict(pixels=pixels, proprio=torch.from_numpy(obs["proprio"]))
+    plain.close()
+    return {
+        "latents": rollout["next", "latent"],
+        "constraints": constraints,
+        "object_y": pushed[:, 1].tolist(),
+        "inside": {name: region.contains(pushed).tolist() for name, region in regions.items()},
+    }

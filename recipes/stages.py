@@ -1,0 +1,92 @@
+"""Pieces every recipe's stages share: caching decisions, the device, running stages."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from recipes.provenance import is_current
+
+# Reach-avoid training of the smoke presets: every code path, in seconds.
+SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(
+    updates=20,
+    batch_size=32,
+    frames_per_batch=64,
+    updates_per_batch=10,
+    random_frames=64,
+    hidden=(16, 16),
+    constraint_embed=8,
+    gamma_anneal_updates=10,
+    checkpoint_every=10,
+    log_every=5,
+)
+
+
+def reuse_artefact(
+    stage: str, artefact: Path, inputs: Sequence[Path], settings: Any, *, redo: bool
+) -> bool:
+    """Whether a stage may reuse its artefact; prints why it does not when one exists."""
+    if not redo and is_current(artefact, inputs, settings):
+        print(f"[{stage}] reusing {artefact}")
+        return True
+    if artefact.exists() and not redo:
+        print(f"[{stage}] {artefact} was made from other inputs or settings: remaking it")
+    return False
+
+
+def training_device(device: str | None) -> torch.device:
+    """``device``, or CUDA when available and ``device`` is ``None``."""
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict[str, Path]:
+    """Run the stages named in ``config.stages``, in the order of ``stages``.
+
+    Args:
+        stages: every stage of a recipe, in pipeline order.
+        config: the recipe configuration (with a ``stages`` field).
+
+    Returns:
+        The artefact path of each stage that ran.
+    """
+    unknown = set(config.stages) - set(stages)
+    if unknown:
+        raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(stages)}.")
+    return {name: stage(config) for name, stage in stages.items() if name in config.stages}
+
+
+def collect_dataset(
+    path: Path,
+    write: Callable[[Path], OfflineDataset],
+    expect: Mapping[str, Any],
+    *,
+    redo: bool,
+) -> Path:
+    """Reuse the dataset at ``path`` if it matches ``expect``, or collect it with ``write``.
+
+    A redo writes beside the old dataset and swaps only once the new one is complete, so an
+    interrupted redo loses nothing.
+    """
+    if path.exists() and not redo:
+        OfflineDataset.load(path, expect=expect)
+        print(f"[collect] reusing {path}")
+        return path
+    target = path.with_name(path.name + ".redo") if path.exists() else path
+    shutil.rmtree(target, ignore_errors=True)
+    start = time.perf_counter()
+    dataset = write(target)
+    if target != path:
+        shutil.rmtree(path)
+        target.rename(path)
+    rows = {name: dataset[name].shape[0] for name in dataset.split_names}
+    print(f"[collect] wrote {path} in {time.perf_counter() - start:.1f} s: rows per split {rows}")
+    return path

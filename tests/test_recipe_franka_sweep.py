@@ -1,0 +1,101 @@
+import dataclasses
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from PIL import Image
+
+from anysafe_trl.calibration import CalibrationResult
+from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.modules import load_projector
+from anysafe_trl.world_models import load_world_model
+from recipes.franka_sweep import PRESETS, run
+from recipes.franka_sweep.pipeline import latent_rows
+
+
+def smoke(tmp_path, **changes):
+    return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
+
+
+def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys):
+    config = smoke(tmp_path)
+    paths = run(config)
+    dataset = OfflineDataset.load(paths["collect"])
+    assert dataset.metadata["episodes_per_split"] == config.collect.episodes()
+    train = dataset["train"]
+    assert train["pixels"].shape[1:] == (3, 64, 64)
+    assert train["scripted"].any() and not train["scripted"].all()
+    model = load_world_model(paths["world_model"])
+    assert (model.config.proprio_dim, model.config.action_dim) == (3, 3)
+    projector = load_projector(paths["projector"])
+    [rows] = latent_rows(config, "test")
+    assert rows["state"].shape[-1] == 2 * config.env.num_objects
+    assert rows["state"].min() >= 0 and rows["state"].max() <= 1
+    assert projector(rows["latent"][:2]).shape == (2, 32)
+    result = CalibrationResult.load(paths["calibrate"])
+    assert (result.alpha, result.eps) == (0.1, 0.2)
+    assert sorted(p.name for p in paths["filter"].glob("*.pt")) == [
+        "anysafe.pt",
+        "fixed0.pt",
+        "fixed1.pt",
+        "fixed2.pt",
+    ]
+    metrics = json.loads(paths["evaluate"].read_text())
+    assert metrics["sweeps"] == 2
+    assert set(metrics["filters"]) == {"unfiltered", "anysafe_alpha0.1", "fixed_nearest_region"}
+    # Every kept sweep brings an object into its region when nothing filters it.
+    assert metrics["filters"]["unfiltered"]["success_rate"] == 0.0
+    assert metrics["filters"]["unfiltered"]["intervention_rate"] == 0.0
+    report = paths["report"].read_text()
+    assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report
+    for figure in ("distances.png", "between_regions.png"):
+        assert Image.open(tmp_path / figure).size[0] > 100
+    assert (tmp_path / "rollouts.rrd").stat().st_size > 0
+    cached = [name for name in paths if name != "report"]
+    written = {name: paths[name].stat().st_mtime_ns for name in cached}
+    capsys.readouterr()
+    again = run(config)
+    assert {name: again[name].stat().st_mtime_ns for name in cached} == written
+    # dataset, projector, calibration, four filters, metrics
+    assert capsys.readouterr().out.count("reusing") == 8
+
+
+def test_cached_dataset_of_another_env_is_refused(tmp_path):
+    run(smoke(tmp_path, stages=("collect",)))
+    other = smoke(
+        tmp_path,
+        stages=("collect",),
+        env=dataclasses.replace(PRESETS["smoke"][1].env, num_objects=4),
+    )
+    with pytest.raises(DatasetError, match="config"):
+        run(other)
+
+
+def test_command_line_runs_the_collect_stage(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "recipes.franka_sweep",
+            "smoke",
+            "--run-dir",
+            str(tmp_path),
+            "--stages",
+            "collect",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "[collect] wrote" in result.stdout
+    assert torch.equal(
+        OfflineDataset.load(tmp_path / "dataset")["train"]["is_init"].sum(), torch.tensor(16)
+    )
+
+
+def test_presets_scale_up():
+    sizes = [PRESETS[name][1].collect.train_episodes for name in ("smoke", "quick", "paper")]
+    assert sizes == sorted(sizes) and len(set(sizes)) == 3
