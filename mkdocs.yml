@@ -11,12 +11,14 @@ theme:
 
 nav:
   - Home: index.md
+  - Concepts: concepts.md
   - Guides:
       - World models and imagination: world_models.md
       - Safety filters: filters.md
       - Use the components in your own TorchRL script: guide_own_env.md
   - Benchmarks:
       - Dubins car: dubins.md
+      - Franka sweep: franka_sweep.md
   - API reference:
       - anysafe_trl.envs: api/envs.md
       - anysafe_trl.data: api/data.md

@@ -23,13 +23,16 @@ from anysafe_trl.modules import (
     train_projector,
 )
 from anysafe_trl.world_models import load_world_model
+from recipes.dubins import DubinsRecipeConfig
 
 
 def main() -> None:
     """Train the projectors and print pair correlations on the test split."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--run-dir", type=Path, default=Path("runs/dubins-quick"))
-    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument(
+        "--steps", type=int, default=DubinsRecipeConfig().projector.steps, help="the recipe's"
+    )
     args = parser.parse_args()
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")

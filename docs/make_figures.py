@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from anysafe_trl.envs import DubinsCarEnv  # noqa: E402
+from anysafe_trl.envs.franka_sweep import FrankaSweepEnv, TableRegion  # noqa: E402
 from anysafe_trl.evaluation import DubinsAvoidSet, plot_heading_slices  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
@@ -36,7 +37,31 @@ def dubins_ground_truth() -> None:
     plot_heading_slices(truth, (0.2, -0.1), path=ASSETS / "dubins_ground_truth.png")
 
 
+def franka_sweep_scene() -> None:
+    """The Franka sweep scene at 224 and 64 pixels, and a constraint image of one region."""
+    env = FrankaSweepEnv(image_size=224)
+    obs, _ = env.reset(seed=0)
+    small = FrankaSweepEnv(image_size=64)
+    small_obs, _ = small.reset(seed=0)
+    panels = [
+        ("224 px", obs["pixels"]),
+        ("64 px (the default)", small_obs["pixels"]),
+        ("constraint image, 224 px", env.constraint_image(TableRegion(0.55, 0.69, 0.18, 0.30))),
+    ]
+    figure, axes = plt.subplots(1, 3, figsize=(9, 3.3))
+    for axis, (title, image) in zip(axes, panels, strict=True):
+        axis.imshow(image)
+        axis.set_title(title, fontsize=9)
+        axis.set_xticks([])
+        axis.set_yticks([])
+    figure.tight_layout()
+    figure.savefig(ASSETS / "franka_sweep_scene.png", dpi=90)
+    env.close()
+    small.close()
+
+
 if __name__ == "__main__":
     ASSETS.mkdir(exist_ok=True)
     dubins_frames()
     dubins_ground_truth()
+    franka_sweep_scene()

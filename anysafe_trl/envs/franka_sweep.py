@@ -239,6 +239,14 @@ def _build_model(config: FrankaSweepConfig) -> mujoco.MjModel:
     for body in spec.bodies:
         if body.name.startswith("panda0_"):
             body.gravcomp = 1.0
+    # The fingers' 26 collision primitives cost 90% of a frame and sit above the brush head,
+    # out of reach of the boxes: drop them, and draw the fingers' light meshes instead.
+    for finger in ("panda0_leftfinger", "panda0_rightfinger"):
+        for geom in list(spec.body(finger).geoms):
+            if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+                geom.group = _GEOM_GROUP
+            else:
+                spec.delete(geom)
     world = spec.worldbody
     world.add_light(
         pos=[0.5, 0.0, 2.0],

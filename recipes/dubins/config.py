@@ -157,7 +157,7 @@ class FilterStageConfig:
             latents of the training episodes (states the filter is queried at from one image).
     """
 
-    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig()
+    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=24_000)
     variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
     imagined_envs: int = 256
     horizon: int = 16
@@ -200,7 +200,7 @@ class DubinsRecipeConfig:
     collect: CollectConfig = CollectConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     world_model: WorldModelStageConfig = WorldModelStageConfig()
-    projector: ProjectorTrainingConfig = ProjectorTrainingConfig()
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=6000)
     calibration: CalibrationConfig = CalibrationConfig()
     filter: FilterStageConfig = FilterStageConfig()
     evaluation: EvaluationConfig = EvaluationConfig()

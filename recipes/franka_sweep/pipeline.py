@@ -234,12 +234,17 @@ def constraint_rows(config: FrankaSweepRecipeConfig, dataset) -> torch.Tensor:
     return chosen[: config.filter.constraint_bank].sort().values
 
 
-def region_classifier(config: FrankaSweepRecipeConfig, model: RSSMWorldModel, dataset, region):
-    """A fixed filter's failure classifier: is any object inside ``region``?"""
-    rows = labelled_latents(model, dataset["train"], label_key="object_positions")
-    rows["failure"] = torch.from_numpy(region.contains(rows["object_positions"].numpy()).any(-1))
+def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region):
+    """A fixed filter's failure classifier: is any object inside ``region``?
+
+    Args:
+        config: the recipe configuration.
+        rows: training latents with their ``"object_positions"``.
+        region: the filter's region.
+    """
+    failure = torch.from_numpy(region.contains(rows["object_positions"].numpy()).any(-1))
     return train_failure_classifier(
-        rows,
+        rows.set("failure", failure),
         steps=config.filter.classifier_steps,
         seed=config.filter.training.seed,
         progress=config.progress,
@@ -277,12 +282,15 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     )
     bank = encode_rows(model, train[constraint_rows(config, dataset)])["latent"]
     delta = CalibrationResult.load(calibration_path(config, config.calibration.alphas[0])).delta
+    classifier_rows = None
     for name in todo:
         if name == "anysafe":
             margin, constraints, threshold = CosineMargin(load_projector(inputs[1])), bank, delta
         else:
             region = FIXED_REGIONS[int(name.removeprefix("fixed"))]
-            margin = region_classifier(config, model, dataset, region)
+            if classifier_rows is None:
+                classifier_rows = labelled_latents(model, train, label_key="object_positions")
+            margin = region_classifier(config, classifier_rows, region)
             # One constant constraint: the classifier ignores it, the networks always see it.
             constraints, threshold = bank[:1], 0.0
         env = TransformedEnv(
