@@ -88,7 +88,9 @@ def test_a_collector_records_the_executed_action():
         threshold=0.0,
         constraint=torch.zeros(1),
     )
-    collector = Collector(env, shield, frames_per_batch=6, total_frames=6)
+    collector = Collector(
+        env, shield, frames_per_batch=6, total_frames=6, auto_register_policy_transforms=False
+    )
     batch = next(iter(collector))
     collector.shutdown()
     assert (batch["action"] == -1.0).all() and (batch["task_action"] == 0.5).all()
@@ -126,7 +128,7 @@ def test_latent_tracker_restarts_only_the_episodes_that_reset(model):
     td = env.step(td.set("action", torch.ones(2, 1)))["next"]
     before = td["latent"].clone()
     td["_reset"] = torch.tensor([[True], [False]])
-    after = env.reset(td)
+    after = env.reset(td, set_state=False)
     torch.testing.assert_close(after["latent"][1], before[1])
     single = model.encode_single(after.select("pixels", "proprio")[:1])["latent"]
     torch.testing.assert_close(after["latent"][:1], single)
