@@ -80,6 +80,7 @@ def probe_world_model(
     train_split: str = "train",
     test_split: str = "test",
     targets: Callable[[torch.Tensor], torch.Tensor] = dubins_probe_targets,
+    target_key: str = "state",
     prior_steps: Sequence[int] = (1, 5, 16),
     observed: int = 16,
     windows: int = 1024,
@@ -99,10 +100,11 @@ def probe_world_model(
 
     Args:
         model: the world model.
-        dataset: the offline dataset (its rows need ``"state"``).
+        dataset: the offline dataset (its rows need ``target_key``).
         train_split: split the probe is fit on.
         test_split: split the probe is scored on.
-        targets: maps ``"state"`` to probe targets whose first two entries are the position.
+        targets: maps ``target_key`` to probe targets whose first two entries are the position.
+        target_key: the dataset entry the targets are computed from.
         prior_steps: imagination horizons to score.
         observed: rows observed before imagining.
         windows: windows sampled per split.
@@ -123,13 +125,13 @@ def probe_world_model(
         model, dataset[train_split], observed, 0, windows, seed
     )
     inputs = train_latents.flatten(0, 1)
-    outputs = targets(train_windows["state"][:, :observed]).flatten(0, 1)
+    outputs = targets(train_windows[target_key][:, :observed]).flatten(0, 1)
     probe = _fit_probe(inputs, outputs, probe_steps, seed)
 
     test_windows, test_latents, priors = _windows(
         model, dataset[test_split], observed, horizon, windows, seed + 1
     )
-    test_targets = targets(test_windows["state"])
+    test_targets = targets(test_windows[target_key])
     reports = {
         "posterior": _score(
             probe, test_latents.flatten(0, 1), test_targets[:, :observed].flatten(0, 1)
