@@ -9,9 +9,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 
+from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.world_models import RSSMWorldModel
 from recipes.provenance import is_current
 
 # Reach-avoid training of the smoke presets: every code path, in seconds.
@@ -90,3 +93,35 @@ def collect_dataset(
     rows = {name: dataset[name].shape[0] for name in dataset.split_names}
     print(f"[collect] wrote {path} in {time.perf_counter() - start:.1f} s: rows per split {rows}")
     return path
+
+
+@torch.no_grad()
+def encode_rows(model: RSSMWorldModel, rows: TensorDictBase, chunk: int = 2048) -> TensorDict:
+    """Single-image latents (no history) of dataset rows, in chunks."""
+    keys = ["pixels", "proprio"] if model.config.proprio_dim else ["pixels"]
+    pieces = [
+        model.encode_single(rows[i : i + chunk].select(*keys).to_tensordict())
+        for i in range(0, rows.shape[0], chunk)
+    ]
+    return torch.cat(pieces)
+
+
+def filters_to_train(
+    paths: Mapping[str, Path], inputs: Sequence[Path], settings: Any, *, redo: bool
+) -> list[str]:
+    """Names of the filters whose checkpoint is missing, partial or made from other inputs.
+
+    A stale checkpoint is removed (a partial one is kept, so its training resumes).
+    """
+    todo = []
+    for name, path in paths.items():
+        if redo or not is_current(path, inputs, settings):
+            if path.exists():
+                print(f"[filter] {path} was made from other inputs or settings: retraining")
+            path.unlink(missing_ok=True)
+        try:
+            load_safety_networks(path)
+            print(f"[filter] reusing {path}")
+        except CheckpointError:
+            todo.append(name)
+    return todo

@@ -8,6 +8,7 @@ that into joint targets for the arm's position actuators.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 from dataclasses import dataclass
@@ -462,9 +463,7 @@ class FrankaSweepEnv(gym.Env):
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
-        config = config or FrankaSweepConfig()
-        if overrides:
-            config = FrankaSweepConfig(**{**config.__dict__, **overrides})
+        config = dataclasses.replace(config or FrankaSweepConfig(), **overrides)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(
                 f"FrankaSweepEnv: render_mode must be 'rgb_array' or None, got {render_mode!r}."

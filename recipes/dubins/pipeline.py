@@ -17,7 +17,6 @@ from tqdm.auto import tqdm
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.checkpoints import (
-    CheckpointError,
     load_checkpoint,
     load_state_strict,
     save_checkpoint,
@@ -64,7 +63,14 @@ from recipes.dubins.report import (
     write_report,
 )
 from recipes.provenance import is_current, record_inputs
-from recipes.stages import collect_dataset, reuse_artefact, run_stages, training_device
+from recipes.stages import (
+    collect_dataset,
+    encode_rows,
+    filters_to_train,
+    reuse_artefact,
+    run_stages,
+    training_device,
+)
 
 
 def dataset_expectations(config: DubinsRecipeConfig) -> dict:
@@ -209,17 +215,6 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
 
 
 @torch.no_grad()
-def encode_rows(model: RSSMWorldModel, rows, chunk: int = 2048):
-    """Single-image latents (no history) of dataset rows, in chunks."""
-    keys = ["pixels", "proprio"] if model.config.proprio_dim else ["pixels"]
-    pieces = [
-        model.encode_single(rows[i : i + chunk].select(*keys).to_tensordict())
-        for i in range(0, rows.shape[0], chunk)
-    ]
-    return torch.cat(pieces)
-
-
-@torch.no_grad()
 def encode_states(model: RSSMWorldModel, states: torch.Tensor, config: DubinsRecipeConfig):
     """Single-image latents of Dubins states ``[N, 3]``, rendered as the env renders them."""
     from tensordict import TensorDict
@@ -296,18 +291,8 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
     # The threshold is applied after training, so the filters do not depend on calibration.
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
     settings = asdict(dataclasses.replace(config.filter, variants=()))
-    todo = []
-    for variant in config.filter.selected():
-        path = filter_path(config, variant)
-        if config.redo or not is_current(path, inputs, settings):
-            if path.exists():
-                print(f"[filter] {path} was made from other inputs or settings: retraining")
-            path.unlink(missing_ok=True)
-        try:
-            load_safety_networks(path)
-            print(f"[filter] reusing {path}")
-        except CheckpointError:
-            todo.append(variant)
+    paths = {variant: filter_path(config, variant) for variant in config.filter.selected()}
+    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
     if not todo:
         return folder
     model = load_world_model(config.run_dir / "world_model.pt")

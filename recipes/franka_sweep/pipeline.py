@@ -18,7 +18,6 @@ from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.data.franka_sweep import collect_franka_sweep_dataset
 from anysafe_trl.envs import LatentImaginationEnv
@@ -36,7 +35,7 @@ from anysafe_trl.modules import (
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.transforms import ConstraintRelabel
-from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
+from anysafe_trl.world_models import load_world_model, train_world_model
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
 from recipes.franka_sweep.evaluate import (
     ReplayActions,
@@ -52,8 +51,15 @@ from recipes.franka_sweep.report import (
     record_replays,
     write_report,
 )
-from recipes.provenance import is_current, record_inputs
-from recipes.stages import collect_dataset, reuse_artefact, run_stages, training_device
+from recipes.provenance import record_inputs
+from recipes.stages import (
+    collect_dataset,
+    encode_rows,
+    filters_to_train,
+    reuse_artefact,
+    run_stages,
+    training_device,
+)
 
 
 def dataset_expectations(config: FrankaSweepRecipeConfig) -> dict:
@@ -213,16 +219,6 @@ def filter_path(config: FrankaSweepRecipeConfig, name: str) -> Path:
     return config.run_dir / "filters" / f"{name}.pt"
 
 
-@torch.no_grad()
-def encode_rows(model: RSSMWorldModel, rows, chunk: int = 2048) -> TensorDict:
-    """Single-image latents (no history) of dataset rows, in chunks."""
-    pieces = [
-        model.encode_single(rows[i : i + chunk].select("pixels", "proprio").to_tensordict())
-        for i in range(0, rows.shape[0], chunk)
-    ]
-    return torch.cat(pieces)
-
-
 def constraint_rows(config: FrankaSweepRecipeConfig, dataset) -> torch.Tensor:
     """Indices of the training images whose latents are the constraint bank (seeded, sorted).
 
@@ -256,16 +252,8 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     folder = config.run_dir / "filters"
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
     settings = asdict(config.filter)
-    todo = []
-    for name in filter_names(config):
-        path = filter_path(config, name)
-        if config.redo or not is_current(path, inputs, settings):
-            path.unlink(missing_ok=True)
-        try:
-            load_safety_networks(path)
-            print(f"[filter] reusing {path}")
-        except CheckpointError:
-            todo.append(name)
+    paths = {name: filter_path(config, name) for name in filter_names(config)}
+    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
     if not todo:
         return folder
     model = load_world_model(config.run_dir / "world_model.pt")
@@ -319,19 +307,18 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     return folder
 
 
-def between_region_values(config, env, model, networks, fixed_constraint) -> dict:
+def between_region_values(config, env, model, networks, fixed_constraint, delta) -> dict:
     """Safety values along the edge sweep: AnySafe per region image, and each fixed filter.
 
     AnySafe is conditioned on the constraint image of each fixed region and of the region
     between the second and third (``between``); a fixed filter reads its constant constraint.
-    A step is flagged when the value is at or below the filter's threshold (AnySafe: the first
-    calibrated delta; fixed filters: 0).
+    A step is flagged when the value is at or below the filter's threshold (AnySafe: ``delta``,
+    the first calibrated one; fixed filters: 0).
     """
     regions = {f"region{k}": region for k, region in enumerate(FIXED_REGIONS)}
     regions["between"] = BETWEEN_REGION
     trace = edge_sweep_latents(config, env, regions)
     latents = trace.pop("latents")
-    delta = CalibrationResult.load(calibration_path(config, config.calibration.alphas[0])).delta
     values, flagged = {}, {}
     for name, observation in trace.pop("constraints").items():
         constraint = model.encode_single(observation.unsqueeze(0))["latent"]
@@ -371,6 +358,10 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
     sweeps, draws = plan_sweeps(config)
     env = sweep_env(config, model)
     networks = {name: load_safety_networks(filter_path(config, name)) for name in names}
+    calibrations = {
+        alpha: CalibrationResult.load(calibration_path(config, alpha))
+        for alpha in config.calibration.alphas
+    }
     results: dict[str, list] = {"unfiltered": []}
     recorded = []
     dataset = OfflineDataset.load(config.run_dir / "dataset")
@@ -380,13 +371,13 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
     for sweep in tqdm(sweeps, desc="replayed sweeps", disable=not config.progress):
         task = ReplayActions(torch.from_numpy(sweep.actions).float())
         results["unfiltered"].append(replay(env, sweep, task, steps)[0])
-        for alpha in config.calibration.alphas:
+        for alpha, calibration in calibrations.items():
             _, policy = latent_safety_filter(
                 task,
                 sweep.constraint,
                 world_model=model,
                 networks=networks["anysafe"],
-                calibration=calibration_path(config, alpha),
+                calibration=calibration,
                 switch_margin=margin,
             )
             measured, rollout = replay(env, sweep, policy, steps)
@@ -409,15 +400,13 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
             results.setdefault("fixed_nearest_region", []).append(
                 replay(env, sweep, policy, steps)[0]
             )
-    edge = between_region_values(config, env, model, networks, fixed_constraint)
+    first_delta = calibrations[config.calibration.alphas[0]].delta
+    edge = between_region_values(config, env, model, networks, fixed_constraint, first_delta)
     env.close()
     metrics = {
         "sweeps": len(sweeps),
         "draws": draws,
-        "deltas": {
-            str(alpha): CalibrationResult.load(calibration_path(config, alpha)).delta
-            for alpha in config.calibration.alphas
-        },
+        "deltas": {str(alpha): calibration.delta for alpha, calibration in calibrations.items()},
         "filters": {name: summarise(replays) for name, replays in results.items()},
         "between_regions": edge,
         "seconds": time.perf_counter() - start,
