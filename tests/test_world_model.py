@@ -188,6 +188,47 @@ def test_foreground_weight_stresses_pixels_away_from_the_background(model, windo
         RSSMWorldModelLoss(model, foreground_weight=-1.0)
 
 
+def test_the_auxiliary_head_learns_its_target_without_reading_it(window):
+    torch.manual_seed(0)
+    model = RSSMWorldModel(dataclasses.replace(SMALL, auxiliary_dim=3))
+    model.set_auxiliary_statistics(window["state"].flatten(0, 1))
+    loss = RSSMWorldModelLoss(model, auxiliary_key="state")
+    assert model.decode(model.observe(window))["reco_auxiliary"].shape == (3, 6, 3)
+    # the head's target is not an input: changing it leaves the latents as they were
+    other_targets = window.clone().set("state", torch.randn(3, 6, 3))
+    torch.manual_seed(1)
+    latents = model.observe(window)["latent"]
+    torch.manual_seed(1)
+    shuffled = model.observe(other_targets)["latent"]
+    torch.testing.assert_close(latents, shuffled)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def auxiliary():
+        torch.manual_seed(5)
+        return loss(window)["loss_auxiliary"]
+
+    before = auxiliary().item()  # about 3: one per entry, the targets' spread
+    for _ in range(60):
+        optimizer.zero_grad()
+        auxiliary().backward()
+        optimizer.step()
+    assert auxiliary().item() < 0.3 * before
+
+
+def test_the_auxiliary_key_and_head_must_agree(model, window):
+    with pytest.raises(ValueError, match="auxiliary_dim 0"):
+        RSSMWorldModelLoss(model, auxiliary_key="state")
+    headed = RSSMWorldModel(dataclasses.replace(SMALL, auxiliary_dim=2))
+    with pytest.raises(ValueError, match="auxiliary_dim 2"):
+        RSSMWorldModelLoss(headed)
+    with pytest.raises(ValueError, match="'state' has 3 entries per row"):
+        RSSMWorldModelLoss(headed, auxiliary_key="state")(window)
+    with pytest.raises(KeyError, match="'objects' is not in the window"):
+        RSSMWorldModelLoss(headed, auxiliary_key="objects")(window)
+    with pytest.raises(ValueError, match="auxiliary_dim must be >= 0"):
+        RSSMConfig(auxiliary_dim=-1)
+
+
 def test_training_writes_a_checkpoint_that_reloads_identically(dataset, tmp_path, window):
     path = tmp_path / "wm.pt"
     trained = train_world_model(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.distributions import Normal, kl_divergence
 from torchrl.objectives import LossModule
@@ -29,6 +30,11 @@ class RSSMWorldModelLoss(LossModule):
             batch's mean image (the background, when objects are small and move). Small objects
             otherwise give so little reconstruction error that the model first learns the
             background alone; ``0`` is the plain squared error.
+        auxiliary_key: window entry the model's auxiliary head predicts (see
+            :attr:`RSSMConfig.auxiliary_dim`), flattened per row; needed exactly when the model
+            has that head.
+        auxiliary_weight: weight of its squared error, in units of each entry's spread over
+            the training data (:meth:`RSSMWorldModel.set_auxiliary_statistics`).
 
     Examples:
         >>> import torch
@@ -52,6 +58,8 @@ class RSSMWorldModelLoss(LossModule):
         kl_scale: float = 1.0,
         proprio_scale: float = 1.0,
         foreground_weight: float = 0.0,
+        auxiliary_key: str | None = None,
+        auxiliary_weight: float = 1.0,
     ) -> None:
         super().__init__()
         if not 0.0 <= kl_balance <= 1.0:
@@ -68,6 +76,14 @@ class RSSMWorldModelLoss(LossModule):
                 f"RSSMWorldModelLoss: foreground_weight must be >= 0, got {foreground_weight}."
             )
         self.foreground_weight = foreground_weight
+        if bool(world_model.config.auxiliary_dim) != (auxiliary_key is not None):
+            raise ValueError(
+                "RSSMWorldModelLoss: auxiliary_key names the target of the model's auxiliary "
+                f"head; got {auxiliary_key!r} for a model with auxiliary_dim "
+                f"{world_model.config.auxiliary_dim}."
+            )
+        self.auxiliary_key = auxiliary_key
+        self.auxiliary_weight = auxiliary_weight
 
     def forward(self, window: TensorDictBase) -> TensorDict:
         """Losses of a ``[*batch, T]`` window (see :meth:`RSSMWorldModel.observe` for its keys)."""
@@ -95,4 +111,22 @@ class RSSMWorldModelLoss(LossModule):
         if "reco_proprio" in reconstruction.keys():
             proprio_error = (reconstruction["reco_proprio"] - window["proprio"]).pow(2).sum(-1)
             losses["loss_proprio"] = self.proprio_scale * proprio_error.mean()
+        if self.auxiliary_key is not None:
+            target = self._entry(window, self.auxiliary_key).flatten(len(window.batch_size))
+            if target.shape[-1] != self.world_model.config.auxiliary_dim:
+                raise ValueError(
+                    f"RSSMWorldModelLoss: {self.auxiliary_key!r} has "
+                    f"{target.shape[-1]} entries per row, the auxiliary head predicts "
+                    f"{self.world_model.config.auxiliary_dim}."
+                )
+            error = (reconstruction["reco_auxiliary"] - target) / self.world_model.auxiliary_std
+            losses["loss_auxiliary"] = self.auxiliary_weight * error.pow(2).sum(-1).mean()
         return losses
+
+    @staticmethod
+    def _entry(window: TensorDictBase, key: str) -> torch.Tensor:
+        if key not in window.keys():
+            raise KeyError(
+                f"RSSMWorldModelLoss: {key!r} is not in the window (keys: {sorted(window.keys())})."
+            )
+        return window[key]

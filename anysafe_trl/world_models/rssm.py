@@ -30,6 +30,12 @@ class RSSMConfig:
             anti-aliased images keep sub-pixel positions in their gray levels. ``None``: as the
             input.
         proprio_dim: size of the proprioception vector (0 for none).
+        auxiliary_dim: size of a vector the model learns to predict from its latent but never
+            reads (0 for none): privileged training labels, such as object positions, that
+            make the latent hold what small objects would otherwise not buy in reconstruction
+            error. Only images and proprioception are encoded, at training and at runtime.
+            The head predicts in units of the target's spread
+            (:meth:`RSSMWorldModel.set_auxiliary_statistics`).
         action_dim: size of the action.
         stoch_dim: size of the continuous stochastic state.
         deter_dim: size of the deterministic GRU state.
@@ -47,6 +53,7 @@ class RSSMConfig:
     image_size: int = 64
     reconstruction_size: int | None = None
     proprio_dim: int = 2
+    auxiliary_dim: int = 0
     action_dim: int = 1
     stoch_dim: int = 32
     deter_dim: int = 512
@@ -70,8 +77,9 @@ class RSSMConfig:
         for name in ("action_dim", "stoch_dim", "deter_dim", "hidden_dim", "channels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"RSSMConfig: {name} must be >= 1, got {getattr(self, name)}.")
-        if self.proprio_dim < 0:
-            raise ValueError(f"RSSMConfig: proprio_dim must be >= 0, got {self.proprio_dim}.")
+        for name in ("proprio_dim", "auxiliary_dim"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RSSMConfig: {name} must be >= 0, got {getattr(self, name)}.")
 
     @property
     def latent_dim(self) -> int:
@@ -169,11 +177,36 @@ class RSSMWorldModel(nn.Module):
             if config.proprio_dim
             else None
         )
+        self.auxiliary_decoder = None
+        if config.auxiliary_dim:
+            self.auxiliary_decoder = MLP(
+                config.latent_dim, config.auxiliary_dim, depth=2, num_cells=config.hidden_dim
+            )
+            self.register_buffer("auxiliary_mean", torch.zeros(config.auxiliary_dim))
+            self.register_buffer("auxiliary_std", torch.ones(config.auxiliary_dim))
 
     @property
     def latent_dim(self) -> int:
         """Size of ``"latent"``."""
         return self.config.latent_dim
+
+    @torch.no_grad()
+    def set_auxiliary_statistics(self, targets: torch.Tensor) -> None:
+        """Set the auxiliary head's output scale from training targets, ``[N, ...]`` per row.
+
+        The head predicts ``(target - mean) / std`` of each entry, so that targets of any unit
+        train alike; :meth:`decode` returns predictions in the targets' units.
+        """
+        if self.auxiliary_decoder is None:
+            raise ValueError("RSSMWorldModel: this model has no auxiliary head (auxiliary_dim 0).")
+        targets = targets.flatten(1).float()
+        if targets.shape[-1] != self.config.auxiliary_dim or len(targets) < 2:
+            raise ValueError(
+                f"RSSMWorldModel: auxiliary statistics need N >= 2 rows of "
+                f"{self.config.auxiliary_dim} entries, got {tuple(targets.shape)}."
+            )
+        self.auxiliary_mean.copy_(targets.mean(0))
+        self.auxiliary_std.copy_(targets.std(0).clamp(min=1e-6))
 
     def image_inputs(self, pixels: torch.Tensor) -> torch.Tensor:
         """What the image encoder reads: pixels scaled to ``[-0.5, 0.5]`` (gray if configured)."""
@@ -336,7 +369,7 @@ class RSSMWorldModel(nn.Module):
 
         Returns:
             ``"reco_pixels"`` (in the scale of :meth:`image_targets`) and, if configured,
-            ``"reco_proprio"``.
+            ``"reco_proprio"`` and ``"reco_auxiliary"``.
         """
         state, belief = _get(tensordict, "state"), _get(tensordict, "belief")
         out = TensorDict(
@@ -344,6 +377,9 @@ class RSSMWorldModel(nn.Module):
         )
         if self.proprio_decoder is not None:
             out["reco_proprio"] = self.proprio_decoder(torch.cat((state, belief), -1))
+        if self.auxiliary_decoder is not None:
+            standardised = self.auxiliary_decoder(torch.cat((state, belief), -1))
+            out["reco_auxiliary"] = self.auxiliary_mean + self.auxiliary_std * standardised
         return out
 
     @torch.no_grad()

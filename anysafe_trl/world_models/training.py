@@ -46,6 +46,8 @@ class WorldModelTrainingConfig:
         kl_balance: see :class:`RSSMWorldModelLoss`.
         kl_scale: see :class:`RSSMWorldModelLoss`.
         foreground_weight: see :class:`RSSMWorldModelLoss`.
+        auxiliary_key: see :class:`RSSMWorldModelLoss`.
+        auxiliary_weight: see :class:`RSSMWorldModelLoss`.
         checkpoint_every: steps between resumable checkpoints.
         log_every: steps between logged losses.
         image_every: steps between logged reconstructions.
@@ -61,6 +63,8 @@ class WorldModelTrainingConfig:
     kl_balance: float = 0.8
     kl_scale: float = 1.0
     foreground_weight: float = 0.0
+    auxiliary_key: str | None = None
+    auxiliary_weight: float = 1.0
     checkpoint_every: int = 100
     log_every: int = 10
     image_every: int = 100
@@ -109,7 +113,11 @@ def train_world_model(
         kl_balance=training.kl_balance,
         kl_scale=training.kl_scale,
         foreground_weight=training.foreground_weight,
+        auxiliary_key=training.auxiliary_key,
+        auxiliary_weight=training.auxiliary_weight,
     )
+    if training.auxiliary_key is not None:
+        model.set_auxiliary_statistics(dataset[split][training.auxiliary_key])
     optimizer = torch.optim.Adam(model.parameters(), lr=training.lr)
     step = 0
     if output.exists():
@@ -217,10 +225,13 @@ _BOOKKEEPING = {"steps", "checkpoint_every", "log_every", "image_every"}
 
 def _check_same_run(checkpoint, output, model_config, training, dataset_fingerprint) -> None:
     """Raise unless the checkpoint continues this run: same model, data and optimisation."""
-    saved_training = {k: v for k, v in checkpoint["training"].items() if k not in _BOOKKEEPING}
+    # Settings added since a checkpoint was written count as their defaults (the old behaviour).
+    saved_training = {**asdict(WorldModelTrainingConfig()), **checkpoint["training"]}
+    saved_training = {k: v for k, v in saved_training.items() if k not in _BOOKKEEPING}
     wanted_training = {k: v for k, v in asdict(training).items() if k not in _BOOKKEEPING}
+    saved_model = {**asdict(RSSMConfig()), **checkpoint["model_config"]}
     for name, saved, wanted in (
-        ("model_config", checkpoint["model_config"], asdict(model_config)),
+        ("model_config", saved_model, asdict(model_config)),
         ("training", saved_training, wanted_training),
     ):
         if saved != wanted:

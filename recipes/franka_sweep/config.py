@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -62,7 +62,12 @@ class SweepWorldModelConfig:
         stoch_dim=32, deter_dim=256, hidden_dim=256, channels=16, reconstruction_size=64
     )
     training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=1500, foreground_weight=20.0
+        steps=2500,
+        batch_size=32,
+        slice_len=16,
+        lr=1e-3,
+        auxiliary_key="object_pixels",
+        auxiliary_weight=30.0,
     )
 
 
@@ -206,7 +211,12 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
                     stoch_dim=8, deter_dim=32, hidden_dim=32, channels=4, reconstruction_size=32
                 ),
                 training=WorldModelTrainingConfig(
-                    steps=4, batch_size=4, slice_len=8, checkpoint_every=2, image_every=2
+                    steps=4,
+                    batch_size=4,
+                    slice_len=8,
+                    auxiliary_key="object_pixels",
+                    checkpoint_every=2,
+                    image_every=2,
                 ),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
@@ -238,8 +248,8 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
             ),
             world_model=SweepWorldModelConfig(
                 model=RSSMConfig(stoch_dim=32, deter_dim=512, hidden_dim=512, channels=32),
-                training=WorldModelTrainingConfig(
-                    steps=10_000, batch_size=16, slice_len=32, lr=1e-4, foreground_weight=20.0
+                training=replace(
+                    SweepWorldModelConfig().training, steps=10_000, slice_len=32, lr=3e-4
                 ),
             ),
         ),

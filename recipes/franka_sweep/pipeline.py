@@ -94,9 +94,23 @@ def collect(config: FrankaSweepRecipeConfig) -> Path:
 
 
 def world_model_config(config: FrankaSweepRecipeConfig):
-    """The RSSM sizes with the env's image, proprioception and action sizes."""
+    """The RSSM sizes with the env's image, proprioception and action sizes.
+
+    With an auxiliary target (the objects' pixel centroids), the model gets a head of one
+    ``(x, y)`` per object.
+    """
+    auxiliary = config.world_model.training.auxiliary_key
+    if auxiliary not in (None, "object_pixels", "object_positions"):
+        raise ValueError(
+            "world_model.training.auxiliary_key must be None, 'object_pixels' or "
+            f"'object_positions' (one (x, y) per object), got {auxiliary!r}."
+        )
     return dataclasses.replace(
-        config.world_model.model, image_size=config.env.image_size, proprio_dim=3, action_dim=3
+        config.world_model.model,
+        image_size=config.env.image_size,
+        proprio_dim=3,
+        action_dim=3,
+        auxiliary_dim=2 * config.env.num_objects if auxiliary else 0,
     )
 
 
