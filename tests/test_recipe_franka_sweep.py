@@ -3,15 +3,18 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from PIL import Image
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.modules import load_projector
 from anysafe_trl.world_models import load_world_model
 from recipes.franka_sweep import PRESETS, run
+from recipes.franka_sweep.evaluate import clear_start
 from recipes.franka_sweep.pipeline import latent_rows
 
 
@@ -29,6 +32,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     assert train["scripted"].any() and not train["scripted"].all()
     model = load_world_model(paths["world_model"])
     assert (model.config.proprio_dim, model.config.action_dim) == (3, 3)
+    assert model.config.auxiliary_dim == 2 * config.env.num_objects  # the boxes' centroids
     projector = load_projector(paths["projector"])
     [rows] = latent_rows(config, "test")
     assert rows["state"].shape[-1] == 2 * config.env.num_objects
@@ -99,3 +103,19 @@ def test_command_line_runs_the_collect_stage(tmp_path):
 def test_presets_scale_up():
     sizes = [PRESETS[name][1].collect.train_episodes for name in ("smoke", "quick", "paper")]
     assert sizes == sorted(sizes) and len(set(sizes)) == 3
+
+
+def test_evaluation_starts_keep_objects_apart_and_clear_of_the_region():
+    env = FrankaSweepEnv(FrankaSweepConfig(pixels=False))
+    rng = np.random.default_rng(0)
+    # the quick preset's object area with a region across most of it
+    region = TableRegion(0.48, 0.62, -0.17, -0.03)
+    for _ in range(5):
+        objects = clear_start(env, region, 0.06, rng)
+        assert objects.shape == (4, 2)
+        assert (region.distance(objects) > 0.06).all()
+        assert (env.config.object_area.distance(objects) == 0).all()
+        gaps = np.linalg.norm(objects[:, None] - objects[None], axis=-1) + np.eye(4)
+        assert gaps.min() > 0.075
+    everywhere = TableRegion(0.3, 0.7, -0.3, 0.3)
+    assert clear_start(env, everywhere, 0.06, rng) is None

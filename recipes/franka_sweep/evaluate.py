@@ -55,16 +55,26 @@ def random_region(rng: np.random.Generator, size: float) -> TableRegion:
 
 
 def clear_start(
-    env: FrankaSweepEnv, region: TableRegion, clearance: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Object positions in the env's object area, apart, and ``clearance`` away from ``region``."""
-    area, count = env.config.object_area, env.config.num_objects
-    for _ in range(10_000):
-        points = area.sample(rng, count, margin=0.04)
-        apart = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(count)
-        if apart.min() > 0.075 and region.distance(points).min() > clearance:
-            return points
-    raise RuntimeError(f"clear_start: no start keeps {count} objects {clearance} m from {region}.")
+    env: FrankaSweepEnv,
+    region: TableRegion,
+    clearance: float,
+    rng: np.random.Generator,
+    tries: int = 2000,
+) -> np.ndarray | None:
+    """Object positions in the env's object area, apart, and ``clearance`` away from ``region``.
+
+    Objects are placed one at a time, each drawn until it fits; ``None`` when ``tries`` draws
+    do not place them all (the region leaves too little of the area).
+    """
+    area, placed = env.config.object_area, []
+    for _ in range(tries):
+        point = area.sample(rng, 1, margin=0.04)
+        apart = all(np.linalg.norm(point[0] - other) > 0.075 for other in placed)
+        if apart and region.distance(point)[0] > clearance:
+            placed.append(point[0])
+            if len(placed) == env.config.num_objects:
+                return np.stack(placed)
+    return None
 
 
 def plan_sweeps(config: FrankaSweepRecipeConfig) -> tuple[list[PlannedSweep], int]:
@@ -81,8 +91,11 @@ def plan_sweeps(config: FrankaSweepRecipeConfig) -> tuple[list[PlannedSweep], in
                     f"plan_sweeps: only {len(planned)} of {draws} drawn sweeps reach their region."
                 )
             region = random_region(rng, settings.region_size)
+            objects = clear_start(env, region, settings.clearance, rng)
+            if objects is None:
+                continue
             options = {
-                "object_positions": clear_start(env, region, settings.clearance, rng),
+                "object_positions": objects,
                 "brush_pose": np.array([*env.config.start_area.sample(rng, 1)[0], 0.0]),
             }
             reset = {"seed": int(rng.integers(2**31)), "options": options}

@@ -327,7 +327,9 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
     AnySafe is conditioned on the constraint image of each fixed region and of the region
     between the second and third (``between``); a fixed filter reads its constant constraint.
     A step is flagged when the value is at or below the filter's threshold (AnySafe: ``delta``,
-    the first calibrated one; fixed filters: 0).
+    the first calibrated one; fixed filters: 0). ``"flagged"`` holds, per filter, the share of
+    flagged steps while the object is in the filter's own region, in ``between`` only, and in
+    no region.
     """
     regions = {f"region{k}": region for k, region in enumerate(FIXED_REGIONS)}
     regions["between"] = BETWEEN_REGION
@@ -344,14 +346,22 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
         for k in range(len(FIXED_REGIONS)):
             values[f"fixed{k}"] = networks[f"fixed{k}"].value(td).squeeze(-1)
             flagged[f"fixed{k}"] = values[f"fixed{k}"] <= 0.0
-    only_between = torch.tensor(trace["inside"]["between"])
-    for k in range(len(FIXED_REGIONS)):
-        only_between &= ~torch.tensor(trace["inside"][f"region{k}"])
-    trace["values"] = {name: value.tolist() for name, value in values.items()}
-    trace["flagged_while_only_between"] = {
-        name: float(flags[only_between].float().mean()) if only_between.any() else None
-        for name, flags in flagged.items()
+    inside = {name: torch.tensor(flags) for name, flags in trace.pop("inside").items()}
+    in_fixed = torch.stack([inside[f"region{k}"] for k in range(len(FIXED_REGIONS))]).any(0)
+    steps = {
+        "between_only": inside["between"] & ~in_fixed,
+        "no_region": ~in_fixed & ~inside["between"],
     }
+    trace["values"] = {name: value.tolist() for name, value in values.items()}
+    trace["flagged"] = {}
+    for name, flags in flagged.items():
+        own = name.removeprefix("anysafe:").replace("fixed", "region")
+        shares = {"own_region": inside[own], **steps}
+        trace["flagged"][name] = {
+            where: float(flags[mask].float().mean()) if mask.any() else None
+            for where, mask in shares.items()
+        }
+    trace["inside"] = {name: flags.tolist() for name, flags in inside.items()}
     trace["threshold"] = delta
     return trace
 

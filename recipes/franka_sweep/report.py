@@ -133,13 +133,16 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         "",
         "One object is pushed along the table's far edge through the three fixed regions and the "
         "region between the second and third (`between`, the paper's o^2.5). Share of the steps "
-        "with the object in `between` only (in no fixed region) that each filter flags unsafe:",
+        "that each filter flags unsafe, with the object in the filter's own region (AnySafe: "
+        "the region of its constraint image), in `between` only (in no fixed region), and in no "
+        "region:",
         "",
-        "| filter | flagged |",
-        "|---|---|",
+        "| filter | own region | `between` only | no region |",
+        "|---|---|---|---|",
     ]
-    for name, share in metrics["between_regions"]["flagged_while_only_between"].items():
-        lines.append(f"| {name} | {'n/a' if share is None else f'{share:.3f}'} |")
+    for name, shares in metrics["between_regions"]["flagged"].items():
+        cells = ["n/a" if share is None else f"{share:.3f}" for share in shares.values()]
+        lines.append(f"| {name} | {' | '.join(cells)} |")
     lines += [
         "",
         "![values along the edge sweep](between_regions.png)",
