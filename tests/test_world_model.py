@@ -223,6 +223,8 @@ def test_the_auxiliary_key_and_head_must_agree(model, window):
         RSSMWorldModelLoss(headed)
     with pytest.raises(ValueError, match="'state' has 3 entries per row"):
         RSSMWorldModelLoss(headed, auxiliary_key="state")(window)
+    with pytest.raises(ValueError, match="auxiliary_weight must be >= 0"):
+        RSSMWorldModelLoss(headed, auxiliary_key="state", auxiliary_weight=-1.0)
     with pytest.raises(KeyError, match="'objects' is not in the window"):
         RSSMWorldModelLoss(headed, auxiliary_key="objects")(window)
     with pytest.raises(ValueError, match="auxiliary_dim must be >= 0"):

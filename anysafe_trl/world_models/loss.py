@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.distributions import Normal, kl_divergence
 from torchrl.objectives import LossModule
@@ -82,6 +81,10 @@ class RSSMWorldModelLoss(LossModule):
                 f"head; got {auxiliary_key!r} for a model with auxiliary_dim "
                 f"{world_model.config.auxiliary_dim}."
             )
+        if auxiliary_weight < 0:
+            raise ValueError(
+                f"RSSMWorldModelLoss: auxiliary_weight must be >= 0, got {auxiliary_weight}."
+            )
         self.auxiliary_key = auxiliary_key
         self.auxiliary_weight = auxiliary_weight
 
@@ -112,7 +115,12 @@ class RSSMWorldModelLoss(LossModule):
             proprio_error = (reconstruction["reco_proprio"] - window["proprio"]).pow(2).sum(-1)
             losses["loss_proprio"] = self.proprio_scale * proprio_error.mean()
         if self.auxiliary_key is not None:
-            target = self._entry(window, self.auxiliary_key).flatten(len(window.batch_size))
+            if self.auxiliary_key not in window.keys():
+                raise KeyError(
+                    f"RSSMWorldModelLoss: {self.auxiliary_key!r} is not in the window "
+                    f"(keys: {sorted(window.keys())})."
+                )
+            target = window[self.auxiliary_key].flatten(len(window.batch_size))
             if target.shape[-1] != self.world_model.config.auxiliary_dim:
                 raise ValueError(
                     f"RSSMWorldModelLoss: {self.auxiliary_key!r} has "
@@ -122,11 +130,3 @@ class RSSMWorldModelLoss(LossModule):
             error = (reconstruction["reco_auxiliary"] - target) / self.world_model.auxiliary_std
             losses["loss_auxiliary"] = self.auxiliary_weight * error.pow(2).sum(-1).mean()
         return losses
-
-    @staticmethod
-    def _entry(window: TensorDictBase, key: str) -> torch.Tensor:
-        if key not in window.keys():
-            raise KeyError(
-                f"RSSMWorldModelLoss: {key!r} is not in the window (keys: {sorted(window.keys())})."
-            )
-        return window[key]
