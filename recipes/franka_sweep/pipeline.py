@@ -93,24 +93,20 @@ def collect(config: FrankaSweepRecipeConfig) -> Path:
     return collect_dataset(path, write, dataset_expectations(config), redo=config.redo)
 
 
-def world_model_config(config: FrankaSweepRecipeConfig):
+def world_model_config(config: FrankaSweepRecipeConfig, dataset: OfflineDataset):
     """The RSSM sizes with the env's image, proprioception and action sizes.
 
-    With an auxiliary target (the objects' pixel centroids), the model gets a head of one
-    ``(x, y)`` per object.
+    With an auxiliary target (the objects' pixel centroids in the presets), the model gets a
+    head of the size of one row of that dataset entry.
     """
-    auxiliary = config.world_model.training.auxiliary_key
-    if auxiliary not in (None, "object_pixels", "object_positions"):
-        raise ValueError(
-            "world_model.training.auxiliary_key must be None, 'object_pixels' or "
-            f"'object_positions' (one (x, y) per object), got {auxiliary!r}."
-        )
+    key = config.world_model.training.auxiliary_key
+    auxiliary_dim = dataset["train"][key][0].numel() if key is not None else 0
     return dataclasses.replace(
         config.world_model.model,
         image_size=config.env.image_size,
         proprio_dim=3,
         action_dim=3,
-        auxiliary_dim=2 * config.env.num_objects if auxiliary else 0,
+        auxiliary_dim=auxiliary_dim,
     )
 
 
@@ -123,7 +119,7 @@ def world_model(config: FrankaSweepRecipeConfig) -> Path:
     start = time.perf_counter()
     train_world_model(
         dataset,
-        world_model_config(config),
+        world_model_config(config, dataset),
         config.world_model.training,
         path,
         recording=config.run_dir / "world_model.rrd",
@@ -340,12 +336,12 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
         constraint = model.encode_single(observation.unsqueeze(0))["latent"]
         td = TensorDict(latent=latents, constraint=constraint.expand(len(latents), -1))
         values[f"anysafe:{name}"] = networks["anysafe"].value(td).squeeze(-1)
-        flagged[f"anysafe:{name}"] = values[f"anysafe:{name}"] <= delta
+        flagged[f"anysafe:{name}"] = (values[f"anysafe:{name}"] <= delta, name)
     if config.filter.fixed:
         td = TensorDict(latent=latents, constraint=fixed_constraint.expand(len(latents), -1))
         for k in range(len(FIXED_REGIONS)):
             values[f"fixed{k}"] = networks[f"fixed{k}"].value(td).squeeze(-1)
-            flagged[f"fixed{k}"] = values[f"fixed{k}"] <= 0.0
+            flagged[f"fixed{k}"] = (values[f"fixed{k}"] <= 0.0, f"region{k}")
     inside = {name: torch.tensor(flags) for name, flags in trace.pop("inside").items()}
     in_fixed = torch.stack([inside[f"region{k}"] for k in range(len(FIXED_REGIONS))]).any(0)
     steps = {
@@ -354,8 +350,7 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
     }
     trace["values"] = {name: value.tolist() for name, value in values.items()}
     trace["flagged"] = {}
-    for name, flags in flagged.items():
-        own = name.removeprefix("anysafe:").replace("fixed", "region")
+    for name, (flags, own) in flagged.items():
         shares = {"own_region": inside[own], **steps}
         trace["flagged"][name] = {
             where: float(flags[mask].float().mean()) if mask.any() else None
