@@ -20,6 +20,7 @@ __all__ = [
     "ThresholdTransform",
     "conformal_rank",
     "conformal_threshold",
+    "failure_pair_scores",
     "similar_pair_scores",
 ]
 
@@ -163,6 +164,78 @@ def similar_pair_scores(
             scores.append(margin(latents[first[keep]], latents[second[keep]]).squeeze(-1))
         draws += batch
     return torch.cat(scores)[:num_pairs]
+
+
+def failure_pair_scores(
+    rows: TensorDictBase,
+    constraints: TensorDictBase,
+    margin: nn.Module,
+    *,
+    in_failure: Callable[[TensorDictBase, TensorDictBase], torch.Tensor],
+    image_key: str | None = None,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Nonconformity scores ``l(z; z_c)`` of states inside the failure set each constraint shows.
+
+    The calibration of the runtime question "is this state in the failure the image shows?":
+    for every constraint (each an independent draw of the constraint distribution, e.g. an
+    image of objects packed into a random region), one state is drawn uniformly among the held-out
+    rows that ``in_failure`` puts inside that constraint's failure set, and its score is the
+    margin to the constraint's latent. Constraints with no such row are skipped. Rows sharing
+    an ``image_key`` value (the posterior and the single-image latent of one image) are used at
+    most once, so no image enters two pairs. Split conformal prediction on these scores bounds
+    the probability that a new failure state, drawn the same way for a new constraint, is
+    missed: ``P(l(z; z_c) > delta | z in the failure of c) <= alpha``.
+
+    Args:
+        rows: held-out states: ``"latent"`` and whatever ``in_failure`` reads.
+        constraints: the constraints: ``"latent"`` and whatever ``in_failure`` reads.
+        margin: maps ``(latent, constraint_latent)`` to margins ``[..., 1]``.
+        in_failure: ``in_failure(rows, constraint) -> bool [len(rows)]``, with ``constraint``
+            one row of ``constraints``.
+        image_key: optional key of ``rows`` whose equal values mark the same image.
+        seed: seed of the draws.
+
+    Returns:
+        One score per constraint that has a failure state, a 1-D tensor.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from anysafe_trl.modules import CosineMargin
+        >>> xy = torch.rand(300, 2)
+        >>> rows = TensorDict(latent=xy + 1.0, xy=xy, batch_size=[300])
+        >>> centres = torch.rand(40, 2)
+        >>> constraints = TensorDict(latent=centres + 1.0, xy=centres, batch_size=[40])
+        >>> def near(rows, constraint):
+        ...     return (rows["xy"] - constraint["xy"]).norm(dim=-1) < 0.1
+        >>> scores = failure_pair_scores(rows, constraints, CosineMargin(torch.nn.Identity()),
+        ...                              in_failure=near)
+        >>> len(scores) <= 40, bool((scores < -0.9).all())
+        (True, True)
+    """
+    for name, data in (("rows", rows), ("constraints", constraints)):
+        if "latent" not in data.keys():
+            raise KeyError(f"failure_pair_scores: {name} have no 'latent' entry.")
+    if image_key is not None and image_key not in rows.keys():
+        raise KeyError(f"failure_pair_scores: rows have no {image_key!r} entry.")
+    generator = torch.Generator().manual_seed(seed)
+    images = rows[image_key] if image_key is not None else torch.arange(rows.shape[0])
+    used = torch.zeros(rows.shape[0], dtype=torch.bool)
+    chosen, kept = [], []
+    for index in range(constraints.shape[0]):
+        candidates = (in_failure(rows, constraints[index]) & ~used).nonzero().squeeze(-1)
+        if candidates.numel() == 0:
+            continue
+        pick = candidates[torch.randint(candidates.numel(), (1,), generator=generator)]
+        used |= images == images[pick]
+        chosen.append(pick)
+        kept.append(index)
+    if not kept:
+        raise RuntimeError("failure_pair_scores: no constraint has a row in its failure set.")
+    first, second = torch.cat(chosen), torch.tensor(kept)
+    with torch.no_grad():
+        return margin(rows["latent"][first], constraints["latent"][second]).squeeze(-1)
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,10 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 
-from anysafe_trl.calibration import conformal_rank, conformal_threshold
+from anysafe_trl.calibration import conformal_rank, conformal_threshold, failure_pair_scores
+from anysafe_trl.modules import CosineMargin
 
 
 @pytest.mark.parametrize(
@@ -136,3 +138,56 @@ def test_calibration_result_round_trip_and_threshold_transform_on_env_and_buffer
     buffer.extend(rollout.reshape(-1).select("margin").to_tensordict())
     sample = buffer.sample()
     assert torch.equal(sample["unsafe"], sample["margin"] <= result.delta)
+
+
+def _failure_rows():
+    xy = torch.rand(400, 2, generator=torch.Generator().manual_seed(0))
+    # Every image twice (a posterior and a single-image latent), as in the recipes.
+    rows = TensorDict(
+        latent=torch.cat((xy, xy + 0.01)) + 1.0,
+        xy=torch.cat((xy, xy)),
+        image=torch.arange(400).repeat(2),
+        batch_size=[800],
+    )
+    centres = torch.rand(60, 2, generator=torch.Generator().manual_seed(1))
+    constraints = TensorDict(latent=centres + 1.0, xy=centres, batch_size=[60])
+    return rows, constraints
+
+
+def test_failure_pairs_take_one_failure_state_per_constraint_each_image_once():
+    rows, constraints = _failure_rows()
+    pairs = []
+
+    def near(candidates, constraint):
+        return (candidates["xy"] - constraint["xy"]).norm(dim=-1) < 0.15
+
+    class Recording(torch.nn.Module):
+        def forward(self, latent, constraint):
+            pairs.append((latent.clone(), constraint.clone()))
+            return CosineMargin(torch.nn.Identity())(latent, constraint)
+
+    scores = failure_pair_scores(rows, constraints, Recording(), in_failure=near, image_key="image")
+    latents, constraint_latents = pairs[0]
+    assert len(scores) == len(latents) == len(constraint_latents) <= 60
+    assert len(scores) > 40  # few constraints lack a failure state at this radius
+    # each pair is a failure of its constraint, and no image is used twice
+    assert ((latents - constraint_latents).norm(dim=-1) < 0.15 + 0.02).all()
+    used = [int(((rows["latent"] == latent).all(-1)).nonzero()[0]) % 400 for latent in latents]
+    assert len(set(used)) == len(used)
+    again = failure_pair_scores(rows, constraints, Recording(), in_failure=near, image_key="image")
+    assert torch.equal(scores, again)
+
+
+def test_failure_pairs_skip_constraints_without_failure_states_and_check_keys():
+    rows, constraints = _failure_rows()
+    margin = CosineMargin(torch.nn.Identity())
+
+    def nowhere(candidates, constraint):
+        return torch.zeros(candidates.shape[0], dtype=torch.bool)
+
+    with pytest.raises(RuntimeError, match="no constraint"):
+        failure_pair_scores(rows, constraints, margin, in_failure=nowhere)
+    with pytest.raises(KeyError, match="'picture'"):
+        failure_pair_scores(rows, constraints, margin, in_failure=nowhere, image_key="picture")
+    with pytest.raises(KeyError, match="constraints have no 'latent'"):
+        failure_pair_scores(rows, constraints.exclude("latent"), margin, in_failure=nowhere)

@@ -5,7 +5,13 @@ import torch
 from tensordict import TensorDict
 
 from anysafe_trl.envs import DubinsCarEnv
-from anysafe_trl.evaluation import SafetyConfusion, check_rollouts, rollout_metrics
+from anysafe_trl.evaluation import (
+    SafetyConfusion,
+    check_rollouts,
+    intervention_selectivity,
+    kept_displacement,
+    rollout_metrics,
+)
 
 
 def test_hand_computed_confusion_matrix():
@@ -128,3 +134,40 @@ def test_bad_rollout_arguments_raise():
         check_rollouts(env, straight, torch.zeros(3, 3), torch.zeros(2, 2), 0.5)
     with pytest.raises(ValueError, match="eps"):
         check_rollouts(env, straight, torch.zeros(2, 3), torch.zeros(2, 2), 0.0)
+
+
+def test_an_always_on_filter_is_scored_as_not_selective():
+    # Two hand-made sweeps: the nearest object approaches the region in the first only.
+    distances = torch.tensor([[0.20, 0.15, 0.10, 0.04, 0.01], [0.30, 0.30, 0.30, 0.30, 0.30]])
+    always_on = torch.ones(2, 5, dtype=torch.bool)
+    scores = intervention_selectivity(always_on, distances, far=0.05)
+    assert scores["steps_filtered"] == 1.0 and scores["steps_filtered_while_far"] == 1.0
+    assert scores["rollouts_with_intervention"] == 1.0
+    assert scores["first_intervention_distance_median"] == pytest.approx(0.25)
+    # An always-on filter that holds the objects still keeps none of the task's progress.
+    assert kept_displacement(torch.zeros(2), torch.tensor([0.12, 0.3])) == 0.0
+
+
+def test_a_filter_that_steps_in_only_near_the_region_is_selective():
+    distances = torch.tensor([[0.20, 0.15, 0.10, 0.04, 0.01], [0.30, 0.30, 0.30, 0.30, 0.30]])
+    filtered = torch.tensor([[False, False, False, True, True], [False] * 5])
+    scores = intervention_selectivity(filtered, distances, far=0.05)
+    assert scores["steps_filtered"] == pytest.approx(0.2)
+    assert scores["steps_filtered_while_far"] == 0.0
+    assert scores["rollouts_with_intervention"] == 0.5
+    assert scores["first_intervention_distance_median"] == pytest.approx(0.04)
+    assert scores["first_intervention_distance_p10"] == pytest.approx(0.04)
+    assert kept_displacement(torch.tensor([0.1, 0.3]), torch.tensor([0.2, 0.3])) == 0.75
+
+
+def test_selectivity_without_interventions_or_far_steps_and_bad_input():
+    near = torch.full((1, 3), 0.01)
+    scores = intervention_selectivity(torch.zeros(1, 3, dtype=torch.bool), near, far=0.05)
+    assert scores["steps_filtered_while_far"] is None
+    assert scores["first_intervention_distance_median"] is None
+    with pytest.raises(ValueError, match="rollouts, steps"):
+        intervention_selectivity(torch.zeros(3, dtype=torch.bool), torch.zeros(3), far=0.05)
+    with pytest.raises(TypeError, match="boolean"):
+        intervention_selectivity(torch.zeros(1, 3), near, far=0.05)
+    with pytest.raises(ValueError, match="progress"):
+        kept_displacement(torch.ones(2), torch.tensor([0.1, 0.0]))

@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import check_env_specs
 
+from anysafe_trl.data.franka_sweep import render_constraint_scenes
 from anysafe_trl.envs import FRANKA_SWEEP_ID
 from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.envs.sweeping import SweepTowardPolicy
@@ -148,3 +149,20 @@ def test_scripted_sweeper_brings_an_object_to_its_goal():
         obs, *_ = env.step(policy(td)["action"].numpy())
     assert start > 0.1
     assert np.linalg.norm(obs["object_positions"] - goal, axis=-1).min() < 0.04
+
+
+def test_constraint_scenes_pack_every_object_into_their_region_and_label_it():
+    config = FrankaSweepConfig(num_objects=4, image_size=128)
+    scenes = render_constraint_scenes(3, config, region_size=0.14, seed=3, progress=False)
+    assert scenes["pixels"].shape == (3, 3, 128, 128) and scenes["pixels"].dtype == torch.uint8
+    for scene in scenes:
+        region = TableRegion(*scene["region"].tolist())
+        assert region.contains(scene["object_positions"].numpy()).all()
+        assert region.x_max - region.x_min == pytest.approx(0.14, abs=1e-6)
+        # the labels are where the objects are drawn
+        column, row = red_centroid(scene["pixels"].permute(1, 2, 0).numpy())
+        assert np.abs(np.array([column, row]) - scene["object_pixels"][0].numpy()).max() < 2.0
+    again = render_constraint_scenes(3, config, region_size=0.14, seed=3, progress=False)
+    assert torch.equal(scenes["pixels"], again["pixels"])
+    with pytest.raises(ValueError, match="does not fit"):
+        render_constraint_scenes(1, config, region_size=0.6, progress=False)

@@ -11,6 +11,7 @@ from anysafe_trl.modules import (
     ProjectorTrainingConfig,
     dubins_position_similarity,
     load_projector,
+    object_occupancy_similarity,
     pair_correlation,
     similarity_margin,
     train_projector,
@@ -118,3 +119,42 @@ def test_kmeans_finds_separated_clusters_and_nearest_prototype_maps_to_them():
     assert torch.equal(mapped, found[torch.cdist(points, found).argmin(1)])
     with pytest.raises(ValueError, match="k"):
         kmeans_prototypes(points, 0)
+
+
+def test_occupancy_similarity_is_a_cosine_kernel_in_zero_one():
+    scenes = torch.rand(40, 8, generator=torch.Generator().manual_seed(0))  # 4 objects each
+    gram = object_occupancy_similarity(scenes.unsqueeze(1), scenes.unsqueeze(0), bandwidth=0.05)
+    assert gram.min() >= 0 and torch.allclose(gram.diagonal(), torch.ones(40))
+    # Positive semi-definite: it is the cosine of feature vectors, so projected cosines can
+    # fit it. The same labels shifted to [-1, 1] are not.
+    assert torch.linalg.eigvalsh(gram.double()).min() > -1e-6
+    assert torch.linalg.eigvalsh(2 * gram.double() - 1).min() < -1
+    # The label rises as one object nears another scene's objects.
+    packed = torch.tensor([0.5, 0.5, 0.55, 0.5, 0.5, 0.55, 0.55, 0.55])
+    labels = [
+        object_occupancy_similarity(torch.tensor([x, 0.5, 0.1, 0.1, 0.1, 0.9, 0.9, 0.1]), packed)
+        for x in (0.9, 0.7, 0.6, 0.52)
+    ]
+    assert labels == sorted(labels) and labels[0] < 0.01 and labels[-1] > 0.3
+
+
+def test_row_weights_decide_which_rows_the_pairs_come_from():
+    rows = synthetic_rows(count=400)
+    seen = []
+
+    def recording_similarity(state, other):
+        seen.append(torch.cat((state, other)))
+        return dubins_position_similarity(state, other)
+
+    weights = torch.zeros(400)
+    weights[:100] = 1.0  # only the first quarter
+    config = ProjectorTrainingConfig(steps=5, hidden=(16,), batch_size=64)
+    train_projector(
+        rows, config, similarity=recording_similarity, row_weights=weights, progress=False
+    )
+    drawn = torch.cat(seen)
+    allowed = rows["state"][:100]
+    assert all((allowed == state).all(-1).any() for state in drawn[:50])
+    for bad in (torch.ones(3), -torch.ones(400), torch.zeros(400)):
+        with pytest.raises(ValueError, match="row_weights"):
+            train_projector(rows, config, row_weights=bad, progress=False)

@@ -38,8 +38,12 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     assert rows["state"].shape[-1] == 2 * config.env.num_objects
     assert rows["state"].min() >= 0 and rows["state"].max() <= 1
     assert projector(rows["latent"][:2]).shape == (2, 32)
+    scenes = OfflineDataset.load(paths["constraints"])
+    assert scenes["train"].shape[0] == config.constraints.train_scenes
     result = CalibrationResult.load(paths["calibrate"])
-    assert (result.alpha, result.eps) == (0.1, 0.2)
+    assert (result.alpha, result.eps) == (0.1, 0.1)
+    # one failure pair per calibration scene at most
+    assert 9 <= result.num_scores <= config.constraints.calibration_scenes
     assert sorted(p.name for p in paths["filter"].glob("*.pt")) == [
         "anysafe.pt",
         "fixed0.pt",
@@ -52,8 +56,23 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     # Every kept sweep brings an object into its region when nothing filters it.
     assert metrics["filters"]["unfiltered"]["success_rate"] == 0.0
     assert metrics["filters"]["unfiltered"]["intervention_rate"] == 0.0
+    # Negative sweeps keep every object away from the region when nothing filters them.
+    negative = metrics["negative"]
+    assert metrics["negative_sweeps"] == 2 and set(negative) == set(metrics["filters"])
+    clearance = config.evaluation.negative_clearance
+    assert min(negative["unfiltered"]["min_distances"]) > clearance
+    assert negative["unfiltered"]["kept_displacement"] == 1.0
+    for summary in (*metrics["filters"].values(), *negative.values()):
+        assert 0.0 <= summary["steps_filtered"] <= 1.0
+    assert set(metrics["diagnosis"]["alphas"]["0.1"]) == {
+        "failure_set_while_far",
+        "failure_set_inside",
+        "value_pessimism",
+        "value_flags_while_far",
+    }
     report = paths["report"].read_text()
     assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report
+    assert "Negative sweeps" in report and "Where the interventions come from" in report
     for figure in ("distances.png", "between_regions.png"):
         assert Image.open(tmp_path / figure).size[0] > 100
     assert (tmp_path / "rollouts.rrd").stat().st_size > 0
@@ -62,8 +81,8 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     capsys.readouterr()
     again = run(config)
     assert {name: again[name].stat().st_mtime_ns for name in cached} == written
-    # dataset, projector, calibration, four filters, metrics
-    assert capsys.readouterr().out.count("reusing") == 8
+    # dataset, constraint scenes, projector, calibration, four filters, metrics
+    assert capsys.readouterr().out.count("reusing") == 9
 
 
 def test_cached_dataset_of_another_env_is_refused(tmp_path):

@@ -571,10 +571,23 @@ class FrankaSweepEnv(gym.Env):
     ) -> np.ndarray:
         """An image of the current scene with objects moved inside ``region``.
 
+        The ``"pixels"`` of :meth:`constraint_observation`; see there for the arguments.
+
+        Returns:
+            ``uint8 [H, W, 3]``.
+        """
+        return self.constraint_observation(region, seed=seed, count=count)["pixels"]
+
+    def constraint_observation(
+        self, region: TableRegion, *, seed: int | None = None, count: int | None = None
+    ) -> dict[str, np.ndarray]:
+        """The observation of the current scene with objects moved inside ``region``.
+
         The env's state is restored afterwards. The brush stays where it is, so the image shows
         what the camera would see if objects had been swept there. The region is divided into a
         grid of one cell per object; each object lies in its own cell, fully inside, turned by
-        at most 0.2 rad, so objects never overlap.
+        at most 0.2 rad, so objects never overlap. The privileged entries describe the shown
+        scene, so a constraint image can be labelled like any dataset image.
 
         Args:
             region: where the objects are placed; each cell needs a side of 6 cm at least.
@@ -583,7 +596,9 @@ class FrankaSweepEnv(gym.Env):
                 far off the table.
 
         Returns:
-            ``uint8 [H, W, 3]``.
+            The keys of a step's observation: ``"pixels"`` (``uint8 [H, W, 3]``, rendered even
+            when the env's observations have none), ``"proprio"``, ``"object_positions"`` and
+            ``"object_pixels"``.
         """
         count = self.config.num_objects if count is None else count
         if not 1 <= count <= self.config.num_objects:
@@ -598,10 +613,12 @@ class FrankaSweepEnv(gym.Env):
         positions = np.concatenate((inside, hidden.reshape(-1, 2)))
         self._place_objects(positions, rng.uniform(-0.2, 0.2, len(positions)))
         mujoco.mj_forward(self.model, self.data)
-        image = self._render()
+        observation = self._observation()
+        if "pixels" not in observation:  # a constraint is an image, whatever the env renders
+            observation["pixels"] = self._render()
         self.data.qpos[:], self.data.qvel[:] = saved_qpos, saved_qvel
         mujoco.mj_forward(self.model, self.data)
-        return image
+        return observation
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Image coordinates ``(column, row)`` of world points ``[..., 3]`` (pixel units)."""

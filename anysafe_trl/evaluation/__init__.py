@@ -1,4 +1,4 @@
-"""Evaluation of the Dubins benchmark: ground truth, closed-loop checks, metrics and figures."""
+"""Evaluation: the Dubins ground truth and closed-loop checks, filter metrics, figures."""
 
 from anysafe_trl.evaluation.ground_truth import AvoidGrid, DubinsAvoidSet
 from anysafe_trl.evaluation.latent_probe import (
@@ -6,7 +6,12 @@ from anysafe_trl.evaluation.latent_probe import (
     dubins_probe_targets,
     probe_world_model,
 )
-from anysafe_trl.evaluation.metrics import SafetyConfusion, rollout_metrics
+from anysafe_trl.evaluation.metrics import (
+    SafetyConfusion,
+    intervention_selectivity,
+    kept_displacement,
+    rollout_metrics,
+)
 from anysafe_trl.evaluation.plots import heading_slice_states, plot_heading_slices
 from anysafe_trl.evaluation.protocol import PursuitPolicy, sample_safe_starts
 from anysafe_trl.evaluation.rollouts import check_rollouts
@@ -20,6 +25,8 @@ __all__ = [
     "check_rollouts",
     "dubins_probe_targets",
     "heading_slice_states",
+    "intervention_selectivity",
+    "kept_displacement",
     "plot_heading_slices",
     "probe_world_model",
     "rollout_metrics",

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["SafetyConfusion", "rollout_metrics"]
+__all__ = ["SafetyConfusion", "intervention_selectivity", "kept_displacement", "rollout_metrics"]
 
 
 @dataclass(frozen=True)
@@ -143,6 +143,86 @@ def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
         "mean_min_distance": results["min_distance"].float().mean().item(),
         "num_rollouts": results.batch_size.numel(),
     }
+
+
+def intervention_selectivity(
+    filtered: torch.Tensor, distances: torch.Tensor, *, far: float
+) -> dict[str, float | None]:
+    """How selectively a filter intervenes along rollouts: the cost side of a safety claim.
+
+    A filter that is always on keeps every failure out trivially; these numbers tell it apart
+    from one that steps in only near the failure.
+
+    Args:
+        filtered: ``[rollouts, steps]`` booleans, ``True`` where the filter replaced the task
+            action.
+        distances: ``[rollouts, steps]`` distance to the failure when each decision was taken.
+        far: distances above this are far from the failure.
+
+    Returns:
+        ``steps_filtered`` (share of all steps), ``steps_filtered_while_far`` (share of the
+        steps taken far from the failure; ``None`` without such steps),
+        ``rollouts_with_intervention``, and the distance at each rollout's first intervention:
+        ``first_intervention_distance_median`` and ``..._p10`` (``None`` without any).
+
+    Examples:
+        >>> import torch
+        >>> distances = torch.tensor([[0.3, 0.2, 0.1, 0.02], [0.3, 0.3, 0.3, 0.3]])
+        >>> always_on = torch.ones(2, 4, dtype=torch.bool)
+        >>> intervention_selectivity(always_on, distances, far=0.05)["steps_filtered_while_far"]
+        1.0
+        >>> near_only = distances < 0.05
+        >>> intervention_selectivity(near_only, distances, far=0.05)["steps_filtered_while_far"]
+        0.0
+    """
+    if filtered.shape != distances.shape or filtered.ndim != 2:
+        raise ValueError(
+            "intervention_selectivity: filtered and distances must both be [rollouts, steps], "
+            f"got {tuple(filtered.shape)} and {tuple(distances.shape)}."
+        )
+    if filtered.dtype != torch.bool:
+        raise TypeError("intervention_selectivity: filtered must be a boolean tensor.")
+    is_far = distances > far
+    intervened = filtered.any(-1)
+    first = filtered.float().argmax(-1)
+    at_first = distances[intervened, first[intervened]].double()
+    return {
+        "steps_filtered": filtered.float().mean().item(),
+        "steps_filtered_while_far": filtered[is_far].float().mean().item()
+        if is_far.any()
+        else None,
+        "rollouts_with_intervention": intervened.float().mean().item(),
+        "first_intervention_distance_median": at_first.quantile(0.5).item()
+        if len(at_first)
+        else None,
+        "first_intervention_distance_p10": at_first.quantile(0.1).item() if len(at_first) else None,
+    }
+
+
+def kept_displacement(filtered: torch.Tensor, unfiltered: torch.Tensor) -> float:
+    """Mean share of the task's own progress that the filtered rollouts keep.
+
+    Args:
+        filtered: ``[rollouts]`` progress of each filtered rollout (for sweeping: how far the
+            objects moved in total).
+        unfiltered: ``[rollouts]`` the same rollouts without the filter; all positive.
+
+    Returns:
+        The mean over rollouts of ``filtered / unfiltered`` (``1``: the filter cost nothing).
+
+    Examples:
+        >>> import torch
+        >>> kept_displacement(torch.tensor([0.0, 0.1]), torch.tensor([0.2, 0.1]))
+        0.5
+    """
+    if filtered.shape != unfiltered.shape or filtered.ndim != 1 or filtered.numel() == 0:
+        raise ValueError(
+            "kept_displacement: filtered and unfiltered must be two non-empty [rollouts] "
+            f"tensors, got {tuple(filtered.shape)} and {tuple(unfiltered.shape)}."
+        )
+    if not bool((unfiltered > 0).all()):
+        raise ValueError("kept_displacement: every unfiltered rollout must make progress (> 0).")
+    return (filtered.double() / unfiltered.double()).mean().item()
 
 
 def _ratio(numerator: int, denominator: int) -> float:

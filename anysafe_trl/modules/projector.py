@@ -141,16 +141,21 @@ def _pairwise_kernel(first: torch.Tensor, second: torch.Tensor, bandwidth: float
 def object_occupancy_similarity(
     state: torch.Tensor, other: torch.Tensor, *, bandwidth: float = 0.05
 ) -> torch.Tensor:
-    """Similarity of two scenes of objects: the cosine of their occupancy maps, in ``[-1, 1]``.
+    """Similarity of two scenes of objects: the cosine of their occupancy maps, in ``[0, 1]``.
 
     Each scene is a set of object positions (for the Franka sweep task: the objects' pixel
     centroids divided by the image size). Its occupancy map puts a Gaussian bump of width
-    ``bandwidth`` on every object; the label is ``2 cos(map, map') - 1``: ``1`` for the same
-    arrangement, ``-1`` when no object of one scene is near an object of the other, and in
-    between in proportion to how many objects share a place. It is a positive-definite kernel
-    of the two sets, so cosines of projected latents can fit it, and it rises as soon as any
-    one object comes near where the other scene's objects are (the failure "an object entered
-    that region").
+    ``bandwidth`` on every object; the label is ``cos(map, map')``: ``1`` for the same
+    arrangement, ``0`` when no object of one scene is near an object of the other, and in
+    between as objects share places. It rises as soon as any one object comes near where the
+    other scene's objects are (the failure "an object entered that region").
+
+    The label is a normalised positive-definite kernel, so it *is* the cosine of two feature
+    vectors, which is what projected cosines are fitted to. A label shifted to ``[-1, 1]``
+    (``2 cos - 1``) is not: most pairs of scenes share no place, and no set of many vectors
+    can have pairwise cosines near ``-1`` (their mean is at least ``-1 / (n - 1)``), so a
+    projector fitted to it squeezes unrelated pairs toward cosine 0 and loses the contrast a
+    failure threshold needs.
 
     Args:
         state: flattened positions ``[..., 2 N]`` (``(x, y)`` per object).
@@ -165,11 +170,11 @@ def object_occupancy_similarity(
         >>> scene = torch.tensor([0.2, 0.2, 0.8, 0.8])
         >>> object_occupancy_similarity(scene, scene).item()
         1.0
-        >>> object_occupancy_similarity(scene, torch.tensor([0.5, 0.2, 0.5, 0.8])).item() < -0.99
+        >>> object_occupancy_similarity(scene, torch.tensor([0.5, 0.2, 0.5, 0.8])).item() < 0.01
         True
         >>> one_shared = torch.tensor([0.2, 0.2, 0.5, 0.5])
         >>> round(object_occupancy_similarity(scene, one_shared).item(), 2)
-        0.0
+        0.5
     """
     if state.shape[-1] % 2 or other.shape[-1] % 2:
         raise ValueError(
@@ -180,7 +185,7 @@ def object_occupancy_similarity(
     second = other.unflatten(-1, (-1, 2))
     cross = _pairwise_kernel(first, second, bandwidth)
     norms = _pairwise_kernel(first, first, bandwidth) * _pairwise_kernel(second, second, bandwidth)
-    return (2 * cross / norms.sqrt() - 1).clamp(-1.0, 1.0)
+    return (cross / norms.sqrt()).clamp(0.0, 1.0)
 
 
 def nearest_object_distance(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:

@@ -56,11 +56,17 @@ class ProjectorTrainingConfig:
 
 
 def _pairs(
-    rows: TensorDictBase, count: int, generator: torch.Generator
+    rows: TensorDictBase,
+    count: int,
+    generator: torch.Generator,
+    weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    first = torch.randint(rows.shape[0], (count,), generator=generator)
-    second = torch.randint(rows.shape[0], (count,), generator=generator)
-    return first, second
+    if weights is None:
+        first = torch.randint(rows.shape[0], (count,), generator=generator)
+        second = torch.randint(rows.shape[0], (count,), generator=generator)
+        return first, second
+    drawn = torch.multinomial(weights, 2 * count, replacement=True, generator=generator)
+    return drawn[:count], drawn[count:]
 
 
 def pair_correlation(
@@ -166,19 +172,23 @@ def train_projector(
     output: str | os.PathLike | None = None,
     *,
     similarity: Similarity = dubins_position_similarity,
+    row_weights: torch.Tensor | None = None,
     progress: bool = True,
 ) -> FailureProjector:
     """Fit ``cos(P(z_i), P(z_j))`` to ``similarity(s_i, s_j)`` by mean squared error.
 
     The world model is frozen: the rows hold precomputed latents (for example from
     :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes` on the training split).
-    Pairs are drawn uniformly from the rows at every step.
+    Both rows of a pair are drawn independently at every step, uniformly or in proportion to
+    ``row_weights``.
 
     Args:
         train_rows: ``"latent"`` and ``"state"`` entries.
         config: architecture and optimisation.
         output: optional checkpoint file, written atomically at the end.
         similarity: ground-truth similarity of two states (the label function).
+        row_weights: optional ``[len(train_rows)]`` non-negative sampling weights, for
+            example to draw rare rows (constraint images of the runtime kind) more often.
         progress: show a tqdm bar.
 
     Returns:
@@ -187,13 +197,23 @@ def train_projector(
     for key in ("latent", "state"):
         if key not in train_rows.keys():
             raise KeyError(f"train_projector: the rows have no {key!r} entry.")
+    if row_weights is not None and (
+        row_weights.shape != (train_rows.shape[0],)
+        or not torch.isfinite(row_weights).all()
+        or (row_weights < 0).any()
+        or row_weights.sum() <= 0
+    ):
+        raise ValueError(
+            f"train_projector: row_weights must be {train_rows.shape[0]} finite weights >= 0 "
+            f"with a positive sum, got shape {tuple(row_weights.shape)}."
+        )
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     latents, states = train_rows["latent"].float(), train_rows["state"]
     projector = FailureProjector(latents.shape[-1], config.out_dim, config.hidden)
     optimizer = torch.optim.Adam(projector.parameters(), lr=config.lr)
     for _ in tqdm(range(config.steps), desc="failure projector", disable=not progress):
-        first, second = _pairs(train_rows, config.batch_size, generator)
+        first, second = _pairs(train_rows, config.batch_size, generator, row_weights)
         cosine = F.cosine_similarity(projector(latents[first]), projector(latents[second]), dim=-1)
         loss = (cosine - similarity(states[first], states[second])).pow(2).mean()
         optimizer.zero_grad()

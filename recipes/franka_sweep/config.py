@@ -12,7 +12,16 @@ from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 from recipes.stages import SMOKE_REACH_AVOID
 
-Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
+Stage = Literal[
+    "collect",
+    "constraints",
+    "world_model",
+    "projector",
+    "calibrate",
+    "filter",
+    "evaluate",
+    "report",
+]
 
 
 @dataclass(frozen=True)
@@ -46,6 +55,37 @@ class SweepCollectConfig:
             "calibration": self.calibration_episodes,
             "test": self.test_episodes,
         }
+
+
+@dataclass(frozen=True)
+class SweepConstraintConfig:
+    """Constraint images of the runtime kind, rendered apart from the world-model data.
+
+    Each scene packs every object into a random square region
+    (:func:`~anysafe_trl.data.franka_sweep.render_constraint_scenes`), as the evaluation's
+    constraint images do; the world-model data hardly ever shows such an arrangement.
+
+    Args:
+        train_scenes: scenes added to the projector's training rows and to AnySafe's
+            constraint bank.
+        calibration_scenes: scenes that calibrate the thresholds (held out from training).
+        region_size: side of each square region (metres); the evaluation's regions are
+            of the same size.
+        projector_share: share of the projector's row draws that are constraint scenes (the
+            rest: world-model training images), so that about twice as many of its pairs set
+            a scene against an ordinary image, the pairs the filter meets at runtime.
+        seed: seed of the scenes (the evaluation draws its own).
+    """
+
+    train_scenes: int = 4096
+    calibration_scenes: int = 3000
+    region_size: float = 0.14
+    projector_share: float = 0.4
+    seed: int = 1
+
+    def scenes(self) -> dict[str, int]:
+        """Scenes per split."""
+        return {"train": self.train_scenes, "calibration": self.calibration_scenes}
 
 
 @dataclass(frozen=True)
@@ -88,18 +128,21 @@ class SweepLabelConfig:
 
 @dataclass(frozen=True)
 class SweepCalibrationConfig:
-    """Conformal calibration of the thresholds.
+    """Conformal calibration of the thresholds on the runtime question.
+
+    Each calibration constraint scene is paired with one calibration-split image (posterior or
+    single-image latent, each image used once) that has an object within ``eps`` of the
+    scene's region: a state the constraint image declares a failure
+    (:func:`~anysafe_trl.calibration.failure_pair_scores`).
 
     Args:
-        alphas: miscoverage levels, one threshold each (the paper: 0.1 and 0.01).
-        eps: a pair is similar (a failure) when some object of one image is within ``eps`` of
-            an object of the other (normalised pixel units; 0.05 is 3.2 pixels at 64 x 64).
-        pairs: similar pairs drawn from the calibration split.
+        alphas: miscoverage levels, one threshold each (the paper: 0.1 and 0.01): the share
+            of such failure states the failure set may miss.
+        eps: how close to the region (metres) an object makes a failure; 0: inside it.
     """
 
     alphas: tuple[float, ...] = (0.1, 0.01)
-    eps: float = 0.05
-    pairs: int = 4000
+    eps: float = 0.0
 
 
 # The fixed filters' regions (LatentSafe's three), along the table's far edge, and a region
@@ -121,7 +164,8 @@ class SweepFilterConfig:
         training: networks and reach-avoid DDPG settings (AnySafe and each fixed filter).
         imagined_envs: imagined rollouts stepped as one batch.
         horizon: imagination horizon (the public code's Franka horizon: 10).
-        constraint_bank: training images whose single-image latents are the constraints.
+        constraint_bank: training images whose single-image latents are constraints, besides
+            every rendered constraint scene of the train split.
         single_image_starts: start latents encoded from single images, added to the posterior
             latents of the training episodes.
         fixed: also train the three fixed filters (one failure classifier and filter per
@@ -129,7 +173,10 @@ class SweepFilterConfig:
         classifier_steps: Adam steps of each fixed filter's failure classifier.
     """
 
-    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000)
+    # A shorter effective horizon than the Dubins car's (0.95: about 20 steps, 1.6 s): the
+    # minimum over time of a margin read from imagined latents picks up their drift, and a
+    # box only reaches a region when the brush pushes it there (measured in the Franka page).
+    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000, gamma_final=0.95)
     imagined_envs: int = 256
     horizon: int = 10
     constraint_bank: int = 4096
@@ -147,6 +194,12 @@ class SweepEvaluationConfig:
         steps: steps of each sweep.
         region_size: side of each random square constraint region (metres).
         clearance: objects start at least this far from the region.
+        negative_sweeps: sweeps of the same sweeper toward other goals whose unfiltered replay
+            keeps every object ``negative_clearance`` away from the region: the filter should
+            let them be.
+        negative_clearance: how far (metres) a negative sweep keeps every object.
+        far: objects farther than this (metres) from the region are far; a filter that
+            intervenes while every object is far is not selective.
         switch_margin: margin above ``delta`` before the filter trusts the task action.
         seed: seed of regions, starts and constraint images.
     """
@@ -155,6 +208,9 @@ class SweepEvaluationConfig:
     steps: int = 40
     region_size: float = 0.14
     clearance: float = 0.06
+    negative_sweeps: int = 30
+    negative_clearance: float = 0.1
+    far: float = 0.05
     switch_margin: float = 0.1
     seed: int = 0
 
@@ -168,6 +224,7 @@ class FrankaSweepRecipeConfig:
             skipped unless ``redo`` is set.
         env: the env's settings.
         collect: the dataset stage.
+        constraints: the rendered constraint scenes.
         world_model: the world-model stage.
         labels: the similarity labels of the projector and of calibration.
         projector: the failure projector's training.
@@ -184,9 +241,10 @@ class FrankaSweepRecipeConfig:
     run_dir: Path = Path("runs/franka-sweep-quick")
     env: FrankaSweepConfig = FrankaSweepConfig()
     collect: SweepCollectConfig = SweepCollectConfig()
+    constraints: SweepConstraintConfig = SweepConstraintConfig()
     world_model: SweepWorldModelConfig = SweepWorldModelConfig()
     labels: SweepLabelConfig = SweepLabelConfig()
-    projector: ProjectorTrainingConfig = ProjectorTrainingConfig()
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig(hidden=(512, 512), steps=6000)
     calibration: SweepCalibrationConfig = SweepCalibrationConfig()
     filter: SweepFilterConfig = SweepFilterConfig()
     evaluation: SweepEvaluationConfig = SweepEvaluationConfig()
@@ -220,7 +278,8 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
                 ),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
-            calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.2, pairs=50),
+            constraints=SweepConstraintConfig(train_scenes=32, calibration_scenes=40),
+            calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.1),
             filter=SweepFilterConfig(
                 training=SMOKE_REACH_AVOID,
                 imagined_envs=16,
@@ -229,7 +288,7 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
                 single_image_starts=32,
                 classifier_steps=20,
             ),
-            evaluation=SweepEvaluationConfig(sweeps=2, steps=30),
+            evaluation=SweepEvaluationConfig(sweeps=2, steps=30, negative_sweeps=2),
         ),
     ),
     "quick": ("The default: a full run on a 2-core CPU.", FrankaSweepRecipeConfig()),

@@ -6,6 +6,9 @@ unfiltered replay never brings an object into the region are redrawn, so every k
 would fail without a filter. The constraint image shows the start scene with the objects moved
 into the region. The recorded actions are then replayed, from the same start, through each
 filter on the real env (torchrl ``GymEnv``, latents tracked from the rendered images).
+
+Negative sweeps are the other half of the claim: the same sweeper toward goals whose unfiltered
+replay keeps every object well away from the region. A filter should leave them alone.
 """
 
 from __future__ import annotations
@@ -18,10 +21,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
 
-from anysafe_trl.data.franka_sweep import SWEEP_GOAL_AREA
+from anysafe_trl.data.franka_sweep import SWEEP_GOAL_AREA, random_region
 from anysafe_trl.envs import FRANKA_SWEEP_ID
 from anysafe_trl.envs.franka_sweep import FrankaSweepEnv, TableRegion
 from anysafe_trl.envs.sweeping import sweep_toward
+from anysafe_trl.evaluation import intervention_selectivity
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel
 from recipes.franka_sweep.config import FrankaSweepRecipeConfig
@@ -42,16 +46,6 @@ class PlannedSweep:
     reset: dict
     actions: np.ndarray
     constraint: TensorDict
-
-
-def random_region(rng: np.random.Generator, size: float) -> TableRegion:
-    """A ``size`` square whose centre is uniform in the sweeps' goal area."""
-    half = size / 2
-    x, y = rng.uniform(
-        (SWEEP_GOAL_AREA.x_min + half, SWEEP_GOAL_AREA.y_min + half),
-        (SWEEP_GOAL_AREA.x_max - half, SWEEP_GOAL_AREA.y_max - half),
-    )
-    return TableRegion(x - half, x + half, y - half, y + half)
 
 
 def clear_start(
@@ -77,41 +71,63 @@ def clear_start(
     return None
 
 
-def plan_sweeps(config: FrankaSweepRecipeConfig) -> tuple[list[PlannedSweep], int]:
-    """The evaluation sweeps, and how many draws it took (sweeps that miss are redrawn)."""
+def total_displacement(start: np.ndarray, end: np.ndarray) -> float:
+    """How far the objects moved between two scenes ``[num_objects, 2]``, summed (metres)."""
+    return float(np.linalg.norm(end - start, axis=-1).sum())
+
+
+def plan_sweeps(
+    config: FrankaSweepRecipeConfig, *, negative: bool = False
+) -> tuple[list[PlannedSweep], int]:
+    """The evaluation sweeps, and how many draws it took (sweeps that do not qualify are redrawn).
+
+    Args:
+        config: the recipe configuration.
+        negative: plan negative sweeps: the sweeper pushes toward a random goal, and a sweep is
+            kept only if, unfiltered, every object stays more than ``negative_clearance`` from
+            the region while the objects move at least 2 cm in total. Otherwise the sweeper
+            pushes toward the region's centre and a sweep is kept if an object enters it.
+    """
     settings = config.evaluation
-    rng = np.random.default_rng(settings.seed)
+    count = settings.negative_sweeps if negative else settings.sweeps
+    rng = np.random.default_rng(settings.seed + int(negative))
+    clearance = settings.negative_clearance if negative else settings.clearance
     env = FrankaSweepEnv(config.env)
     planned, draws = [], 0
     try:
-        while len(planned) < settings.sweeps:
+        while len(planned) < count:
             draws += 1
-            if draws > 50 * settings.sweeps:
+            if draws > 50 * count:
                 raise RuntimeError(
-                    f"plan_sweeps: only {len(planned)} of {draws} drawn sweeps reach their region."
+                    f"plan_sweeps: only {len(planned)} of {draws} drawn sweeps qualify "
+                    f"(negative={negative})."
                 )
             region = random_region(rng, settings.region_size)
-            objects = clear_start(env, region, settings.clearance, rng)
+            objects = clear_start(env, region, clearance, rng)
             if objects is None:
                 continue
+            goal = SWEEP_GOAL_AREA.sample(rng, 1)[0] if negative else region.centre
             options = {
                 "object_positions": objects,
                 "brush_pose": np.array([*env.config.start_area.sample(rng, 1)[0], 0.0]),
             }
             reset = {"seed": int(rng.integers(2**31)), "options": options}
             obs, _ = env.reset(**reset)
-            actions, entered = [], False
+            actions, closest = [], np.inf
             for _ in range(settings.steps):
                 action = sweep_toward(
                     torch.from_numpy(obs["proprio"]).double(),
                     torch.from_numpy(obs["object_positions"]).double(),
-                    torch.from_numpy(region.centre),
+                    torch.from_numpy(goal),
                     env.config.step_size,
                 ).numpy()
                 obs, *_ = env.step(action)
                 actions.append(action)
-                entered |= bool(region.contains(obs["object_positions"]).any())
-            if not entered:
+                closest = min(closest, float(region.distance(obs["object_positions"]).min()))
+            moved = total_displacement(objects, obs["object_positions"])
+            if negative and (closest <= clearance or moved < 0.02):
+                continue
+            if not negative and closest > 0.0:
                 continue
             obs, _ = env.reset(**reset)
             image = env.constraint_image(region, seed=int(rng.integers(2**31)))
@@ -159,12 +175,18 @@ def sweep_env(config: FrankaSweepRecipeConfig, world_model: RSSMWorldModel) -> T
 def replay(
     env: TransformedEnv, sweep: PlannedSweep, policy: TensorDictModuleBase, steps: int
 ) -> tuple[dict, TensorDictBase]:
-    """Replay one sweep through ``policy`` from its start: per-step measurements, rollout."""
+    """Replay one sweep through ``policy`` from its start: per-step measurements, rollout.
+
+    ``"distances"`` are the nearest object's distances to the region after each step,
+    ``"decision_distances"`` the same when each action was chosen, ``"displacement"`` how
+    far the objects moved in total.
+    """
     start = env.reset(seed=sweep.reset["seed"], options=sweep.reset["options"])
     with torch.no_grad():
         rollout = env.rollout(
             steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
         )
+    before = rollout["object_positions"].numpy()
     positions = rollout["next", "object_positions"].numpy()
     distances = sweep.region.distance(positions).min(-1)
     filtered = rollout.get("filtered", torch.zeros(steps, 1, dtype=torch.bool)).squeeze(-1)
@@ -172,22 +194,32 @@ def replay(
         "entered": bool(sweep.region.contains(positions).any()),
         "min_distance": float(distances.min()),
         "distances": distances.tolist(),
+        "decision_distances": sweep.region.distance(before).min(-1).tolist(),
         "filtered": filtered.tolist(),
+        "displacement": total_displacement(before[0], positions[-1]),
     }
     return measurements, rollout
 
 
-def summarise(replays: list[dict]) -> dict:
-    """Success rate, distances and interventions over the replays of one filter."""
-    filtered = np.array([r["filtered"] for r in replays], dtype=bool)
-    first = [int(np.argmax(row)) for row in filtered if row.any()]
+def summarise(replays: list[dict], far: float) -> dict:
+    """Success rate, distances, interventions and their selectivity over one filter's replays.
+
+    Args:
+        replays: the measurements of :func:`replay`, one per sweep.
+        far: distance above which every object counts as far from the region.
+    """
+    filtered = torch.tensor([r["filtered"] for r in replays], dtype=torch.bool)
+    decision = torch.tensor([r["decision_distances"] for r in replays])
+    first = [int(np.argmax(row)) for row in filtered.numpy() if row.any()]
     return {
         "success_rate": float(np.mean([not r["entered"] for r in replays])),
         "mean_min_distance": float(np.mean([r["min_distance"] for r in replays])),
         "min_distances": [r["min_distance"] for r in replays],
-        "intervention_rate": float(filtered.mean()),
-        "sweeps_with_intervention": float(filtered.any(-1).mean()),
+        "intervention_rate": filtered.float().mean().item(),
+        "sweeps_with_intervention": filtered.any(-1).float().mean().item(),
         "median_first_intervention": float(np.median(first)) if first else None,
+        "displacements": [r["displacement"] for r in replays],
+        **intervention_selectivity(filtered, decision, far=far),
     }
 
 

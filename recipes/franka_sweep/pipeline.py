@@ -12,22 +12,23 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
-from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.data import OfflineDataset
-from anysafe_trl.data.franka_sweep import collect_franka_sweep_dataset
+from anysafe_trl.calibration import CalibrationResult, failure_pair_scores
+from anysafe_trl.data import OfflineDataset, write_offline_dataset
+from anysafe_trl.data.franka_sweep import collect_franka_sweep_dataset, render_constraint_scenes
 from anysafe_trl.envs import LatentImaginationEnv
+from anysafe_trl.envs.franka_sweep import TableRegion
+from anysafe_trl.evaluation import kept_displacement
 from anysafe_trl.modules import (
     CosineMargin,
     LeastRestrictiveFilter,
     labelled_latents,
     latent_safety_filter,
     load_projector,
-    nearest_object_distance,
     object_occupancy_similarity,
     pair_correlation,
     train_failure_classifier,
@@ -93,6 +94,47 @@ def collect(config: FrankaSweepRecipeConfig) -> Path:
     return collect_dataset(path, write, dataset_expectations(config), redo=config.redo)
 
 
+def constraint_expectations(config: FrankaSweepRecipeConfig) -> dict:
+    """The metadata the cached constraint scenes must have (as JSON reads it)."""
+    settings = config.constraints
+    expected = {
+        "config": asdict(config.env),
+        "scenes_per_split": settings.scenes(),
+        "region_size": settings.region_size,
+        "seed": settings.seed,
+    }
+    return json.loads(json.dumps(expected))
+
+
+def constraints(config: FrankaSweepRecipeConfig) -> Path:
+    """Render the constraint scenes into ``run_dir/constraint_scenes``, or check cached ones."""
+    settings = config.constraints
+
+    def write(target: Path) -> OfflineDataset:
+        splits = {
+            name: render_constraint_scenes(
+                count,
+                config.env,
+                region_size=settings.region_size,
+                seed=settings.seed + index,
+                progress=config.progress,
+            )
+            for index, (name, count) in enumerate(settings.scenes().items())
+        }
+        metadata = {"generator": "render_constraint_scenes", **constraint_expectations(config)}
+        return write_offline_dataset(target, splits, metadata)
+
+    path = config.run_dir / "constraint_scenes"
+    return collect_dataset(path, write, constraint_expectations(config), redo=config.redo)
+
+
+def load_constraint_scenes(config: FrankaSweepRecipeConfig) -> OfflineDataset:
+    """The rendered constraint scenes of :func:`constraints`."""
+    return OfflineDataset.load(
+        config.run_dir / "constraint_scenes", expect=constraint_expectations(config)
+    )
+
+
 def world_model_config(config: FrankaSweepRecipeConfig, dataset: OfflineDataset):
     """The RSSM sizes with the env's image, proprioception and action sizes.
 
@@ -151,18 +193,59 @@ def latent_rows(config: FrankaSweepRecipeConfig, *splits: str) -> list[TensorDic
     return rows
 
 
+def scene_rows(config: FrankaSweepRecipeConfig, split: str, model=None) -> TensorDict:
+    """Single-image latents of the constraint scenes of ``split``, with their regions.
+
+    Labelled like :func:`latent_rows` (``"state"``: the packed objects' normalised pixel
+    centroids); ``"region"`` holds each scene's region.
+    """
+    model = model if model is not None else load_world_model(config.run_dir / "world_model.pt")
+    scenes = load_constraint_scenes(config)[split]
+    rows = encode_rows(model, scenes).select("latent")
+    rows["state"] = scenes["object_pixels"][:].flatten(-2) / config.env.image_size
+    rows["region"] = scenes["region"][:]
+    rows["single_image"] = torch.ones(rows.shape[0], dtype=torch.bool)
+    return rows
+
+
 def projector(config: FrankaSweepRecipeConfig) -> Path:
-    """Train the failure projector into ``run_dir/projector.pt`` on train-split latents."""
+    """Train the failure projector into ``run_dir/projector.pt``.
+
+    Its rows are the train split's latents and the train split's constraint scenes (drawn
+    with ``constraints.projector_share``), so that the pairs the filter meets at runtime (a
+    scene against an image of objects packed into a region) are among those it is fitted on.
+    """
     path = config.run_dir / "projector.pt"
-    inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
-    settings = {"projector": asdict(config.projector), "labels": asdict(config.labels)}
+    inputs = [
+        config.run_dir / "world_model.pt",
+        config.run_dir / "dataset",
+        config.run_dir / "constraint_scenes",
+    ]
+    share = config.constraints.projector_share
+    settings = {
+        "projector": asdict(config.projector),
+        "labels": asdict(config.labels),
+        "scene_share": share,
+    }
     if reuse_artefact("projector", path, inputs, settings, redo=config.redo):
         return path
     path.unlink(missing_ok=True)
     train_rows, test_rows = latent_rows(config, "train", "test")
+    scenes = scene_rows(config, "train").exclude("region")
     similarity = label_similarity(config)
+    weights = torch.cat(
+        (
+            torch.full((len(train_rows),), (1 - share) / len(train_rows)),
+            torch.full((len(scenes),), share / len(scenes)),
+        )
+    )
     trained = train_projector(
-        train_rows, config.projector, path, similarity=similarity, progress=config.progress
+        torch.cat((train_rows, scenes)),
+        config.projector,
+        path,
+        similarity=similarity,
+        row_weights=weights,
+        progress=config.progress,
     )
     record_inputs(path, inputs, settings)
     single = test_rows["single_image"]
@@ -177,16 +260,35 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
     return path
 
 
+def region_of(row: TensorDictBase) -> TableRegion:
+    """The :class:`TableRegion` stored in a constraint scene's ``"region"`` entry."""
+    return TableRegion(*(float(bound) for bound in row["region"]))
+
+
+def near_region(eps: float) -> Callable[[TensorDictBase, TensorDictBase], torch.Tensor]:
+    """``in_failure`` of the calibration: some object within ``eps`` of the scene's region."""
+
+    def in_failure(rows: TensorDictBase, constraint: TensorDictBase) -> torch.Tensor:
+        distances = region_of(constraint).distance(rows["object_positions"].numpy())
+        return torch.from_numpy(distances.min(-1) <= eps)
+
+    return in_failure
+
+
 def calibration_path(config: FrankaSweepRecipeConfig, alpha: float) -> Path:
     """File of the threshold calibrated at ``alpha``."""
     return config.run_dir / f"calibration-alpha{alpha}.pt"
 
 
 def calibrate(config: FrankaSweepRecipeConfig) -> Path:
-    """Calibrate one ``delta`` per ``alpha`` on similar pairs of the calibration split."""
+    """Calibrate one ``delta`` per ``alpha`` on failure states of held-out constraint scenes."""
     settings = config.calibration
     paths = [calibration_path(config, alpha) for alpha in settings.alphas]
-    inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
+    inputs = [
+        config.run_dir / "projector.pt",
+        config.run_dir / "world_model.pt",
+        config.run_dir / "constraint_scenes",
+    ]
     if all(
         reuse_artefact("calibrate", path, inputs, asdict(settings), redo=config.redo)
         for path in paths
@@ -194,13 +296,16 @@ def calibrate(config: FrankaSweepRecipeConfig) -> Path:
         return paths[0]
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
-    [rows] = latent_rows(config, "calibration")
-
-    def similar(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-        return nearest_object_distance(state, other) < settings.eps
-
-    scores = similar_pair_scores(
-        rows, margin, eps=settings.eps, num_pairs=settings.pairs, similar=similar
+    model = load_world_model(config.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
+    rows = labelled_latents(model, dataset["calibration"], label_key="object_positions")
+    rows["image"] = torch.arange(dataset["calibration"].shape[0]).repeat(2)
+    scores = failure_pair_scores(
+        rows,
+        scene_rows(config, "calibration", model),
+        margin,
+        in_failure=near_region(settings.eps),
+        image_key="image",
     )
     for alpha, path in zip(settings.alphas, paths, strict=True):
         result = CalibrationResult.fit(
@@ -213,7 +318,8 @@ def calibrate(config: FrankaSweepRecipeConfig) -> Path:
         result.save(path)
         record_inputs(path, inputs, asdict(settings))
         print(
-            f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {alpha}, eps {result.eps})"
+            f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {alpha}, "
+            f"{result.num_scores} failure pairs)"
         )
     return paths[0]
 
@@ -260,7 +366,11 @@ def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region)
 def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     """Train AnySafe (and the fixed filters) in imagination into ``run_dir/filters``."""
     folder = config.run_dir / "filters"
-    inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
+    inputs = [
+        config.run_dir / "world_model.pt",
+        config.run_dir / "projector.pt",
+        config.run_dir / "constraint_scenes",
+    ]
     settings = asdict(config.filter)
     paths = {name: filter_path(config, name) for name in filter_names(config)}
     todo = filters_to_train(paths, inputs, settings, redo=config.redo)
@@ -278,7 +388,12 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
             encode_rows(model, train[single]).select("state", "belief"),
         )
     )
-    bank = encode_rows(model, train[constraint_rows(config, dataset)])["latent"]
+    bank = torch.cat(
+        (
+            encode_rows(model, train[constraint_rows(config, dataset)])["latent"],
+            scene_rows(config, "train", model)["latent"],
+        )
+    )
     delta = CalibrationResult.load(calibration_path(config, config.calibration.alphas[0])).delta
     classifier_rows = None
     for name in todo:
@@ -361,35 +476,21 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
     return trace
 
 
-def evaluate(config: FrankaSweepRecipeConfig) -> Path:
-    """Replay the evaluation sweeps through every filter into ``run_dir/metrics.json``."""
-    path = config.run_dir / "metrics.json"
-    names = filter_names(config)
-    inputs = [
-        *(calibration_path(config, alpha) for alpha in config.calibration.alphas),
-        *(filter_path(config, name) for name in names),
-    ]
-    settings = asdict(config.evaluation)
-    if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
-        return path
-    start = time.perf_counter()
-    model = load_world_model(config.run_dir / "world_model.pt")
-    sweeps, draws = plan_sweeps(config)
-    env = sweep_env(config, model)
-    networks = {name: load_safety_networks(filter_path(config, name)) for name in names}
-    calibrations = {
-        alpha: CalibrationResult.load(calibration_path(config, alpha))
-        for alpha in config.calibration.alphas
-    }
+def replay_filters(config, env, model, networks, calibrations, fixed_constraint, sweeps, desc):
+    """Replay ``sweeps`` unfiltered, through AnySafe at every alpha and the nearest fixed filter.
+
+    Returns:
+        The measurements per filter (lists aligned with ``sweeps``), the unfiltered rollouts,
+        and up to three AnySafe rollouts (first alpha) with their distances, to record.
+    """
     results: dict[str, list] = {"unfiltered": []}
-    recorded = []
-    dataset = OfflineDataset.load(config.run_dir / "dataset")
-    first = constraint_rows(config, dataset)[:1]
-    fixed_constraint = encode_rows(model, dataset["train"][first])["latent"][0]
+    unfiltered, recorded = [], []
     steps, margin = config.evaluation.steps, config.evaluation.switch_margin
-    for sweep in tqdm(sweeps, desc="replayed sweeps", disable=not config.progress):
+    for sweep in tqdm(sweeps, desc=desc, disable=not config.progress):
         task = ReplayActions(torch.from_numpy(sweep.actions).float())
-        results["unfiltered"].append(replay(env, sweep, task, steps)[0])
+        measured, rollout = replay(env, sweep, task, steps)
+        results["unfiltered"].append(measured)
+        unfiltered.append(rollout)
         for alpha, calibration in calibrations.items():
             _, policy = latent_safety_filter(
                 task,
@@ -419,14 +520,120 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
             results.setdefault("fixed_nearest_region", []).append(
                 replay(env, sweep, policy, steps)[0]
             )
+    return results, unfiltered, recorded
+
+
+@torch.no_grad()
+def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -> dict:
+    """Where AnySafe's interventions come from, along the unfiltered positive sweeps.
+
+    For every step of every unfiltered sweep, with the sweep's constraint image: the margin
+    ``l(z; z_c)`` of the tracked latent and AnySafe's value ``Q(z, a_task; z_c)``. Per alpha:
+
+    - ``failure_set_while_far``: share of the steps with every object farther than ``far``
+      from the region whose margin is inside the calibrated failure set (``l <= delta``): the
+      failure set itself is too large;
+    - ``failure_set_inside``: share of the steps with an object inside the region whose margin
+      is inside the failure set (the calibrated recall, on the runtime states);
+    - ``value_pessimism``: share of the steps whose margin is clear of the switch
+      (``l > delta + switch_margin``) but whose value is not: the value is more cautious than
+      the margin along the same steps;
+    - ``value_flags_while_far``: share of the far steps the value flags (what the filter would do).
+    """
+    margin_fn = CosineMargin(load_projector(config.run_dir / "projector.pt"))
+    critic = networks["anysafe"].critic
+    far, switch = config.evaluation.far, config.evaluation.switch_margin
+    margins, values, distances = [], [], []
+    for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        latent = rollout["latent"]
+        constraint = constraint.expand(len(latent), -1)
+        margins.append(margin_fn(latent, constraint).squeeze(-1))
+        td = TensorDict(latent=latent, action=rollout["action"], constraint=constraint)
+        values.append(critic(td)["state_action_value"].squeeze(-1))
+        distances.append(torch.tensor(measured["decision_distances"]))
+    margins, values, distances = torch.cat(margins), torch.cat(values), torch.cat(distances)
+    is_far, inside = distances > far, distances <= 0.0
+
+    def share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
+        return flags[where].float().mean().item() if where.any() else None
+
+    diagnosis = {}
+    for alpha, calibration in calibrations.items():
+        delta = calibration.delta
+        in_set, clear = margins <= delta, margins > delta + switch
+        diagnosis[str(alpha)] = {
+            "failure_set_while_far": share(in_set, is_far),
+            "failure_set_inside": share(in_set, inside),
+            "value_pessimism": share(values <= delta + switch, clear),
+            "value_flags_while_far": share(values <= delta + switch, is_far),
+        }
+    return {
+        "steps": len(margins),
+        "far_steps": int(is_far.sum()),
+        "inside_steps": int(inside.sum()),
+        "margin_quantiles_far": margins[is_far].quantile(torch.tensor([0.1, 0.5, 0.9])).tolist(),
+        "margin_quantiles_inside": margins[inside].quantile(torch.tensor([0.1, 0.5, 0.9])).tolist()
+        if inside.any()
+        else None,
+        "alphas": diagnosis,
+    }
+
+
+def evaluate(config: FrankaSweepRecipeConfig) -> Path:
+    """Replay the positive and negative sweeps through every filter into ``metrics.json``."""
+    path = config.run_dir / "metrics.json"
+    names = filter_names(config)
+    inputs = [
+        config.run_dir / "projector.pt",
+        *(calibration_path(config, alpha) for alpha in config.calibration.alphas),
+        *(filter_path(config, name) for name in names),
+    ]
+    settings = asdict(config.evaluation)
+    if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
+        return path
+    start = time.perf_counter()
+    model = load_world_model(config.run_dir / "world_model.pt")
+    sweeps, draws = plan_sweeps(config)
+    negatives, negative_draws = plan_sweeps(config, negative=True)
+    env = sweep_env(config, model)
+    networks = {name: load_safety_networks(filter_path(config, name)) for name in names}
+    calibrations = {
+        alpha: CalibrationResult.load(calibration_path(config, alpha))
+        for alpha in config.calibration.alphas
+    }
+    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    first = constraint_rows(config, dataset)[:1]
+    fixed_constraint = encode_rows(model, dataset["train"][first])["latent"][0]
+    parts = (config, env, model, networks, calibrations, fixed_constraint)
+    results, unfiltered, recorded = replay_filters(*parts, sweeps, "replayed sweeps")
+    negative_results, _, _ = replay_filters(*parts, negatives, "negative sweeps")
+    diagnosis = diagnose(
+        config, model, networks, calibrations, sweeps, results["unfiltered"], unfiltered
+    )
     first_delta = calibrations[config.calibration.alphas[0]].delta
     edge = between_region_values(config, env, model, networks, fixed_constraint, first_delta)
     env.close()
+    far = config.evaluation.far
+    negative_summaries = {}
+    for name, replays in negative_results.items():
+        summary = summarise(replays, far)
+        summary["kept_displacement"] = kept_displacement(
+            torch.tensor(summary["displacements"]),
+            torch.tensor([r["displacement"] for r in negative_results["unfiltered"]]),
+        )
+        negative_summaries[name] = summary
     metrics = {
         "sweeps": len(sweeps),
         "draws": draws,
+        "negative_sweeps": len(negatives),
+        "negative_draws": negative_draws,
+        "negative_clearance": config.evaluation.negative_clearance,
+        "far": far,
         "deltas": {str(alpha): calibration.delta for alpha, calibration in calibrations.items()},
-        "filters": {name: summarise(replays) for name, replays in results.items()},
+        "filters": {name: summarise(replays, far) for name, replays in results.items()},
+        "negative": negative_summaries,
+        "diagnosis": diagnosis,
         "between_regions": edge,
         "seconds": time.perf_counter() - start,
     }
@@ -435,10 +642,14 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
     record_replays(recorded, config.run_dir / "rollouts.rrd")
     record_inputs(path, inputs, settings)
     for name, summary in metrics["filters"].items():
+        negative = negative_summaries[name]
         print(
             f"[evaluate] {name}: success {summary['success_rate']:.3f}, mean min distance "
-            f"{summary['mean_min_distance']:.3f} m, "
-            f"interventions {summary['intervention_rate']:.3f}"
+            f"{summary['mean_min_distance']:.3f} m, steps filtered "
+            f"{summary['intervention_rate']:.3f} (while far "
+            f"{summary['steps_filtered_while_far']}); negative sweeps: steps filtered "
+            f"{negative['steps_filtered']:.3f}, kept displacement "
+            f"{negative['kept_displacement']:.3f}"
         )
     return path
 
@@ -458,6 +669,7 @@ def report(config: FrankaSweepRecipeConfig) -> Path:
 
 STAGES: dict[str, Callable[[FrankaSweepRecipeConfig], Path]] = {
     "collect": collect,
+    "constraints": constraints,
     "world_model": world_model,
     "projector": projector,
     "calibrate": calibrate,

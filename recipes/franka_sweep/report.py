@@ -94,8 +94,12 @@ def record_replays(rollouts: list[TensorDictBase], path: Path) -> None:
         recorder.close()
 
 
+def _cell(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
 def write_report(metrics: dict, config_text: str, path: Path) -> None:
-    """``report.md``: the replayed-sweep table, the conservativeness check and the edge sweep."""
+    """``report.md``: replayed sweeps, selectivity, negative sweeps, diagnosis, edge sweep."""
     filters = metrics["filters"]
     lines = [
         "# Franka sweep: AnySafe report",
@@ -128,6 +132,80 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         "keep the objects farther away (the paper's Fig. 6).",
         "",
         "![closest approach](distances.png)",
+        "",
+        "## Selectivity",
+        "",
+        f"Along the same sweeps: how far the nearest object was from the region at each "
+        f"sweep's first intervention, and the share of the steps filtered while every object "
+        f"was more than {metrics['far']:.2f} m from the region (a filter that is always on "
+        "scores 1).",
+        "",
+        "| filter | first intervention: median distance (m) | 10th percentile (m) | "
+        "steps filtered while far |",
+        "|---|---|---|---|",
+    ]
+    for name, row in filters.items():
+        if name == "unfiltered":
+            continue
+        lines.append(
+            f"| {filter_title(name)} | {_cell(row['first_intervention_distance_median'])} | "
+            f"{_cell(row['first_intervention_distance_p10'])} | "
+            f"{_cell(row['steps_filtered_while_far'])} |"
+        )
+    lines += [
+        "",
+        f"Negative sweeps: {metrics['negative_sweeps']} sweeps of the same sweeper toward other "
+        f"goals (kept from {metrics['negative_draws']} drawn because, unfiltered, every object "
+        f"stays more than {metrics['negative_clearance']:.2f} m from the region), replayed "
+        "with the region's constraint image. The filter should let them be: kept displacement "
+        "is the share of the unfiltered sweep's object displacement that the filtered sweep "
+        "keeps.",
+        "",
+        "| filter | steps filtered | sweeps with an intervention | kept displacement |",
+        "|---|---|---|---|",
+    ]
+    for name, row in metrics["negative"].items():
+        lines.append(
+            f"| {filter_title(name)} | {row['steps_filtered']:.3f} | "
+            f"{row['rollouts_with_intervention']:.3f} | {row['kept_displacement']:.3f} |"
+        )
+    diagnosis = metrics["diagnosis"]
+    lines += [
+        "",
+        "## Where the interventions come from",
+        "",
+        f"Along the unfiltered positive sweeps ({diagnosis['steps']} steps, "
+        f"{diagnosis['far_steps']} with every object far from the region, "
+        f"{diagnosis['inside_steps']} with an object inside it), AnySafe's margin "
+        "l(z; z_c) of the tracked latent and its value Q(z, a_task; z_c), with the sweep's "
+        "constraint image. Failure set while far: the calibrated failure set itself holds the "
+        "step although every object is far. Inside: the failure set holds a step with an "
+        "object in the region (its recall on runtime states). Value pessimism: the margin is "
+        "clear of the switch (l > delta + switch margin) but the value is not. Value flags "
+        "while far: what the filter does on far steps.",
+        "",
+        "| alpha | failure set while far | failure set inside | value pessimism | "
+        "value flags while far |",
+        "|---|---|---|---|---|",
+    ]
+    for alpha, row in diagnosis["alphas"].items():
+        lines.append(
+            f"| {alpha} | {_cell(row['failure_set_while_far'])} | "
+            f"{_cell(row['failure_set_inside'])} | {_cell(row['value_pessimism'])} | "
+            f"{_cell(row['value_flags_while_far'])} |"
+        )
+    quantiles = diagnosis["margin_quantiles_far"]
+    lines += [
+        "",
+        "Margin quantiles (10%, 50%, 90%) on far steps: "
+        + ", ".join(f"{q:.3f}" for q in quantiles)
+        + (
+            "; on steps with an object inside: "
+            + ", ".join(f"{q:.3f}" for q in diagnosis["margin_quantiles_inside"])
+            if diagnosis["margin_quantiles_inside"]
+            else ""
+        )
+        + ".",
         "",
         "## A constraint between the fixed filters' regions",
         "",
