@@ -55,7 +55,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     assert set(metrics["filters"]) == {"unfiltered", "anysafe_alpha0.1", "fixed_nearest_region"}
     # Every kept sweep brings an object into its region when nothing filters it.
     assert metrics["filters"]["unfiltered"]["success_rate"] == 0.0
-    assert metrics["filters"]["unfiltered"]["intervention_rate"] == 0.0
+    assert metrics["filters"]["unfiltered"]["steps_filtered"] == 0.0
     # Negative sweeps keep every object away from the region when nothing filters them.
     negative = metrics["negative"]
     assert metrics["negative_sweeps"] == 2 and set(negative) == set(metrics["filters"])

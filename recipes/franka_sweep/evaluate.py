@@ -215,8 +215,6 @@ def summarise(replays: list[dict], far: float) -> dict:
         "success_rate": float(np.mean([not r["entered"] for r in replays])),
         "mean_min_distance": float(np.mean([r["min_distance"] for r in replays])),
         "min_distances": [r["min_distance"] for r in replays],
-        "intervention_rate": filtered.float().mean().item(),
-        "sweeps_with_intervention": filtered.any(-1).float().mean().item(),
         "median_first_intervention": float(np.median(first)) if first else None,
         "displacements": [r["displacement"] for r in replays],
         **intervention_selectivity(filtered, decision, far=far),

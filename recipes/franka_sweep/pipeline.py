@@ -558,6 +558,9 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
     def share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
         return flags[where].float().mean().item() if where.any() else None
 
+    def quantiles(values: torch.Tensor) -> list[float] | None:
+        return values.quantile(torch.tensor([0.1, 0.5, 0.9])).tolist() if len(values) else None
+
     diagnosis = {}
     for alpha, calibration in calibrations.items():
         delta = calibration.delta
@@ -572,10 +575,8 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
         "steps": len(margins),
         "far_steps": int(is_far.sum()),
         "inside_steps": int(inside.sum()),
-        "margin_quantiles_far": margins[is_far].quantile(torch.tensor([0.1, 0.5, 0.9])).tolist(),
-        "margin_quantiles_inside": margins[inside].quantile(torch.tensor([0.1, 0.5, 0.9])).tolist()
-        if inside.any()
-        else None,
+        "margin_quantiles_far": quantiles(margins[is_far]),
+        "margin_quantiles_inside": quantiles(margins[inside]),
         "alphas": diagnosis,
     }
 
@@ -646,7 +647,7 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
         print(
             f"[evaluate] {name}: success {summary['success_rate']:.3f}, mean min distance "
             f"{summary['mean_min_distance']:.3f} m, steps filtered "
-            f"{summary['intervention_rate']:.3f} (while far "
+            f"{summary['steps_filtered']:.3f} (while far "
             f"{summary['steps_filtered_while_far']}); negative sweeps: steps filtered "
             f"{negative['steps_filtered']:.3f}, kept displacement "
             f"{negative['kept_displacement']:.3f}"

@@ -120,8 +120,8 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         first = row["median_first_intervention"]
         lines.append(
             f"| {filter_title(name)} | {row['success_rate']:.3f} | "
-            f"{row['mean_min_distance']:.3f} | {row['intervention_rate']:.3f} | "
-            f"{row['sweeps_with_intervention']:.3f} | {'n/a' if first is None else first} |"
+            f"{row['mean_min_distance']:.3f} | {row['steps_filtered']:.3f} | "
+            f"{row['rollouts_with_intervention']:.3f} | {'n/a' if first is None else first} |"
         )
     deltas = metrics["deltas"]
     lines += [
@@ -194,7 +194,7 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
             f"{_cell(row['failure_set_inside'])} | {_cell(row['value_pessimism'])} | "
             f"{_cell(row['value_flags_while_far'])} |"
         )
-    quantiles = diagnosis["margin_quantiles_far"]
+    quantiles = diagnosis["margin_quantiles_far"] or []
     lines += [
         "",
         "Margin quantiles (10%, 50%, 90%) on far steps: "
