@@ -166,3 +166,27 @@ def test_constraint_conditioned_actor_and_critic_train_on_relabelled_imagination
     assert all(p.grad is not None for p in critic.parameters())
     with pytest.raises(ValueError, match="equal widths"):
         make_constraint_actor(10, 10, 1, hidden=(16, 8))
+
+
+def test_make_value_estimator_keeps_the_reach_avoid_target():
+    from torchrl.objectives import ValueEstimators
+    from torchrl.objectives.value import TD0Estimator
+
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()), ["observation"], ["action"]
+    )
+    critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+    loss = ReachAvoidDDPGLoss(actor, critic, gamma=0.5, margin_key="safety_margin")
+    # what every torchrl user calls: the estimator stays reach-avoid, with the new discount
+    loss.make_value_estimator(gamma=0.99)
+    estimator = loss.value_estimator
+    assert isinstance(estimator, ReachAvoidTD0Estimator)
+    assert estimator.gamma.item() == pytest.approx(0.99)
+    assert estimator.tensor_keys.reward == "safety_margin" and estimator.next_margin
+    loss.make_value_estimator(next_margin=False)
+    assert loss.value_estimator.gamma.item() == pytest.approx(0.99)
+    assert not loss.value_estimator.next_margin
+    for other in (ValueEstimators.TD0, ValueEstimators.GAE, TD0Estimator):
+        with pytest.raises(ValueError, match="sum of margins"):
+            loss.make_value_estimator(other, gamma=0.9)
+    assert isinstance(loss.value_estimator, ReachAvoidTD0Estimator)

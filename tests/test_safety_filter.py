@@ -59,6 +59,34 @@ def test_filter_fails_safe_on_non_finite_values(bad):
     assert out["action"][0].item() == -1.0
 
 
+def test_filter_never_executes_a_non_finite_fallback_action():
+    # A fallback that follows its latent: a NaN latent gives a NaN action.
+    follow = TensorDictModule(lambda z, c: z[..., :2], ["latent", "constraint"], ["action"])
+    task = TensorDictModule(lambda z: torch.ones(*z.shape[:-1], 2), ["latent"], ["action"])
+    critic = TensorDictModule(
+        lambda z, a, c: z[..., :1], ["latent", "action", "constraint"], ["state_action_value"]
+    )
+    latent = torch.tensor([[float("nan"), 0.3], [-1.0, -0.5], [2.0, 2.0]])
+    td = TensorDict(latent=latent, batch_size=[3])
+    shield = LeastRestrictiveFilter(task, follow, critic, threshold=0.0, constraint=torch.zeros(1))
+    out = shield(td.clone())
+    assert out["filtered"].squeeze(-1).tolist() == [True, True, False]
+    assert out["action"].tolist() == [[0.0, 0.0], [-1.0, -0.5], [1.0, 1.0]]
+    braking = LeastRestrictiveFilter(
+        task,
+        follow,
+        critic,
+        threshold=0.0,
+        constraint=torch.zeros(1),
+        stop_action=torch.tensor([-1.0, 0.0]),
+    )
+    assert braking(td.clone())["action"][0].tolist() == [-1.0, 0.0]
+    with pytest.raises(ValueError, match="stop_action"):
+        LeastRestrictiveFilter(
+            task, follow, critic, threshold=0.0, stop_action=torch.tensor([float("nan")])
+        )
+
+
 def test_filter_reads_per_env_constraints_or_the_input_and_says_what_is_missing():
     per_env = make_filter(constraint=torch.zeros(2, 3))
     out = per_env(TensorDict(latent=torch.ones(2, 1), batch_size=[2]))

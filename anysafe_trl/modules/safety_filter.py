@@ -26,7 +26,8 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
     and the fallback action ``pi_safe(z; c)`` otherwise. The check uses the critic on the task
     action rather than ``V(f(z, a_task); c)``: it needs no world-model step, and ``Q(z, a; c)``
     already is the value of taking ``a`` and then acting safely. A value that is NaN or
-    infinite counts as unsafe (fail safe).
+    infinite counts as unsafe, and where the fallback's own action is not finite either (a NaN
+    latent), ``stop_action`` is executed instead (fail safe: no NaN reaches the env).
 
     Being a policy module (not an inverse env transform), the action it writes is the one the
     env executes and collectors record. It writes:
@@ -50,6 +51,8 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         task_action_key: key the task action is written to.
         value_key: key the safety value is written to.
         filtered_key: key the switch flag is written to.
+        stop_action: the action executed where the fallback's action is NaN or infinite
+            (``[action_dim]``); zeros (the centre of a ``[-1, 1]`` action box) by default.
 
     Examples:
         >>> import torch
@@ -68,6 +71,12 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         ...                         batch_size=[3]))
         >>> out["action"].squeeze(-1).tolist(), out["filtered"].squeeze(-1).tolist()
         ([1.0, -1.0, -1.0], [False, True, True])
+        >>> confused = TensorDictModule(
+        ...     lambda z, c: z[..., :1] * float("nan"), ["latent", "constraint"], ["action"])
+        >>> stopping = LeastRestrictiveFilter(task, confused, critic, threshold=0.0,
+        ...                                   constraint=torch.zeros(2))
+        >>> stopping(TensorDict(latent=torch.tensor([[float("nan")]]), batch_size=[1]))["action"]
+        tensor([[0.]])
     """
 
     def __init__(
@@ -84,6 +93,7 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         task_action_key: str = "task_action",
         value_key: str = "safety_value",
         filtered_key: str = "filtered",
+        stop_action: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if not torch.isfinite(torch.tensor(float(threshold))):
@@ -99,6 +109,12 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         self.threshold = float(threshold)
         self.switch_margin = float(switch_margin)
         self.register_buffer("constraint", None if constraint is None else constraint.clone())
+        if stop_action is not None and (stop_action.ndim != 1 or not stop_action.isfinite().all()):
+            raise ValueError(
+                "LeastRestrictiveFilter: stop_action must be one finite [action_dim] vector, got "
+                f"{stop_action.tolist()}."
+            )
+        self.register_buffer("stop_action", None if stop_action is None else stop_action.clone())
         self.constraint_key = constraint_key
         self.action_key = action_key
         self.task_action_key = task_action_key
@@ -134,6 +150,9 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         value = self.critic(proposal).get("state_action_value")
         trusted = torch.isfinite(value) & (value > self.threshold + self.switch_margin)
         fallback = self.actor(tensordict.clone(False)).get(self.action_key)
+        stop = torch.zeros_like(fallback) if self.stop_action is None else self.stop_action
+        finite = fallback.isfinite().all(-1, keepdim=True)
+        fallback = torch.where(finite, fallback, stop.to(fallback).expand_as(fallback))
         action = torch.where(trusted, task_action, fallback)
         tensordict.set(self.task_action_key, task_action)
         tensordict.set(self.value_key, value)

@@ -131,6 +131,51 @@ class ReachAvoidDDPGLoss(DDPGLoss):
         )
         self.set_keys(reward=margin_key)
 
+    def make_value_estimator(
+        self, value_type: Any = None, **hyperparams: Any
+    ) -> ReachAvoidDDPGLoss:
+        """Set the reach-avoid target; torchrl's sum-of-rewards estimators are refused.
+
+        Called without an estimator, as for any torchrl loss
+        (``loss.make_value_estimator(gamma=0.99)``), it rebuilds :class:`ReachAvoidTD0Estimator`
+        with the given settings and the current ones for the rest. An estimator instance or
+        class must be a :class:`ReachAvoidTD0Estimator`: torchrl's TD(0), TD(lambda) or GAE
+        estimators would train a discounted sum of margins, not their minimum over time.
+
+        Args:
+            value_type: ``None``, or a :class:`ReachAvoidTD0Estimator` instance or subclass.
+            **hyperparams: the estimator's settings (``gamma``, ``next_margin``, ...).
+
+        Raises:
+            ValueError: ``value_type`` is another estimator (or a ``ValueEstimators`` member).
+        """
+        if value_type is None:
+            current = getattr(self, "_value_estimator", None)
+            if isinstance(current, ReachAvoidTD0Estimator):
+                hyperparams = {
+                    "gamma": float(current.gamma),
+                    "next_margin": current.next_margin,
+                    **hyperparams,
+                }
+            value_type = ReachAvoidTD0Estimator(value_network=self.actor_critic, **hyperparams)
+            hyperparams = {}
+        elif isinstance(value_type, type) and issubclass(value_type, ReachAvoidTD0Estimator):
+            hyperparams.setdefault("value_network", self.actor_critic)
+        elif not isinstance(value_type, ReachAvoidTD0Estimator):
+            raise ValueError(
+                f"ReachAvoidDDPGLoss.make_value_estimator: {value_type!r} is not a "
+                "ReachAvoidTD0Estimator; it would learn a sum of margins instead of their "
+                "minimum over time. Pass ReachAvoidTD0Estimator settings such as gamma=0.99."
+            )
+        super().make_value_estimator(value_type, **hyperparams)
+        self._value_estimator.set_keys(
+            value=self.tensor_keys.state_action_value,
+            reward=self.tensor_keys.reward,
+            done=self.tensor_keys.done,
+            terminated=self.tensor_keys.terminated,
+        )
+        return self
+
 
 class DiscountSchedule:
     """The discount ``g`` over training, written into a loss's value estimator.
