@@ -177,13 +177,14 @@ def label_similarity(config: FrankaSweepRecipeConfig) -> Callable:
     return functools.partial(object_occupancy_similarity, bandwidth=config.labels.bandwidth)
 
 
-def latent_rows(config: FrankaSweepRecipeConfig, *splits: str) -> list[TensorDict]:
+def latent_rows(config: FrankaSweepRecipeConfig, *splits: str, model=None) -> list[TensorDict]:
     """Posterior and single-image latents of each split, with ``"state"`` = normalised centroids.
 
     ``"state"`` holds each object's pixel centroid divided by the image size, flattened to
-    ``[2 N]``: what the label and the positive-pair rule read.
+    ``[2 N]``: what the label and the positive-pair rule read. ``model`` is the run's world
+    model, loaded if not given.
     """
-    model = load_world_model(config.run_dir / "world_model.pt")
+    model = model if model is not None else load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     rows = []
     for split in splits:
@@ -230,8 +231,9 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
     if reuse_artefact("projector", path, inputs, settings, redo=config.redo):
         return path
     path.unlink(missing_ok=True)
-    train_rows, test_rows = latent_rows(config, "train", "test")
-    scenes = scene_rows(config, "train").exclude("region")
+    model = load_world_model(config.run_dir / "world_model.pt")
+    train_rows, test_rows = latent_rows(config, "train", "test", model=model)
+    scenes = scene_rows(config, "train", model).exclude("region")
     similarity = label_similarity(config)
     weights = torch.cat(
         (
