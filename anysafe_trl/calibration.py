@@ -32,12 +32,13 @@ def conformal_rank(num_scores: int, alpha: float) -> int:
 
     Args:
         num_scores: number of calibration scores ``n``.
-        alpha: miscoverage level in ``(0, 1)``.
+        alpha: miscoverage level in ``(0, 1)`` (a float, or a one-element tensor).
 
     Returns:
         The 1-based rank ``k`` of the threshold among the sorted scores.
 
     Raises:
+        TypeError: ``alpha`` is not a number.
         ValueError: ``alpha`` is outside ``(0, 1)``, or ``n`` is too small for the rank to exist
             (``k > n``: no finite threshold has the guarantee).
 
@@ -49,7 +50,16 @@ def conformal_rank(num_scores: int, alpha: float) -> int:
         ...
         ValueError: conformal_rank: 10 scores are too few for alpha = 0.05 (rank 11 > n = 10); ...
     """
-    if not (isinstance(alpha, int | float) and 0.0 < alpha < 1.0):
+    if isinstance(alpha, torch.Tensor):
+        if alpha.numel() != 1:
+            raise ValueError(
+                f"conformal_rank: alpha must be one number, got a tensor of shape "
+                f"{tuple(alpha.shape)}."
+            )
+        alpha = float(alpha)
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float):
+        raise TypeError(f"conformal_rank: alpha must be a number, got {type(alpha).__name__}.")
+    if not 0.0 < alpha < 1.0:
         raise ValueError(f"conformal_rank: alpha must be in (0, 1), got {alpha!r}.")
     if not isinstance(num_scores, int) or num_scores < 1:
         raise ValueError(f"conformal_rank: num_scores must be an int >= 1, got {num_scores!r}.")
@@ -106,50 +116,60 @@ def similar_pair_scores(
     *,
     eps: float,
     num_pairs: int,
-    similar: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    similar: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    label_key: str = "label",
     max_draws: int = 10_000_000,
     seed: int = 0,
 ) -> torch.Tensor:
     """Nonconformity scores ``l(z_j; z_j')`` of independently drawn pairs labelled similar.
 
     Pairs of rows are drawn independently and uniformly; a pair is kept when ``similar`` says
-    its states are similar (Dubins default: true positions closer than ``eps``), until
-    ``num_pairs`` are kept. Each kept pair is its own independent draw, so the scores are
-    exchangeable with those of new similar pairs, as split conformal prediction requires.
+    its labels are similar (for Dubins,
+    :func:`~anysafe_trl.modules.dubins_positions_within`), until ``num_pairs`` are kept. Each
+    kept pair is its own independent draw, so the scores are exchangeable with those of new
+    similar pairs, as split conformal prediction requires.
 
     Args:
-        rows: ``"latent"`` and ``"state"`` entries (a held-out split).
+        rows: ``"latent"`` and ``label_key`` entries (a held-out split).
         margin: maps ``(latent, constraint_latent)`` to margins ``[..., 1]``.
-        eps: similarity radius.
+        eps: the similarity radius ``similar`` applies (stored with the result; checked > 0).
         num_pairs: similar pairs to keep.
-        similar: ``similar(state, other) -> bool``; position distance below ``eps`` if ``None``.
+        similar: ``similar(label, other) -> bool``.
+        label_key: key of the labels ``similar`` compares.
         max_draws: give up after drawing this many pairs.
         seed: seed of the draws.
 
     Returns:
         The ``num_pairs`` scores, a 1-D tensor.
 
+    Raises:
+        KeyError: the rows lack ``"latent"`` or ``label_key``.
+        ValueError: ``eps`` or ``num_pairs`` is not positive.
+        RuntimeError: fewer than ``num_pairs`` similar pairs turn up in ``max_draws`` draws.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from anysafe_trl.modules import CosineMargin
+        >>> from anysafe_trl.modules import CosineMargin, dubins_positions_within
         >>> state = torch.rand(400, 3)
-        >>> rows = TensorDict(latent=state[:, :2] + 1.0, state=state, batch_size=[400])
+        >>> rows = TensorDict(latent=state[:, :2] + 1.0, label=state, batch_size=[400])
         >>> margin = CosineMargin(torch.nn.Identity())
-        >>> similar_pair_scores(rows, margin, eps=0.3, num_pairs=50).shape
+        >>> similar_pair_scores(rows, margin, eps=0.3, num_pairs=50,
+        ...                     similar=dubins_positions_within(0.3)).shape
         torch.Size([50])
     """
     if not eps > 0 or num_pairs < 1:
         raise ValueError(
             f"similar_pair_scores: eps and num_pairs must be positive, got {eps}, {num_pairs}."
         )
-    if similar is None:
-
-        def similar(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-            return (state[..., :2] - other[..., :2]).norm(dim=-1) < eps
-
+    for key in ("latent", label_key):
+        if key not in rows.keys():
+            raise KeyError(
+                f"similar_pair_scores: the rows have no {key!r} entry (they have "
+                f"{sorted(map(str, rows.keys()))})."
+            )
     generator = torch.Generator().manual_seed(seed)
-    latents, states, count = rows["latent"], rows["state"], rows.shape[0]
+    latents, states, count = rows["latent"], rows[label_key], rows.shape[0]
     scores, draws, batch = [], 0, max(4 * num_pairs, 4096)
     while sum(len(s) for s in scores) < num_pairs:
         if draws >= max_draws:
@@ -276,7 +296,7 @@ class CalibrationResult:
     ) -> CalibrationResult:
         """Calibrate ``delta`` on ``scores`` with :func:`conformal_threshold`."""
         delta = conformal_threshold(scores, alpha)
-        return cls(float(delta), alpha, eps, scores.numel(), split, projector)
+        return cls(float(delta), float(alpha), float(eps), scores.numel(), split, projector)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the result atomically as a library checkpoint."""

@@ -17,7 +17,12 @@ from scipy.stats import beta
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.modules import CosineMargin, labelled_latents, load_projector
+from anysafe_trl.modules import (
+    CosineMargin,
+    dubins_positions_within,
+    labelled_latents,
+    load_projector,
+)
 from anysafe_trl.world_models import load_world_model
 
 
@@ -39,15 +44,21 @@ def main() -> None:
     args = parser.parse_args()
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
-    rows = {split: labelled_latents(model, dataset[split]) for split in ("calibration", "test")}
+    rows = {
+        split: labelled_latents(model, dataset[split], label_key="state")
+        for split in ("calibration", "test")
+    }
     margin = CosineMargin(load_projector(args.run_dir / "projector.pt"))
     header = ("eps", "alpha", "delta", "test recall", "95% interval", "1 - alpha")
     print("{:>4} {:>6} {:>8} {:>12} {:>18} {:>9}".format(*header))
     for eps in args.eps:
+        near = {"similar": dubins_positions_within(eps), "label_key": "state"}
         calibration = similar_pair_scores(
-            rows["calibration"], margin, eps=eps, num_pairs=args.pairs
+            rows["calibration"], margin, eps=eps, num_pairs=args.pairs, **near
         )
-        test = similar_pair_scores(rows["test"], margin, eps=eps, num_pairs=args.test_pairs, seed=1)
+        test = similar_pair_scores(
+            rows["test"], margin, eps=eps, num_pairs=args.test_pairs, seed=1, **near
+        )
         for alpha in args.alphas:
             result = CalibrationResult.fit(
                 calibration, alpha=alpha, eps=eps, split="calibration", projector="the run's"

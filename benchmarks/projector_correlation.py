@@ -18,12 +18,15 @@ import torch
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import (
     ProjectorTrainingConfig,
+    dubins_position_similarity,
     labelled_latents,
     pair_correlation,
     train_projector,
 )
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import DubinsRecipeConfig
+
+LABELS = {"similarity": dubins_position_similarity, "label_key": "state"}
 
 
 def main() -> None:
@@ -37,8 +40,8 @@ def main() -> None:
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
     start = time.perf_counter()
-    train = labelled_latents(model, dataset["train"])
-    test = labelled_latents(model, dataset["test"])
+    train = labelled_latents(model, dataset["train"], label_key="state")
+    test = labelled_latents(model, dataset["test"], label_key="state")
     print(f"latents in {time.perf_counter() - start:.0f} s")
     test_posterior, test_single = test[~test["single_image"]], test[test["single_image"]]
     config = ProjectorTrainingConfig(steps=args.steps)
@@ -48,17 +51,15 @@ def main() -> None:
         ("posterior latents only", train[~train["single_image"]]),
     ):
         start = time.perf_counter()
-        projector = train_projector(rows, config, progress=False)
+        projector = train_projector(rows, config, **LABELS, progress=False)
         print(
-            f"  trained on {name}: {pair_correlation(projector, test_posterior):.3f} / "
-            f"{pair_correlation(projector, test_single):.3f} "
+            f"  trained on {name}: {pair_correlation(projector, test_posterior, **LABELS):.3f} / "
+            f"{pair_correlation(projector, test_single, **LABELS):.3f} "
             f"({time.perf_counter() - start:.0f} s)"
         )
     identity = torch.nn.Identity()
-    print(
-        f"  no projector (raw latents): {pair_correlation(identity, test_posterior):.3f} / "
-        f"{pair_correlation(identity, test_single):.3f}"
-    )
+    raw = [pair_correlation(identity, rows, **LABELS) for rows in (test_posterior, test_single)]
+    print(f"  no projector (raw latents): {raw[0]:.3f} / {raw[1]:.3f}")
 
 
 if __name__ == "__main__":

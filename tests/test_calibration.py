@@ -49,6 +49,15 @@ def test_bad_input_raises(scores, alpha, message):
         conformal_threshold(scores, alpha)
 
 
+def test_alpha_may_be_a_one_element_tensor_and_anything_else_is_named():
+    scores = torch.arange(99.0)
+    assert conformal_threshold(scores, torch.tensor(0.1)) == conformal_threshold(scores, 0.1)
+    with pytest.raises(ValueError, match=r"one number, got a tensor of shape \(2,\)"):
+        conformal_threshold(scores, torch.tensor([0.1, 0.2]))
+    with pytest.raises(TypeError, match="must be a number, got str"):
+        conformal_threshold(scores, "0.1")
+
+
 def test_threshold_is_the_brute_force_order_statistic_and_numpys_inverted_cdf():
     import numpy as np
 
@@ -73,7 +82,7 @@ def test_similar_pairs_are_within_eps_and_exchangeable_draws():
     from tensordict import TensorDict
 
     from anysafe_trl.calibration import similar_pair_scores
-    from anysafe_trl.modules import CosineMargin
+    from anysafe_trl.modules import CosineMargin, dubins_positions_within
 
     state = torch.rand(300, 3, generator=torch.Generator().manual_seed(1))
     rows = TensorDict(
@@ -85,16 +94,27 @@ def test_similar_pairs_are_within_eps_and_exchangeable_draws():
         recorded.append((latent[:, :2] - other[:, :2]).norm(dim=-1))
         return CosineMargin(torch.nn.Identity())(latent, other)
 
-    scores = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=100, seed=0)
+    near = {"similar": dubins_positions_within(0.2), "label_key": "state"}
+    scores = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=100, seed=0, **near)
     assert scores.shape == (100,) and (scores >= -1 - 1e-6).all() and (scores <= 1 + 1e-6).all()
     assert (torch.cat(recorded) < 0.2).all()
     again = similar_pair_scores(
-        rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=100, seed=0
+        rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=100, seed=0, **near
     )
     torch.testing.assert_close(scores, again)
     with pytest.raises(RuntimeError, match="similar pairs"):
         similar_pair_scores(
-            rows, CosineMargin(torch.nn.Identity()), eps=1e-6, num_pairs=10, max_draws=10_000
+            rows,
+            CosineMargin(torch.nn.Identity()),
+            eps=1e-6,
+            num_pairs=10,
+            max_draws=10_000,
+            similar=dubins_positions_within(1e-6),
+            label_key="state",
+        )
+    with pytest.raises(KeyError, match="label"):
+        similar_pair_scores(
+            rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=10, similar=near["similar"]
         )
 
 

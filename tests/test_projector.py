@@ -31,6 +31,9 @@ def synthetic_rows(count=2000, seed=0):
     )
 
 
+LABELS = {"similarity": dubins_position_similarity, "label_key": "state"}
+
+
 def test_projector_architecture_and_shapes():
     projector = FailureProjector(latent_dim=16, out_dim=8, hidden=(32, 24))
     kinds = [type(layer).__name__ for layer in projector.layers]
@@ -70,11 +73,15 @@ def test_dubins_similarity_uses_the_plain_distance_and_clips():
 
 def test_training_aligns_cosines_with_the_labels_on_held_out_rows(tmp_path):
     train, held_out = synthetic_rows(seed=0), synthetic_rows(seed=1)
-    before = pair_correlation(FailureProjector(16), held_out)
+    before = pair_correlation(FailureProjector(16), held_out, **LABELS)
     projector = train_projector(
-        train, ProjectorTrainingConfig(steps=600, hidden=(64,)), tmp_path / "p.pt", progress=False
+        train,
+        ProjectorTrainingConfig(steps=600, hidden=(64,)),
+        tmp_path / "p.pt",
+        **LABELS,
+        progress=False,
     )
-    after = pair_correlation(projector, held_out)
+    after = pair_correlation(projector, held_out, **LABELS)
     assert after > 0.9 and after > before + 0.3
     reloaded = load_projector(tmp_path / "p.pt")
     torch.testing.assert_close(reloaded(held_out["latent"]), projector(held_out["latent"]))
@@ -83,7 +90,9 @@ def test_training_aligns_cosines_with_the_labels_on_held_out_rows(tmp_path):
 def test_missing_keys_and_bad_checkpoints_raise(tmp_path):
     with pytest.raises(KeyError, match="state"):
         train_projector(
-            TensorDict(latent=torch.zeros(4, 3), batch_size=[4]), ProjectorTrainingConfig(steps=1)
+            TensorDict(latent=torch.zeros(4, 3), batch_size=[4]),
+            ProjectorTrainingConfig(steps=1),
+            **LABELS,
         )
     (tmp_path / "p.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError):
@@ -150,11 +159,48 @@ def test_row_weights_decide_which_rows_the_pairs_come_from():
     weights[:100] = 1.0  # only the first quarter
     config = ProjectorTrainingConfig(steps=5, hidden=(16,), batch_size=64)
     train_projector(
-        rows, config, similarity=recording_similarity, row_weights=weights, progress=False
+        rows,
+        config,
+        similarity=recording_similarity,
+        label_key="state",
+        row_weights=weights,
+        progress=False,
     )
     drawn = torch.cat(seen)
     allowed = rows["state"][:100]
     assert all((allowed == state).all(-1).any() for state in drawn[:50])
     for bad in (torch.ones(3), -torch.ones(400), torch.zeros(400)):
         with pytest.raises(ValueError, match="row_weights"):
-            train_projector(rows, config, row_weights=bad, progress=False)
+            train_projector(rows, config, **LABELS, row_weights=bad, progress=False)
+
+
+def test_an_interrupted_projector_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    from anysafe_trl.training import ResumableTraining
+
+    rows = synthetic_rows(count=300)
+    config = ProjectorTrainingConfig(steps=8, hidden=(16,), batch_size=32)
+    reference = train_projector(rows, config, tmp_path / "ref.pt", **LABELS, progress=False)
+    original = ResumableTraining.advance
+
+    def stop_after_five(self, **values):
+        step = original(self, **values)
+        if step == 5:
+            raise KeyboardInterrupt
+        return step
+
+    monkeypatch.setattr(ResumableTraining, "advance", stop_after_five)
+    with pytest.raises(KeyboardInterrupt):
+        train_projector(
+            rows, config, tmp_path / "cut.pt", **LABELS, checkpoint_every=4, progress=False
+        )
+    monkeypatch.undo()
+    with pytest.raises(CheckpointError, match="partial"):
+        load_projector(tmp_path / "cut.pt")
+    resumed = train_projector(
+        rows, config, tmp_path / "cut.pt", **LABELS, checkpoint_every=4, progress=False
+    )
+    for a, b in zip(reference.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    other_rows = synthetic_rows(count=300, seed=5)
+    with pytest.raises(CheckpointError, match="rows"):
+        train_projector(other_rows, config, tmp_path / "cut.pt", **LABELS, progress=False)

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import HardUpdate, SoftUpdate, TD3Loss
+from torchrl.objectives import HardUpdate, SoftUpdate, TD3Loss, ValueEstimators
 
 from anysafe_trl.objectives import DiscountSchedule, ReachAvoidDDPGLoss, ReachAvoidTD0Estimator
 
@@ -190,3 +190,73 @@ def test_make_value_estimator_keeps_the_reach_avoid_target():
         with pytest.raises(ValueError, match="sum of margins"):
             loss.make_value_estimator(other, gamma=0.9)
     assert isinstance(loss.value_estimator, ReachAvoidTD0Estimator)
+
+
+def test_the_default_discount_is_torchrls_and_a_batch_without_a_margin_is_named():
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()), ["observation"], ["action"]
+    )
+    critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+    loss = ReachAvoidDDPGLoss(actor, critic)
+    assert loss.value_estimator.gamma.item() == pytest.approx(0.99)
+    batch = TensorDict(
+        observation=torch.randn(4, 3),
+        action=torch.rand(4, 1),
+        next=TensorDict(
+            observation=torch.randn(4, 3), done=torch.zeros(4, 1, dtype=torch.bool), batch_size=[4]
+        ),
+        batch_size=[4],
+    )
+    with pytest.raises(KeyError, match=r"batch lacks \[\(.*next.*margin.*\)\]"):
+        loss(batch)
+    with pytest.raises(KeyError, match="observation"):
+        loss(batch.exclude("observation").set(("next", "margin"), torch.zeros(4, 1)))
+
+
+def test_td3_loss_keeps_the_reach_avoid_target_and_hands_back_a_trained_critic():
+    from torchrl.data import Bounded
+    from torchrl.objectives import SoftUpdate
+
+    from anysafe_trl.objectives import ReachAvoidTD3Loss
+
+    torch.manual_seed(0)
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()), ["observation"], ["action"]
+    )
+    critic = ValueOperator(MLP(4, 1, num_cells=[16]), in_keys=["observation", "action"])
+    loss = ReachAvoidTD3Loss(actor, critic, action_spec=Bounded(-1, 1, (1,)), gamma=0.5)
+    assert isinstance(loss.value_estimator, ReachAvoidTD0Estimator)
+    loss.make_value_estimator(gamma=0.9)
+    assert isinstance(loss.value_estimator, ReachAvoidTD0Estimator)
+    assert loss.value_estimator.gamma.item() == pytest.approx(0.9)
+    with pytest.raises(ValueError, match="sum of margins"):
+        loss.make_value_estimator(ValueEstimators.TD0)
+    updater = SoftUpdate(loss, tau=0.1)
+    optimizer = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-2)
+    before = {k: v.clone() for k, v in critic.state_dict().items()}
+    # Terminal transitions with margin 1: the critics learn Q = 1 everywhere.
+    batch = TensorDict(
+        observation=torch.randn(64, 3),
+        action=torch.rand(64, 1) * 2 - 1,
+        next=TensorDict(
+            observation=torch.randn(64, 3),
+            margin=torch.ones(64, 1),
+            done=torch.ones(64, 1, dtype=torch.bool),
+            terminated=torch.ones(64, 1, dtype=torch.bool),
+            batch_size=[64],
+        ),
+        batch_size=[64],
+    )
+    for _ in range(200):
+        losses = loss(batch)
+        optimizer.zero_grad()
+        losses["loss_qvalue"].backward()
+        optimizer.step()
+        updater.step()
+    # The module passed in still holds its initial weights until trained_critic() copies them.
+    assert all(torch.equal(before[k], v) for k, v in critic.state_dict().items())
+    trained = loss.trained_critic()
+    assert trained is critic
+    torch.testing.assert_close(
+        critic(batch.clone())["state_action_value"], torch.ones(64, 1), atol=0.05, rtol=0
+    )

@@ -4,6 +4,7 @@ import pytest
 import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Compose, Transform
+from torchrl.record.loggers import CSVLogger
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.envs import LatentImaginationEnv
@@ -14,6 +15,7 @@ from anysafe_trl.objectives import (
     load_safety_networks,
     train_reach_avoid,
 )
+from anysafe_trl.training import ResumableTraining
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 
@@ -45,12 +47,13 @@ def imagination_env(margin=None, seed=0):
     )
 
 
-def test_training_writes_networks_that_reload_and_a_recording(tmp_path):
+def test_training_writes_networks_that_reload_and_logs_to_a_torchrl_logger(tmp_path):
+    logger = CSVLogger("f", log_dir=str(tmp_path))
     networks = train_reach_avoid(
         imagination_env(),
         CONFIG,
         tmp_path / "f.pt",
-        recording=tmp_path / "f.rrd",
+        logger=logger,
         metadata={"variant": "demo"},
         progress=False,
     )
@@ -58,30 +61,30 @@ def test_training_writes_networks_that_reload_and_a_recording(tmp_path):
     td = imagination_env().reset()
     torch.testing.assert_close(networks.value(td), loaded.value(td))
     assert loaded.metadata == {"variant": "demo"}
-    assert (tmp_path / "f.rrd").stat().st_size > 0
+    logged = {path.stem for path in (tmp_path / "f" / "scalars").rglob("*.csv")}
+    assert {"value_mean", "gamma", "loss_value"} <= logged
 
 
 def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path, monkeypatch):
-    import anysafe_trl.objectives.training as training
-
     full = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "full.pt", progress=False)
     saves = []
-    original = training._save
+    original = ResumableTraining.save
 
-    def save_then_stop(*args, **kwargs):
-        original(*args, **kwargs)
-        saves.append(args[5])
+    def save_then_stop(self, **values):
+        original(self, **values)
+        saves.append(self.step)
         if len(saves) == 2:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(training, "_save", save_then_stop)
+    monkeypatch.setattr(ResumableTraining, "save", save_then_stop)
     with pytest.raises(KeyboardInterrupt):
         train_reach_avoid(imagination_env(), CONFIG, tmp_path / "cut.pt", progress=False)
-    monkeypatch.setattr(training, "_save", original)
+    monkeypatch.setattr(ResumableTraining, "save", original)
+    assert saves == [10, 20]
     with pytest.raises(CheckpointError, match="partial"):
         load_safety_networks(tmp_path / "cut.pt")
     resumed = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "cut.pt", progress=False)
-    assert torch.load(tmp_path / "cut.pt", weights_only=True)["updates"] == CONFIG.updates
+    assert torch.load(tmp_path / "cut.pt", weights_only=True)["step"] == CONFIG.updates
     td = imagination_env().reset()
     assert torch.isfinite(resumed.value(td)).all()
     again = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "full.pt", progress=False)
@@ -152,3 +155,134 @@ def test_actions_outside_the_actors_range_are_refused(tmp_path):
 
     with pytest.raises(ValueError, match=r"Bounded in \[-1, 1\]"):
         train_reach_avoid(env(WideActions(), 3), CONFIG, tmp_path / "w.pt", progress=False)
+
+
+class ScaledMargin(torch.nn.Module):
+    """A cosine margin with one parameter, to change the margin without changing its code."""
+
+    def __init__(self, scale):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.tensor(float(scale)))
+
+    def forward(self, latent, constraint):
+        return self.scale * CosineMargin(torch.nn.Identity())(latent, constraint)
+
+
+def test_a_changed_margin_or_bank_is_refused_not_reused(tmp_path):
+    path = tmp_path / "f.pt"
+    train_reach_avoid(imagination_env(ScaledMargin(1.0)), CONFIG, path, progress=False)
+    # The same margin and bank: the finished run is returned at once.
+    train_reach_avoid(imagination_env(ScaledMargin(1.0)), CONFIG, path, progress=False)
+    with pytest.raises(CheckpointError, match="inputs"):
+        train_reach_avoid(imagination_env(ScaledMargin(0.5)), CONFIG, path, progress=False)
+    other_bank = imagination_env(ScaledMargin(1.0))
+    other_bank.transform.bank.add_(0.01)
+    with pytest.raises(CheckpointError, match="inputs"):
+        train_reach_avoid(other_bank, CONFIG, path, progress=False)
+    relabel = ConstraintRelabel(torch.randn(5, 10), CosineMargin(torch.nn.Identity()), seed=0)
+    with pytest.raises(CheckpointError, match="inputs"):
+        train_reach_avoid(
+            imagination_env(ScaledMargin(1.0)),
+            CONFIG,
+            path,
+            replay_transform=relabel,
+            progress=False,
+        )
+
+
+def user_networks(hidden=16):
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MLP, ValueOperator
+
+    actor = TensorDictModule(
+        torch.nn.Sequential(MLP(20, 1, num_cells=[hidden]), torch.nn.Tanh()),
+        in_keys=["latent_and_constraint"],
+        out_keys=["action"],
+    )
+    critic = ValueOperator(
+        MLP(21, 1, num_cells=[hidden]), in_keys=["latent_and_constraint", "action"]
+    )
+    return actor, critic
+
+
+class Concatenate(Transform):
+    """Writes latent and constraint side by side, the input of the user's own networks."""
+
+    def __init__(self):
+        super().__init__(in_keys=["latent", "constraint"], out_keys=["latent_and_constraint"])
+
+    def _call(self, td):
+        return td.set("latent_and_constraint", torch.cat((td["latent"], td["constraint"]), -1))
+
+    def _reset(self, td, td_reset):
+        return self._call(td_reset)
+
+    def transform_observation_spec(self, spec):
+        from torchrl.data import Unbounded
+
+        spec["latent_and_constraint"] = Unbounded((*spec.shape, 20), device=spec.device)
+        return spec
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_user_built_networks_train_with_ddpg_or_td3_and_come_back_trained(tmp_path, algorithm):
+    env = imagination_env()
+    env.append_transform(Concatenate())
+    actor, critic = user_networks()
+    untrained = {k: v.clone() for k, v in critic.state_dict().items()}
+    config = dataclasses.replace(CONFIG, algorithm=algorithm)
+    networks = train_reach_avoid(
+        env, config, tmp_path / "f.pt", actor=actor, critic=critic, progress=False
+    )
+    assert networks.actor is actor and networks.critic is critic
+    changed = [not torch.equal(untrained[k], v) for k, v in critic.state_dict().items()]
+    assert all(changed)  # the weights the filter reads are the trained ones, with no copying
+    with pytest.raises(CheckpointError, match="networks of your own"):
+        load_safety_networks(tmp_path / "f.pt")
+    fresh_actor, fresh_critic = user_networks()
+    loaded = load_safety_networks(tmp_path / "f.pt", actor=fresh_actor, critic=fresh_critic)
+    td = env.reset()
+    torch.testing.assert_close(loaded.value(td), networks.value(td))
+    # Networks of another architecture are refused.
+    with pytest.raises(CheckpointError, match="networks"):
+        train_reach_avoid(
+            env,
+            config,
+            tmp_path / "f.pt",
+            actor=user_networks(8)[0],
+            critic=user_networks(8)[1],
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="both actor and critic"):
+        train_reach_avoid(env, config, tmp_path / "g.pt", actor=actor, progress=False)
+
+
+def test_td3_keeps_the_actor_still_between_its_delayed_updates(tmp_path):
+    from anysafe_trl.objectives.training import _actor_step_due
+
+    config = dataclasses.replace(CONFIG, algorithm="td3", td3_policy_delay=2, warmup_updates=2)
+    assert [_actor_step_due(config, i) for i in range(6)] == [
+        False,
+        False,
+        False,
+        True,
+        False,
+        True,
+    ]
+    ddpg = dataclasses.replace(CONFIG, warmup_updates=1)
+    assert [_actor_step_due(ddpg, i) for i in range(3)] == [False, True, True]
+
+
+def test_a_replay_transform_that_breaks_the_batch_is_caught_on_the_sample(tmp_path):
+    class DropMargin(Transform):
+        def forward(self, td):
+            return td.exclude(("next", "margin"))
+
+    with pytest.raises(KeyError, match="margin"):
+        train_reach_avoid(
+            imagination_env(),
+            CONFIG,
+            tmp_path / "d.pt",
+            replay_transform=DropMargin(),
+            progress=False,
+        )

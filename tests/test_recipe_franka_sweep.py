@@ -35,8 +35,8 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     assert model.config.auxiliary_dim == 2 * config.env.num_objects  # the boxes' centroids
     projector = load_projector(paths["projector"])
     [rows] = latent_rows(config, "test")
-    assert rows["state"].shape[-1] == 2 * config.env.num_objects
-    assert rows["state"].min() >= 0 and rows["state"].max() <= 1
+    assert rows["label"].shape[-1] == 2 * config.env.num_objects
+    assert rows["label"].min() >= 0 and rows["label"].max() <= 1
     assert projector(rows["latent"][:2]).shape == (2, 32)
     scenes = OfflineDataset.load(paths["constraints"])
     assert scenes["train"].shape[0] == config.constraints.train_scenes

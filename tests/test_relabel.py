@@ -93,3 +93,30 @@ def test_bad_banks_raise():
         ConstraintRelabel(torch.zeros(5), MARGIN)
     with pytest.raises(ValueError, match="NaN"):
         ConstraintRelabel(torch.full((3, 2), float("nan")), MARGIN)
+
+
+def test_a_missing_latent_key_or_a_wrong_size_is_named_at_construction(parts):
+    model, starts, bank = parts
+    base = LatentImaginationEnv(model, starts, num_envs=4, max_steps=3, seed=0)
+    wrong_key = TransformedEnv(base, ConstraintRelabel(bank, MARGIN, latent_key="obs"))
+    with pytest.raises(KeyError, match="no 'obs' observation"):
+        wrong_key.observation_spec  # noqa: B018 (the specs are built when first read)
+    with pytest.raises(KeyError, match="no 'obs' to compute margins"):
+        wrong_key.reset()
+    wrong_size = TransformedEnv(base, ConstraintRelabel(torch.randn(5, 7), MARGIN))
+    with pytest.raises(ValueError, match="bank's latents have 7"):
+        wrong_size.observation_spec  # noqa: B018
+
+
+def test_a_replay_buffer_batch_without_the_latent_or_a_bad_margin_is_named(parts):
+    _, _, bank = parts
+    relabel = ConstraintRelabel(bank, MARGIN, latent_key="obs", seed=0)
+    batch = TensorDict(latent=torch.randn(6, bank.shape[-1]), batch_size=[6])
+    with pytest.raises(KeyError, match="no 'obs' to compute margins"):
+        relabel(batch)
+
+    def flat_margin(latent, constraint):
+        return (latent * constraint).sum(-1)  # forgot keepdim: [...] instead of [..., 1]
+
+    with pytest.raises(ValueError, match=r"must return \[\.\.\., 1\] margins"):
+        ConstraintRelabel(bank, flat_margin, seed=0)(batch.clone())

@@ -45,6 +45,26 @@ def test_filter_passes_safe_task_actions_and_overrides_unsafe_ones():
     torch.testing.assert_close(out["safety_value"], td["latent"] + 0.5)
 
 
+def test_filter_takes_a_calibration_result_as_its_threshold():
+    from anysafe_trl.calibration import CalibrationResult
+
+    result = CalibrationResult(-0.25, 0.1, 0.5, 100, "calibration", "p.pt")
+    shield = LeastRestrictiveFilter(
+        constant(0.5, ["latent"]),
+        constant(-1.0, ["latent", "constraint"]),
+        threshold_critic(),
+        threshold=result,
+    )
+    assert shield.threshold == -0.25
+    # Q = z[0] + 0.5 is above -0.25 for z[0] = -0.7 only by the calibrated threshold.
+    out = shield(
+        TensorDict(
+            latent=torch.tensor([[-0.7], [-0.8]]), constraint=torch.zeros(2, 1), batch_size=[2]
+        )
+    )
+    assert out["filtered"].squeeze(-1).tolist() == [False, True]
+
+
 def test_filter_switch_margin_makes_it_more_cautious():
     td = TensorDict(latent=torch.tensor([[-0.4]]), batch_size=[1])
     assert not make_filter(constraint=torch.zeros(3))(td.clone())["filtered"].item()

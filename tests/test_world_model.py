@@ -9,6 +9,7 @@ from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_check
 from anysafe_trl.data import collect_dubins_dataset
 from anysafe_trl.envs import DubinsCarParams, LatentImaginationEnv
 from anysafe_trl.evaluation import dubins_probe_targets
+from anysafe_trl.recording import RerunLogger
 from anysafe_trl.world_models import (
     RSSMConfig,
     RSSMWorldModel,
@@ -234,7 +235,7 @@ def test_the_auxiliary_key_and_head_must_agree(model, window):
 def test_training_writes_a_checkpoint_that_reloads_identically(dataset, tmp_path, window):
     path = tmp_path / "wm.pt"
     trained = train_world_model(
-        dataset, SMALL, TINY_TRAINING, path, recording=tmp_path / "wm.rrd", progress=False
+        dataset, SMALL, TINY_TRAINING, path, logger=RerunLogger("wm", tmp_path), progress=False
     )
     reloaded = load_world_model(path)
     torch.testing.assert_close(
@@ -275,16 +276,19 @@ def test_an_interrupted_training_resumes_to_the_same_weights(dataset, tmp_path, 
 def test_a_finished_run_extends_and_refuses_another_dataset(dataset, tmp_path):
     path = tmp_path / "wm.pt"
     train_world_model(
-        dataset, SMALL, TINY_TRAINING, path, recording=tmp_path / "wm.rrd", progress=False
+        dataset, SMALL, TINY_TRAINING, path, logger=RerunLogger("wm", tmp_path), progress=False
     )
     longer = dataclasses.replace(TINY_TRAINING, steps=6, log_every=3)
-    train_world_model(dataset, SMALL, longer, path, recording=tmp_path / "wm.rrd", progress=False)
+    train_world_model(
+        dataset, SMALL, longer, path, logger=RerunLogger("wm", tmp_path), progress=False
+    )
     assert load_checkpoint(path, "rssm_world_model")["step"] == 6
-    assert (tmp_path / "wm.from-step-4.rrd").exists() and (tmp_path / "wm.rrd").exists()
+    # The resumed part is recorded beside the first, which is kept.
+    assert (tmp_path / "wm.1.rrd").stat().st_size > 0 and (tmp_path / "wm.rrd").exists()
     other = collect_dubins_dataset(
         tmp_path / "other", {"train": 8}, DubinsCarParams(image_size=32), seed=2, progress=False
     )
-    with pytest.raises(CheckpointError, match="another dataset"):
+    with pytest.raises(CheckpointError, match=r"another run \(differs in \['dataset'\]"):
         train_world_model(other, SMALL, longer, path, progress=False)
     with pytest.raises(CheckpointError, match="past the 4 steps"):
         train_world_model(dataset, SMALL, TINY_TRAINING, path, progress=False)
@@ -293,12 +297,14 @@ def test_a_finished_run_extends_and_refuses_another_dataset(dataset, tmp_path):
 def test_wrong_or_partial_checkpoints_fail_loudly(dataset, tmp_path):
     path = tmp_path / "wm.pt"
     train_world_model(dataset, SMALL, TINY_TRAINING, path, progress=False)
-    with pytest.raises(CheckpointError, match="another model_config"):
+    with pytest.raises(CheckpointError, match="model_config.deter_dim"):
         train_world_model(
             dataset, dataclasses.replace(SMALL, deter_dim=12), TINY_TRAINING, path, progress=False
         )
     payload = load_checkpoint(path, "rssm_world_model")
-    payload["model"] = {f"module.{key}": value for key, value in payload.pop("model").items()}
+    payload["state"]["model"] = {
+        f"module.{key}": value for key, value in payload["state"].pop("model").items()
+    }
     save_checkpoint(
         tmp_path / "prefixed.pt",
         "rssm_world_model",

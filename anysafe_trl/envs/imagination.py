@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictParams
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import ModelBasedEnvBase
 
@@ -80,7 +81,10 @@ class LatentImaginationEnv(ModelBasedEnvBase):
             device=device,
             batch_size=torch.Size([num_envs]),
         )
-        self.start_latents = start_latents.select("state", "belief").to(device)
+        # Held as buffers: they are part of the env's state_dict (and of its fingerprint).
+        self.start_latents = TensorDictParams(
+            start_latents.select("state", "belief").to(device).to_tensordict(), no_convert=True
+        )
         self.max_steps = max_steps
         shape = self.batch_size
         latents = Composite(

@@ -1,6 +1,10 @@
 """Modules that carry the constraint: projector, margin, prototypes, networks and the filter."""
 
-from anysafe_trl.modules.classifier import FailureClassifier, train_failure_classifier
+from anysafe_trl.modules.classifier import (
+    FailureClassifier,
+    load_failure_classifier,
+    train_failure_classifier,
+)
 from anysafe_trl.modules.conditioned import (
     ConstraintConditionedMLP,
     make_constraint_actor,
@@ -10,6 +14,7 @@ from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
     dubins_position_similarity,
+    dubins_positions_within,
     nearest_object_distance,
     object_occupancy_similarity,
     similarity_margin,
@@ -33,6 +38,7 @@ __all__ = [
     "NearestPrototype",
     "ProjectorTrainingConfig",
     "dubins_position_similarity",
+    "dubins_positions_within",
     "nearest_object_distance",
     "object_occupancy_similarity",
     "kmeans_prototypes",
@@ -43,6 +49,7 @@ __all__ = [
     "make_constraint_critic",
     "pair_correlation",
     "similarity_margin",
+    "load_failure_classifier",
     "train_failure_classifier",
     "train_projector",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
@@ -9,9 +10,14 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.modules import MLP
-from tqdm.auto import tqdm
+from torchrl.record.loggers import Logger
 
-__all__ = ["FailureClassifier", "train_failure_classifier"]
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.training import ResumableTraining, tensor_fingerprint
+
+__all__ = ["FailureClassifier", "load_failure_classifier", "train_failure_classifier"]
+
+CHECKPOINT_KIND = "failure_classifier"
 
 
 class FailureClassifier(nn.Module):
@@ -55,51 +61,106 @@ class FailureClassifier(nn.Module):
 
 def train_failure_classifier(
     rows: TensorDictBase,
+    output: str | os.PathLike | None = None,
     *,
     steps: int = 2000,
     batch_size: int = 512,
     lr: float = 1e-3,
     hidden: Sequence[int] = (256, 256),
     seed: int = 0,
+    checkpoint_every: int = 1000,
+    logger: Logger | None = None,
     progress: bool = True,
 ) -> FailureClassifier:
     """Fit a :class:`FailureClassifier` to labelled latents by balanced logistic regression.
 
+    With an ``output`` file the run is resumable
+    (:class:`~anysafe_trl.training.ResumableTraining`) and reloads with
+    :func:`load_failure_classifier`.
+
     Args:
         rows: ``"latent"`` and a boolean ``"failure"`` entry.
+        output: optional checkpoint file.
         steps: Adam steps.
         batch_size: rows per step.
         lr: learning rate.
         hidden: widths of the hidden layers.
         seed: seed of initialisation and sampling.
+        checkpoint_every: steps between checkpoints.
+        logger: any torchrl logger for the loss.
         progress: show a tqdm bar.
 
     Returns:
         The trained classifier, in eval mode.
 
     Raises:
+        KeyError: the rows lack ``"latent"`` or ``"failure"``.
         ValueError: a class is missing from the labels.
     """
+    for key in ("latent", "failure"):
+        if key not in rows.keys():
+            raise KeyError(
+                f"train_failure_classifier: the rows have no {key!r} entry (they have "
+                f"{sorted(map(str, rows.keys()))})."
+            )
     latents, failure = rows["latent"], rows["failure"].reshape(-1)
     if failure.all() or not failure.any():
         raise ValueError(
             "train_failure_classifier: the labels need both failures and non-failures."
         )
+    settings = {"batch_size": batch_size, "lr": lr, "hidden": tuple(hidden), "seed": seed}
+    run = ResumableTraining(
+        output,
+        CHECKPOINT_KIND,
+        total_steps=steps,
+        seed=seed,
+        fingerprint={**settings, "rows": tensor_fingerprint(latents, failure)},
+        static={"latent_dim": latents.shape[-1], "hidden": tuple(hidden)},
+        checkpoint_every=checkpoint_every,
+        log_every=max(1, min(100, steps)),
+        logger=logger,
+        description="failure classifier",
+        progress=progress,
+    )
     generator = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
     classifier = FailureClassifier(latents.shape[-1], hidden)
     optimizer = torch.optim.Adam(classifier.parameters(), lr=lr)
+    run.resume(model=classifier, optimizer=optimizer, generator=generator)
     targets = (~failure).float().unsqueeze(-1)
     # Failures are rare: weight the classes equally.
     weight_failure = 0.5 / failure.float().mean()
     weight_safe = 0.5 / (1 - failure.float().mean())
     weights = torch.where(failure, weight_failure, weight_safe).unsqueeze(-1)
-    for _ in tqdm(range(steps), desc="failure classifier", disable=not progress):
-        index = torch.randint(len(latents), (batch_size,), generator=generator)
-        loss = F.binary_cross_entropy_with_logits(
-            classifier.logits(latents[index]), targets[index], weight=weights[index]
+    with run:
+        while not run.complete:
+            index = torch.randint(len(latents), (batch_size,), generator=generator)
+            loss = F.binary_cross_entropy_with_logits(
+                classifier.logits(latents[index]), targets[index], weight=weights[index]
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            run.advance()
+            if run.log_due:
+                run.log({"classifier/loss": loss.item()}, loss=f"{loss.item():.4f}")
+    return classifier.eval()
+
+
+def load_failure_classifier(path: str | os.PathLike) -> FailureClassifier:
+    """Load a classifier written by :func:`train_failure_classifier`.
+
+    Args:
+        path: the checkpoint file.
+
+    Raises:
+        CheckpointError: the file is missing, truncated, of another kind, partial, or does
+            not fit.
+    """
+    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
+    if not checkpoint["complete"]:
+        raise CheckpointError(
+            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
         )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    classifier = FailureClassifier(checkpoint["latent_dim"], checkpoint["hidden"])
+    load_state_strict(classifier, checkpoint["state"]["model"], path)
     return classifier.eval()

@@ -10,10 +10,11 @@ from typing import TYPE_CHECKING
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from tqdm.auto import tqdm
+from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import load_checkpoint, load_state_strict, save_checkpoint
-from anysafe_trl.modules.projector import FailureProjector, dubins_position_similarity
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.modules.projector import FailureProjector
+from anysafe_trl.training import ResumableTraining, tensor_fingerprint
 
 if TYPE_CHECKING:
     from anysafe_trl.world_models import RSSMWorldModel
@@ -73,7 +74,8 @@ def pair_correlation(
     projector: torch.nn.Module,
     rows: TensorDictBase,
     *,
-    similarity: Similarity = dubins_position_similarity,
+    similarity: Similarity,
+    label_key: str = "label",
     num_pairs: int = 8192,
     seed: int = 0,
 ) -> float:
@@ -81,8 +83,9 @@ def pair_correlation(
 
     Args:
         projector: the projector (``nn.Identity()`` for raw latents).
-        rows: ``"latent"`` and ``"state"`` entries.
-        similarity: ground-truth similarity of two states.
+        rows: ``"latent"`` and ``label_key`` entries.
+        similarity: ground-truth similarity of two labels.
+        label_key: key of the labels.
         num_pairs: pairs drawn.
         seed: seed of the draw.
 
@@ -92,10 +95,12 @@ def pair_correlation(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
+        >>> from anysafe_trl.modules import dubins_position_similarity
         >>> state = torch.rand(500, 3)
-        >>> rows = TensorDict(latent=torch.cat((state[:, :2], torch.ones(500, 1)), -1), state=state,
+        >>> rows = TensorDict(latent=torch.cat((state[:, :2], torch.ones(500, 1)), -1), label=state,
         ...                   batch_size=[500])
-        >>> pair_correlation(torch.nn.Identity(), rows) > 0.5  # raw xy already carries position
+        >>> # raw xy already carries position
+        >>> pair_correlation(torch.nn.Identity(), rows, similarity=dubins_position_similarity) > 0.5
         True
     """
     first, second = _pairs(rows, num_pairs, torch.Generator().manual_seed(seed))
@@ -103,7 +108,7 @@ def pair_correlation(
         cosine = F.cosine_similarity(
             projector(rows["latent"][first]), projector(rows["latent"][second]), dim=-1
         )
-    label = similarity(rows["state"][first], rows["state"][second])
+    label = similarity(rows[label_key][first], rows[label_key][second])
     return float(torch.corrcoef(torch.stack((cosine, label)))[0, 1])
 
 
@@ -112,8 +117,8 @@ def labelled_latents(
     world_model: RSSMWorldModel,
     rows: TensorDictBase,
     *,
+    label_key: str,
     single_images: bool = True,
-    label_key: str = "state",
     chunk: int = 2048,
 ) -> TensorDict:
     """Latents of dataset rows with their labels, to train or calibrate a projector on.
@@ -171,32 +176,47 @@ def train_projector(
     config: ProjectorTrainingConfig,
     output: str | os.PathLike | None = None,
     *,
-    similarity: Similarity = dubins_position_similarity,
+    similarity: Similarity,
+    label_key: str = "label",
     row_weights: torch.Tensor | None = None,
+    checkpoint_every: int = 1000,
+    logger: Logger | None = None,
     progress: bool = True,
 ) -> FailureProjector:
     """Fit ``cos(P(z_i), P(z_j))`` to ``similarity(s_i, s_j)`` by mean squared error.
 
     The world model is frozen: the rows hold precomputed latents (for example from
-    :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes` on the training split).
-    Both rows of a pair are drawn independently at every step, uniformly or in proportion to
-    ``row_weights``.
+    :func:`labelled_latents`). Both rows of a pair are drawn independently at every step,
+    uniformly or in proportion to ``row_weights``. With an ``output`` file the run is
+    resumable (:class:`~anysafe_trl.training.ResumableTraining`): a checkpoint every
+    ``checkpoint_every`` steps, tied to the rows, the weights and the similarity's name.
 
     Args:
-        train_rows: ``"latent"`` and ``"state"`` entries.
+        train_rows: ``"latent"`` and ``label_key`` entries.
         config: architecture and optimisation.
-        output: optional checkpoint file, written atomically at the end.
-        similarity: ground-truth similarity of two states (the label function).
+        output: optional checkpoint file.
+        similarity: ground-truth similarity of two labels, for example
+            :func:`~anysafe_trl.modules.dubins_position_similarity`.
+        label_key: key of the labels ``similarity`` compares.
         row_weights: optional ``[len(train_rows)]`` non-negative sampling weights, for
             example to draw rare rows (constraint images of the runtime kind) more often.
+        checkpoint_every: steps between checkpoints.
+        logger: any torchrl logger for the loss.
         progress: show a tqdm bar.
 
     Returns:
         The trained projector, in eval mode.
+
+    Raises:
+        KeyError: the rows lack ``"latent"`` or ``label_key``.
+        ValueError: ``row_weights`` has the wrong shape or is not a valid weighting.
     """
-    for key in ("latent", "state"):
+    for key in ("latent", label_key):
         if key not in train_rows.keys():
-            raise KeyError(f"train_projector: the rows have no {key!r} entry.")
+            raise KeyError(
+                f"train_projector: the rows have no {key!r} entry (they have "
+                f"{sorted(map(str, train_rows.keys()))})."
+            )
     if row_weights is not None and (
         row_weights.shape != (train_rows.shape[0],)
         or not torch.isfinite(row_weights).all()
@@ -207,30 +227,42 @@ def train_projector(
             f"train_projector: row_weights must be {train_rows.shape[0]} finite weights >= 0 "
             f"with a positive sum, got shape {tuple(row_weights.shape)}."
         )
-    torch.manual_seed(config.seed)
+    latents, labels = train_rows["latent"].float(), train_rows[label_key]
+    run = ResumableTraining(
+        output,
+        CHECKPOINT_KIND,
+        total_steps=config.steps,
+        seed=config.seed,
+        fingerprint={
+            "config": {k: v for k, v in asdict(config).items() if k != "steps"},
+            "rows": tensor_fingerprint(latents, labels, row_weights),
+            "similarity": getattr(similarity, "__qualname__", repr(similarity)),
+        },
+        static={"config": asdict(config), "latent_dim": latents.shape[-1]},
+        checkpoint_every=checkpoint_every,
+        log_every=max(1, min(100, config.steps)),
+        logger=logger,
+        description="failure projector",
+        progress=progress,
+    )
     generator = torch.Generator().manual_seed(config.seed)
-    latents, states = train_rows["latent"].float(), train_rows["state"]
     projector = FailureProjector(latents.shape[-1], config.out_dim, config.hidden)
     optimizer = torch.optim.Adam(projector.parameters(), lr=config.lr)
-    for _ in tqdm(range(config.steps), desc="failure projector", disable=not progress):
-        first, second = _pairs(train_rows, config.batch_size, generator, row_weights)
-        cosine = F.cosine_similarity(projector(latents[first]), projector(latents[second]), dim=-1)
-        loss = (cosine - similarity(states[first], states[second])).pow(2).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    projector.eval()
-    if output is not None:
-        save_checkpoint(
-            output,
-            CHECKPOINT_KIND,
-            {
-                "model": projector.state_dict(),
-                "config": asdict(config),
-                "latent_dim": latents.shape[-1],
-            },
-        )
-    return projector
+    run.resume(model=projector, optimizer=optimizer, generator=generator)
+    with run:
+        while not run.complete:
+            first, second = _pairs(train_rows, config.batch_size, generator, row_weights)
+            cosine = F.cosine_similarity(
+                projector(latents[first]), projector(latents[second]), dim=-1
+            )
+            loss = (cosine - similarity(labels[first], labels[second])).pow(2).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            run.advance()
+            if run.log_due:
+                run.log({"projector/loss": loss.item()}, loss=f"{loss.item():.4f}")
+    return projector.eval()
 
 
 def load_projector(path: str | os.PathLike) -> FailureProjector:
@@ -240,12 +272,17 @@ def load_projector(path: str | os.PathLike) -> FailureProjector:
         path: the checkpoint file.
 
     Raises:
-        CheckpointError: the file is missing, truncated, of another kind or does not fit.
+        CheckpointError: the file is missing, truncated, of another kind, partial, or does
+            not fit.
     """
     checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
+    if not checkpoint["complete"]:
+        raise CheckpointError(
+            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
+        )
     config = ProjectorTrainingConfig(
         **{**checkpoint["config"], "hidden": tuple(checkpoint["config"]["hidden"])}
     )
     projector = FailureProjector(checkpoint["latent_dim"], config.out_dim, config.hidden)
-    load_state_strict(projector, checkpoint["model"], path)
+    load_state_strict(projector, checkpoint["state"]["model"], path)
     return projector.eval()

@@ -41,7 +41,9 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         task_policy: any TensorDict policy writing ``action_key``.
         actor: the fallback policy ``pi_safe(z; c)`` writing ``action_key``.
         critic: the safety critic writing ``"state_action_value"`` from ``action_key``.
-        threshold: the calibrated ``delta``: values at or below it are unsafe.
+        threshold: the calibrated ``delta`` (a number, or a
+            :class:`~anysafe_trl.calibration.CalibrationResult`): values at or below it are
+            unsafe.
         switch_margin: extra margin above the threshold before the task policy is trusted.
         constraint: an optional fixed constraint representation ``c``, one for all
             (``[constraint_dim]``) or one per env (``[*batch, constraint_dim]``), written under
@@ -85,7 +87,7 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         actor: TensorDictModuleBase,
         critic: TensorDictModuleBase,
         *,
-        threshold: float,
+        threshold: float | CalibrationResult,
         switch_margin: float = 0.0,
         constraint: torch.Tensor | None = None,
         constraint_key: str = "constraint",
@@ -96,6 +98,7 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         stop_action: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
+        threshold = getattr(threshold, "delta", threshold)
         if not torch.isfinite(torch.tensor(float(threshold))):
             raise ValueError(f"LeastRestrictiveFilter: threshold must be finite, got {threshold}.")
         if constraint is not None and constraint.ndim < 1:
@@ -237,7 +240,7 @@ def latent_safety_filter(
         task_policy,
         networks.actor,
         networks.critic,
-        threshold=calibration.delta,
+        threshold=calibration,
         switch_margin=switch_margin,
         constraint=constraint,
     )

@@ -4,6 +4,7 @@ from anysafe_trl.objectives.reach_avoid import (
     DiscountSchedule,
     ReachAvoidDDPGLoss,
     ReachAvoidTD0Estimator,
+    ReachAvoidTD3Loss,
 )
 from anysafe_trl.objectives.training import (
     ReachAvoidTrainingConfig,
@@ -17,6 +18,7 @@ __all__ = [
     "DiscountSchedule",
     "ReachAvoidDDPGLoss",
     "ReachAvoidTD0Estimator",
+    "ReachAvoidTD3Loss",
     "ReachAvoidTrainingConfig",
     "SafetyNetworks",
     "check_reach_avoid_batch",

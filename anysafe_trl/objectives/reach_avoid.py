@@ -5,12 +5,17 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.objectives import DDPGLoss, LossModule
+from torchrl.objectives import DDPGLoss, LossModule, TD3Loss
 from torchrl.objectives.value import TD0Estimator
 
-__all__ = ["DiscountSchedule", "ReachAvoidDDPGLoss", "ReachAvoidTD0Estimator"]
+__all__ = [
+    "DiscountSchedule",
+    "ReachAvoidDDPGLoss",
+    "ReachAvoidTD0Estimator",
+    "ReachAvoidTD3Loss",
+]
 
 
 class ReachAvoidTD0Estimator(TD0Estimator):
@@ -79,16 +84,93 @@ class ReachAvoidTD0Estimator(TD0Estimator):
         return torch.where(terminated, margin, target)
 
 
-class ReachAvoidDDPGLoss(DDPGLoss):
+class _ReachAvoidTarget:
+    """What both reach-avoid losses add to their torchrl parent.
+
+    The target stays reach-avoid, and a batch without the keys the loss reads is refused with
+    their names.
+    """
+
+    def _reach_avoid_value_network(self) -> TensorDictModuleBase | None:
+        raise NotImplementedError
+
+    def make_value_estimator(self, value_type: Any = None, **hyperparams: Any):
+        """Set the reach-avoid target; torchrl's sum-of-rewards estimators are refused.
+
+        Called without an estimator, as for any torchrl loss
+        (``loss.make_value_estimator(gamma=0.99)``), it rebuilds :class:`ReachAvoidTD0Estimator`
+        with the given settings and the current ones for the rest. An estimator instance or
+        class must be a :class:`ReachAvoidTD0Estimator`: torchrl's TD(0), TD(lambda) or GAE
+        estimators would train a discounted sum of margins, not their minimum over time.
+
+        Args:
+            value_type: ``None``, or a :class:`ReachAvoidTD0Estimator` instance or subclass.
+            **hyperparams: the estimator's settings (``gamma``, ``next_margin``, ...).
+
+        Raises:
+            ValueError: ``value_type`` is another estimator (or a ``ValueEstimators`` member).
+        """
+        network = self._reach_avoid_value_network()
+        if value_type is None:
+            current = getattr(self, "_value_estimator", None)
+            if isinstance(current, ReachAvoidTD0Estimator):
+                hyperparams = {
+                    "gamma": float(current.gamma),
+                    "next_margin": current.next_margin,
+                    **hyperparams,
+                }
+            value_type = ReachAvoidTD0Estimator(value_network=network, **hyperparams)
+            hyperparams = {}
+        elif isinstance(value_type, type) and issubclass(value_type, ReachAvoidTD0Estimator):
+            hyperparams.setdefault("value_network", network)
+        elif not isinstance(value_type, ReachAvoidTD0Estimator):
+            raise ValueError(
+                f"{type(self).__name__}.make_value_estimator: {value_type!r} is not a "
+                "ReachAvoidTD0Estimator; it would learn a sum of margins instead of their "
+                "minimum over time. Pass ReachAvoidTD0Estimator settings such as gamma=0.99."
+            )
+        LossModule.make_value_estimator(self, value_type, **hyperparams)
+        self._value_estimator.set_keys(
+            value=self.tensor_keys.state_action_value,
+            reward=self.tensor_keys.reward,
+            done=self.tensor_keys.done,
+            terminated=self.tensor_keys.terminated,
+        )
+        return self
+
+    def _check_inputs(self, tensordict: TensorDictBase) -> None:
+        margin = self.tensor_keys.reward
+        next_margin = getattr(self._value_estimator, "next_margin", True)
+        critic = getattr(self, "qvalue_network", None) or self.value_network
+        needed = [
+            ("next", margin) if next_margin else margin,
+            ("next", self.tensor_keys.done),
+            *dict.fromkeys([*self.actor_network.in_keys, *critic.in_keys]),
+            *(("next", key) for key in self.actor_network.in_keys if isinstance(key, str)),
+        ]
+        missing = [key for key in needed if tensordict.get(key, None) is None]
+        if missing:
+            raise KeyError(
+                f"{type(self).__name__}: the batch lacks {missing}; it has "
+                f"{sorted(map(str, tensordict.keys(True, True)))}. The margin is read from "
+                f"{needed[0]!r}: write it with ConstraintRelabel or set margin_key."
+            )
+
+
+class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
     """:class:`~torchrl.objectives.DDPGLoss` whose critic learns the safety value.
 
     The same loss as DDPG (critic regression and ``-Q(z, pi(z))`` for the actor) with the
     target of :class:`ReachAvoidTD0Estimator`, reading the margin from ``margin_key``.
+    ``make_value_estimator`` keeps that target (see :meth:`make_value_estimator`), and a batch
+    without the margin, ``("next", "done")``, the action or the actor's inputs (at the root
+    and under ``"next"``) fails with the missing keys named.
 
     Args:
         actor_network: the actor ``pi(z; c)``.
         value_network: the critic ``Q(z, a; c)``.
-        gamma: the initial discount (a :class:`DiscountSchedule` can change it).
+        gamma: the initial discount; 0.99 as in torchrl's DDPG (a :class:`DiscountSchedule`
+            can change it).
         margin_key: key of the margin.
         next_margin: see :class:`ReachAvoidTD0Estimator`.
         **kwargs: passed to :class:`~torchrl.objectives.DDPGLoss`.
@@ -111,6 +193,8 @@ class ReachAvoidDDPGLoss(DDPGLoss):
         ...     batch_size=[8])
         >>> sorted(key for key in loss(batch).keys() if key.startswith("loss"))
         ['loss_actor', 'loss_value']
+        >>> type(loss.make_value_estimator(gamma=0.99).value_estimator).__name__
+        'ReachAvoidTD0Estimator'
     """
 
     def __init__(
@@ -118,63 +202,99 @@ class ReachAvoidDDPGLoss(DDPGLoss):
         actor_network: TensorDictModuleBase,
         value_network: TensorDictModuleBase,
         *,
-        gamma: float = 0.0,
+        gamma: float = 0.99,
         margin_key: str = "margin",
         next_margin: bool = True,
         **kwargs: Any,
     ) -> None:
         super().__init__(actor_network, value_network, **kwargs)
-        self.make_value_estimator(
-            ReachAvoidTD0Estimator(
-                gamma=gamma, value_network=self.actor_critic, next_margin=next_margin
-            )
-        )
+        self.make_value_estimator(gamma=gamma, next_margin=next_margin)
         self.set_keys(reward=margin_key)
 
-    def make_value_estimator(
-        self, value_type: Any = None, **hyperparams: Any
-    ) -> ReachAvoidDDPGLoss:
-        """Set the reach-avoid target; torchrl's sum-of-rewards estimators are refused.
+    def _reach_avoid_value_network(self) -> TensorDictModuleBase:
+        return self.actor_critic
 
-        Called without an estimator, as for any torchrl loss
-        (``loss.make_value_estimator(gamma=0.99)``), it rebuilds :class:`ReachAvoidTD0Estimator`
-        with the given settings and the current ones for the rest. An estimator instance or
-        class must be a :class:`ReachAvoidTD0Estimator`: torchrl's TD(0), TD(lambda) or GAE
-        estimators would train a discounted sum of margins, not their minimum over time.
+    def trained_critic(self) -> TensorDictModuleBase:
+        """The critic module passed in; DDPG trains its weights in place."""
+        return self.value_network
 
-        Args:
-            value_type: ``None``, or a :class:`ReachAvoidTD0Estimator` instance or subclass.
-            **hyperparams: the estimator's settings (``gamma``, ``next_margin``, ...).
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The DDPG losses on a batch of transitions, with the reach-avoid target."""
+        self._check_inputs(tensordict)
+        return super().forward(tensordict)
 
-        Raises:
-            ValueError: ``value_type`` is another estimator (or a ``ValueEstimators`` member).
-        """
-        if value_type is None:
-            current = getattr(self, "_value_estimator", None)
-            if isinstance(current, ReachAvoidTD0Estimator):
-                hyperparams = {
-                    "gamma": float(current.gamma),
-                    "next_margin": current.next_margin,
-                    **hyperparams,
-                }
-            value_type = ReachAvoidTD0Estimator(value_network=self.actor_critic, **hyperparams)
-            hyperparams = {}
-        elif isinstance(value_type, type) and issubclass(value_type, ReachAvoidTD0Estimator):
-            hyperparams.setdefault("value_network", self.actor_critic)
-        elif not isinstance(value_type, ReachAvoidTD0Estimator):
-            raise ValueError(
-                f"ReachAvoidDDPGLoss.make_value_estimator: {value_type!r} is not a "
-                "ReachAvoidTD0Estimator; it would learn a sum of margins instead of their "
-                "minimum over time. Pass ReachAvoidTD0Estimator settings such as gamma=0.99."
-            )
-        super().make_value_estimator(value_type, **hyperparams)
-        self._value_estimator.set_keys(
-            value=self.tensor_keys.state_action_value,
-            reward=self.tensor_keys.reward,
-            done=self.tensor_keys.done,
-            terminated=self.tensor_keys.terminated,
-        )
-        return self
+
+class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
+    """:class:`~torchrl.objectives.TD3Loss` whose critics learn the safety value.
+
+    TD3's twin critics, target-policy smoothing and actor on the first critic, with the target
+    of :class:`ReachAvoidTD0Estimator` evaluated on the smaller of the two target critics'
+    values. As in torchrl, the critics' trained weights live in the loss
+    (``loss.qvalue_network_params``), not in the critic module passed in:
+    :meth:`trained_critic` copies the first critic's weights back into that module, which
+    is then the ``Q(z, a; c)`` a :class:`~anysafe_trl.modules.LeastRestrictiveFilter` uses.
+
+    Args:
+        actor_network: the actor ``pi(z; c)``.
+        qvalue_network: the critic ``Q(z, a; c)`` (copied into ``num_qvalue_nets`` critics).
+        action_spec: the action's bounded spec (for the smoothing noise's clamp).
+        gamma: the initial discount (0.99 by default).
+        margin_key: key of the margin.
+        next_margin: see :class:`ReachAvoidTD0Estimator`.
+        **kwargs: passed to :class:`~torchrl.objectives.TD3Loss` (``policy_noise``,
+            ``noise_clip``, ``num_qvalue_nets``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import Bounded
+        >>> from torchrl.modules import MLP, ValueOperator
+        >>> actor = TensorDictModule(torch.nn.Sequential(MLP(3, 1), torch.nn.Tanh()),
+        ...                          in_keys=["observation"], out_keys=["action"])
+        >>> critic = ValueOperator(MLP(4, 1), in_keys=["observation", "action"])
+        >>> loss = ReachAvoidTD3Loss(actor, critic, action_spec=Bounded(-1, 1, (1,)))
+        >>> batch = TensorDict(observation=torch.randn(8, 3), action=torch.rand(8, 1),
+        ...     next=TensorDict(observation=torch.randn(8, 3), margin=torch.randn(8, 1),
+        ...                     done=torch.zeros(8, 1, dtype=torch.bool),
+        ...                     terminated=torch.zeros(8, 1, dtype=torch.bool), batch_size=[8]),
+        ...     batch_size=[8])
+        >>> sorted(key for key in loss(batch).keys() if key.startswith("loss"))
+        ['loss_actor', 'loss_qvalue']
+        >>> loss.trained_critic() is critic
+        True
+    """
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        qvalue_network: TensorDictModuleBase,
+        *,
+        action_spec: Any,
+        gamma: float = 0.99,
+        margin_key: str = "margin",
+        next_margin: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(actor_network, qvalue_network, action_spec=action_spec, **kwargs)
+        self._critic_module = qvalue_network
+        self.make_value_estimator(gamma=gamma, next_margin=next_margin)
+        self.set_keys(reward=margin_key)
+
+    def _reach_avoid_value_network(self) -> None:
+        return None  # TD3 computes the next value itself and hands it to the estimator.
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The TD3 losses on a batch of transitions, with the reach-avoid target."""
+        self._check_inputs(tensordict)
+        return super().forward(tensordict)
+
+    @torch.no_grad()
+    def trained_critic(self) -> TensorDictModuleBase:
+        """The critic module passed in, holding the first trained critic's weights."""
+        weights = self.qvalue_network_params.data[0]
+        TensorDict.from_module(self._critic_module).data.update_(weights)
+        return self._critic_module
 
 
 class DiscountSchedule:

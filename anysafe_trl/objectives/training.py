@@ -5,29 +5,28 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
+from functools import partial
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 from torchrl.modules import AdditiveGaussianModule, ValueOperator
-from torchrl.objectives import SoftUpdate
-from tqdm.auto import tqdm
+from torchrl.objectives import LossModule, SoftUpdate
+from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import (
-    CheckpointError,
-    load_checkpoint,
-    load_state_strict,
-    save_checkpoint,
-)
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
 from anysafe_trl.modules.conditioned import make_constraint_actor, make_constraint_critic
-from anysafe_trl.objectives.reach_avoid import DiscountSchedule, ReachAvoidDDPGLoss
-from anysafe_trl.recording import RerunRecorder
+from anysafe_trl.objectives.reach_avoid import (
+    DiscountSchedule,
+    ReachAvoidDDPGLoss,
+    ReachAvoidTD3Loss,
+)
+from anysafe_trl.training import ResumableTraining, state_fingerprint
 
 __all__ = [
     "ReachAvoidTrainingConfig",
@@ -38,6 +37,7 @@ __all__ = [
 ]
 
 CHECKPOINT_KIND = "reach_avoid_networks"
+ALGORITHMS = ("ddpg", "td3")
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,11 @@ class ReachAvoidTrainingConfig:
             public code's warm-up).
         next_margin: use the next state's margin in the target (see
             :class:`ReachAvoidTD0Estimator`).
+        algorithm: ``"ddpg"`` (:class:`ReachAvoidDDPGLoss`, the paper's) or ``"td3"``
+            (:class:`ReachAvoidTD3Loss`: twin critics, target smoothing, delayed actor).
+        td3_policy_noise: std of TD3's target-action smoothing noise (action units).
+        td3_noise_clip: TD3's clip of that noise.
+        td3_policy_delay: TD3's critic updates per actor update.
         compile: ``torch.compile`` the loss computation.
         checkpoint_every: updates between resumable checkpoints.
         log_every: updates between logged values.
@@ -100,6 +105,10 @@ class ReachAvoidTrainingConfig:
     gamma_anneal_updates: int = 10_000
     warmup_updates: int = 0
     next_margin: bool = True
+    algorithm: str = "ddpg"
+    td3_policy_noise: float = 0.2
+    td3_noise_clip: float = 0.5
+    td3_policy_delay: int = 2
     compile: bool = False
     checkpoint_every: int = 1000
     log_every: int = 100
@@ -109,6 +118,13 @@ class ReachAvoidTrainingConfig:
         for name in ("updates", "batch_size", "frames_per_batch", "updates_per_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ReachAvoidTrainingConfig: {name} must be >= 1.")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(
+                f"ReachAvoidTrainingConfig: algorithm must be one of {ALGORITHMS}, got "
+                f"{self.algorithm!r}."
+            )
+        if self.td3_policy_delay < 1:
+            raise ValueError("ReachAvoidTrainingConfig: td3_policy_delay must be >= 1.")
         if self.buffer_size < self.frames_per_batch:
             raise ValueError("ReachAvoidTrainingConfig: buffer_size < frames_per_batch.")
         if not (0 <= self.gamma_initial < 1 and 0 <= self.gamma_final < 1):
@@ -146,9 +162,15 @@ class SafetyNetworks:
         torch.Size([4, 1])
     """
 
-    actor: TensorDictModule
-    critic: ValueOperator
+    actor: TensorDictModuleBase
+    critic: TensorDictModuleBase
     metadata: dict[str, Any]
+
+    def eval(self) -> SafetyNetworks:
+        """Put both networks in eval mode; returns ``self``."""
+        self.actor.eval()
+        self.critic.eval()
+        return self
 
     @torch.no_grad()
     def value(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -203,40 +225,60 @@ def train_reach_avoid(
     config: ReachAvoidTrainingConfig,
     output: str | os.PathLike,
     *,
+    actor: TensorDictModuleBase | None = None,
+    critic: TensorDictModuleBase | None = None,
     margin_key: str = "margin",
     latent_key: str = "latent",
     constraint_key: str = "constraint",
     replay_transform: Transform | None = None,
-    recording: str | os.PathLike | None = None,
+    logger: Logger | None = None,
     unsafe_threshold: float = 0.0,
     metadata: dict[str, Any] | None = None,
     progress: bool = True,
 ) -> SafetyNetworks:
-    """Train ``pi(z; c)`` and ``Q(z, a; c)`` with :class:`ReachAvoidDDPGLoss` on ``env``.
+    """Train ``pi(z; c)`` and ``Q(z, a; c)`` by reach-avoid DDPG or TD3 on ``env``.
 
     ``env`` is any TorchRL env whose observations hold the latent, the constraint
     representation and the margin, for example a
     :class:`~anysafe_trl.envs.LatentImaginationEnv` under a
     :class:`~anysafe_trl.transforms.ConstraintRelabel`. Transitions are gathered by torchrl's
     :class:`~torchrl.collectors.Collector` with Gaussian exploration noise into a replay buffer;
-    targets follow a :class:`DiscountSchedule` and are soft-updated (:class:`SoftUpdate`).
+    the loss is :class:`ReachAvoidDDPGLoss` or :class:`ReachAvoidTD3Loss`
+    (``config.algorithm``), its discount follows a :class:`DiscountSchedule` and its targets
+    are soft-updated (:class:`SoftUpdate`).
 
-    Every ``checkpoint_every`` updates the networks, targets, optimisers and counters are
-    written atomically to ``output``; running again resumes from there (the replay buffer is
-    refilled, not restored) and returns at once for a complete run.
+    The networks are built from ``config.hidden`` and ``config.constraint_embed``
+    (:func:`~anysafe_trl.modules.make_constraint_actor` and
+    :func:`~anysafe_trl.modules.make_constraint_critic`) unless ``actor`` and ``critic`` are
+    given: any TensorDict modules, the actor writing ``"action"`` inside the env's bounds,
+    the critic ``"state_action_value"`` from the action. The networks that come back are the
+    trained ones (for TD3 the critic holds the first twin's weights), ready for a
+    :class:`~anysafe_trl.modules.LeastRestrictiveFilter`.
+
+    Training is resumable (:class:`~anysafe_trl.training.ResumableTraining`): every
+    ``checkpoint_every`` updates the networks, targets, optimisers, noise and random state
+    are written atomically to ``output``; running again resumes from there (the replay buffer
+    is refilled, not restored) and returns at once for a complete run. The checkpoint is tied
+    to what defines the run: the settings, the networks' structure, and the parameters and
+    buffers of ``env`` and ``replay_transform`` (the margin module, the constraint bank, the
+    world model, the start latents). A changed one is refused, never silently reused.
 
     Args:
-        env: the training env (batched; its action is bounded in ``[-1, 1]``).
+        env: the training env (batched; its action is bounded, in ``[-1, 1]`` for the built-in
+            actor).
         config: networks and optimisation.
         output: checkpoint file.
+        actor: an optional fallback policy of your own (with ``critic``).
+        critic: an optional safety critic of your own (with ``actor``).
         margin_key: key of the margin.
-        latent_key: key of the latent the networks read.
-        constraint_key: key of the constraint representation the networks read.
+        latent_key: key of the latent the built-in networks read.
+        constraint_key: key of the constraint representation the built-in networks read.
         replay_transform: optional transform applied to sampled batches (for example a
-            :class:`~anysafe_trl.transforms.ConstraintRelabel` that redraws constraints).
-        recording: optional ``.rrd`` file of losses, mean value, fraction of sampled states
-            predicted unsafe and discount.
-        unsafe_threshold: value at or below which a state counts as unsafe in the recording.
+            :class:`~anysafe_trl.transforms.ConstraintRelabel` that redraws constraints); its
+            output is checked on every sample.
+        logger: any torchrl logger for the losses, the mean value, the fraction of sampled
+            states predicted unsafe and the discount.
+        unsafe_threshold: value at or below which a state counts as unsafe in the log.
         metadata: stored with the networks (returned by :func:`load_safety_networks`).
         progress: show a tqdm bar.
 
@@ -244,12 +286,14 @@ def train_reach_avoid(
         The trained networks.
 
     Raises:
-        KeyError: the env's transitions lack the margin, latent or constraint.
-        ValueError: margins are NaN, or the constraint size changes; both are checked on every
-            collected batch, before any update uses it.
+        KeyError: the env's transitions lack the margin, latent, constraint or an input of
+            the given networks.
+        ValueError: only one of ``actor`` and ``critic`` is given, the action is not bounded
+            (or not in ``[-1, 1]`` for the built-in actor), margins are NaN, or the constraint
+            size changes; the last two are checked on every collected and every sampled
+            batch, before any update uses it.
+        CheckpointError: ``output`` holds another run or a broken file.
     """
-    output = Path(output)
-    torch.manual_seed(config.seed)
     specs = env.observation_spec
     for key in (latent_key, constraint_key, margin_key):
         if key not in specs.keys():
@@ -257,14 +301,10 @@ def train_reach_avoid(
                 f"train_reach_avoid: the env has no {key!r} observation (it has "
                 f"{sorted(map(str, specs.keys()))})."
             )
-    action_spec = env.action_spec
-    low, high = getattr(action_spec.space, "low", None), getattr(action_spec.space, "high", None)
-    if low is None or not (torch.all(low == -1) and torch.all(high == 1)):
-        raise ValueError(
-            "train_reach_avoid: the actor is squashed to [-1, 1], so the env's action must be "
-            f"Bounded in [-1, 1]; got {action_spec}. Rescale it with torchrl's ActionScaling or "
-            "a similar transform."
-        )
+    if (actor is None) != (critic is None):
+        raise ValueError("train_reach_avoid: give both actor and critic, or neither.")
+    user_networks = actor is not None
+    _check_action_spec(env.action_spec, unit_box=not user_networks)
     dims = {
         "latent_dim": specs[latent_key].shape[-1],
         "constraint_dim": specs[constraint_key].shape[-1],
@@ -274,18 +314,33 @@ def train_reach_avoid(
         "latent_key": latent_key,
         "constraint_key": constraint_key,
     }
-    actor, critic = _build_networks(dims)
+    run = ResumableTraining(
+        output,
+        CHECKPOINT_KIND,
+        total_steps=config.updates,
+        seed=config.seed,
+        fingerprint={},
+        checkpoint_every=config.checkpoint_every,
+        log_every=config.log_every,
+        logger=logger,
+        description=f"reach-avoid {config.algorithm}",
+        progress=progress,
+    )
+    if user_networks:
+        _check_network_inputs(actor, critic, specs)
+    else:
+        actor, critic = _build_networks(dims)
     device = env.device if env.device is not None else torch.device("cpu")
     actor, critic = actor.to(device), critic.to(device)
-    loss = ReachAvoidDDPGLoss(
-        actor,
-        critic,
-        gamma=config.gamma_initial,
-        margin_key=margin_key,
-        next_margin=config.next_margin,
-        delay_actor=True,
-        delay_value=True,
-    )
+    run.fingerprint = {
+        "settings": _run_settings(config),
+        "networks": {"actor": _structure(actor), "critic": _structure(critic)},
+        "dims": None if user_networks else dims,
+        "margin_key": margin_key,
+        "inputs": state_fingerprint(env, replay_transform),
+    }
+    run.static = {"metadata": metadata or {}, "dims": None if user_networks else dims}
+    loss = _make_loss(actor, critic, config, margin_key, env.action_spec_unbatched)
     target_updater = SoftUpdate(loss, tau=config.tau)
     schedule = DiscountSchedule(
         loss,
@@ -294,12 +349,13 @@ def train_reach_avoid(
         anneal_steps=config.gamma_anneal_updates,
         warmup_steps=config.warmup_updates,
     )
+    critic_params = (
+        loss.qvalue_network_params if config.algorithm == "td3" else (loss.value_network_params)
+    )
     actor_optimizer = torch.optim.Adam(
         loss.actor_network_params.values(True, True), config.actor_lr
     )
-    critic_optimizer = torch.optim.Adam(
-        loss.value_network_params.values(True, True), config.critic_lr
-    )
+    critic_optimizer = torch.optim.Adam(critic_params.values(True, True), config.critic_lr)
     noise = AdditiveGaussianModule(
         env.action_spec_unbatched,
         sigma_init=config.noise_start,
@@ -308,20 +364,21 @@ def train_reach_avoid(
         safe=True,
         device=device,
     )
-    fingerprint = {**dims, **_run_settings(config)}
-    updates, frames = 0, 0
-    if output.exists():
-        checkpoint = load_checkpoint(output, CHECKPOINT_KIND)
-        _check_same_run(checkpoint, output, fingerprint, config)
-        load_state_strict(loss, checkpoint["loss"], output)
-        if checkpoint["complete"]:
-            return SafetyNetworks(actor.eval(), critic.eval(), dict(checkpoint["metadata"]))
-        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
-        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
-        noise.load_state_dict(checkpoint["noise"])
-        torch.set_rng_state(checkpoint["rng_state"])
-        updates, frames = checkpoint["updates"], checkpoint["frames"]
-        schedule.steps_done = updates
+    checkpoint = run.resume(
+        loss=loss,
+        actor_optimizer=actor_optimizer,
+        critic_optimizer=critic_optimizer,
+        noise=noise,
+        actor=actor,
+        critic=_TrainedCritic(loss),
+    )
+    networks = SafetyNetworks(
+        actor, loss.trained_critic(), checkpoint.get("metadata", run.static["metadata"])
+    )
+    if run.complete:
+        return networks.eval()
+    frames = checkpoint.get("frames", 0)
+    schedule.steps_done = run.step
     compute_losses = torch.compile(loss) if config.compile else loss
     buffer = ReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size, device=device),
@@ -329,114 +386,196 @@ def train_reach_avoid(
         batch_size=config.batch_size,
         transform=replay_transform,
     )
-    random_frames = config.random_frames if updates == 0 else 0
     collector = Collector(
         env,
         TensorDictSequential(actor, noise),
         frames_per_batch=config.frames_per_batch,
         total_frames=config.total_frames - frames,
-        init_random_frames=random_frames,
+        init_random_frames=config.random_frames if run.step == 0 else 0,
         auto_register_policy_transforms=False,
     )
-    recorder = None
-    if recording is not None:
-        recording = Path(recording)
-        if updates:
-            recording = recording.with_name(f"{recording.stem}.from-{updates}{recording.suffix}")
-        recorder = RerunRecorder(recording, "anysafe_trl_reach_avoid")
-    extra = {"metadata": metadata or {}, "dims": dims, "fingerprint": fingerprint}
-    networks = SafetyNetworks(actor, critic, extra["metadata"])
-    bar = tqdm(total=config.updates, initial=updates, desc="reach-avoid", disable=not progress)
-    in_keys = [*actor.in_keys, *critic.in_keys]
+    check = partial(
+        check_reach_avoid_batch,
+        margin_key=margin_key,
+        in_keys=[*actor.in_keys, *critic.in_keys],
+        constraint_key=constraint_key,
+        constraint_dim=dims["constraint_dim"],
+    )
+    value_loss = "loss_qvalue" if config.algorithm == "td3" else "loss_value"
     try:
-        for batch in collector:
-            check_reach_avoid_batch(
-                batch,
-                margin_key=margin_key,
-                in_keys=in_keys,
-                constraint_key=constraint_key,
-                constraint_dim=dims["constraint_dim"],
-            )
-            buffer.extend(batch.reshape(-1))
-            frames += batch.batch_size.numel()
-            noise.step(batch.batch_size.numel())
-            if len(buffer) < config.random_frames or updates >= config.updates:
-                continue
-            for _ in range(min(config.updates_per_batch, config.updates - updates)):
-                gamma = schedule.step()
-                warming_up = updates < config.warmup_updates
-                sample = buffer.sample()
-                losses = compute_losses(sample)
-                critic_optimizer.zero_grad(set_to_none=True)
-                actor_optimizer.zero_grad(set_to_none=True)
-                (losses["loss_value"] + losses["loss_actor"]).backward()
-                torch.nn.utils.clip_grad_norm_(
-                    critic_optimizer.param_groups[0]["params"], config.grad_clip
-                )
-                critic_optimizer.step()
-                if not warming_up:
+        with run:
+            for batch in collector:
+                check(batch)
+                buffer.extend(batch.reshape(-1))
+                frames += batch.batch_size.numel()
+                noise.step(batch.batch_size.numel())
+                if len(buffer) < config.random_frames or run.complete:
+                    continue
+                for _ in range(min(config.updates_per_batch, config.updates - run.step)):
+                    gamma = schedule.step()
+                    sample = buffer.sample()
+                    if replay_transform is not None:
+                        check(sample)
+                    losses = compute_losses(sample)
+                    critic_optimizer.zero_grad(set_to_none=True)
+                    actor_optimizer.zero_grad(set_to_none=True)
+                    (losses[value_loss] + losses["loss_actor"]).backward()
                     torch.nn.utils.clip_grad_norm_(
-                        actor_optimizer.param_groups[0]["params"], config.grad_clip
+                        critic_optimizer.param_groups[0]["params"], config.grad_clip
                     )
-                    actor_optimizer.step()
-                target_updater.step()
-                updates += 1
-                bar.update()
-                if updates % config.log_every == 0 or updates == config.updates:
-                    values = _log_values(networks, sample, losses, gamma, unsafe_threshold)
-                    bar.set_postfix(value=f"{values['value_mean']:.3f}", gamma=f"{gamma:.4f}")
-                    if recorder is not None:
-                        recorder.scalars(
-                            updates, {f"reach_avoid/{k}": v for k, v in values.items()}
+                    critic_optimizer.step()
+                    if _actor_step_due(config, run.step):
+                        torch.nn.utils.clip_grad_norm_(
+                            actor_optimizer.param_groups[0]["params"], config.grad_clip
                         )
-                if updates % config.checkpoint_every == 0 or updates == config.updates:
-                    _save(
-                        output,
-                        loss,
-                        actor_optimizer,
-                        critic_optimizer,
-                        noise,
-                        updates,
-                        frames,
-                        config,
-                        extra,
-                    )
-            if updates >= config.updates:
-                break
+                        actor_optimizer.step()
+                    target_updater.step()
+                    run.advance(frames=frames)
+                    if run.log_due:
+                        loss.trained_critic()
+                        values = _log_values(
+                            networks,
+                            sample,
+                            losses[value_loss],
+                            losses["loss_actor"],
+                            unsafe_threshold,
+                        )
+                        run.log(
+                            {**values, "reach_avoid/gamma": gamma},
+                            value=f"{values['reach_avoid/value_mean']:.3f}",
+                            gamma=f"{gamma:.4f}",
+                        )
+                if run.complete:
+                    break
     finally:
         collector.shutdown()
-        bar.close()
-        if recorder is not None:
-            recorder.close()
-    actor.eval()
-    critic.eval()
-    return networks
+    loss.trained_critic()
+    return networks.eval()
 
 
 def load_safety_networks(
-    path: str | os.PathLike, device: torch.device | str | None = None
+    path: str | os.PathLike,
+    device: torch.device | str | None = None,
+    *,
+    actor: TensorDictModuleBase | None = None,
+    critic: TensorDictModuleBase | None = None,
 ) -> SafetyNetworks:
     """Load the networks of a completed :func:`train_reach_avoid` run.
 
     Args:
         path: the checkpoint file.
         device: device of the returned networks (CPU by default).
+        actor: the same-architecture actor, for a run trained with networks of your own
+            (the built-in ones are rebuilt from the checkpoint).
+        critic: the same-architecture critic, likewise.
 
     Raises:
         CheckpointError: the file is missing, truncated, of another kind, incomplete, or its
-            weights do not fit the networks it describes.
+            weights do not fit the networks; or the run used networks of your own and
+            ``actor``/``critic`` are not given.
     """
     checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
     if not checkpoint["complete"]:
         raise CheckpointError(
-            f"{path} is a partial run ({checkpoint['updates']} updates); finish training first."
+            f"{path} is a partial run ({checkpoint['step']} updates); finish training first."
         )
-    actor, critic = _build_networks(checkpoint["dims"])
-    load_state_strict(actor, checkpoint["actor"], path)
-    load_state_strict(critic, checkpoint["critic"], path)
+    if actor is None or critic is None:
+        if checkpoint["dims"] is None:
+            raise CheckpointError(
+                f"{path} was trained with networks of your own: pass actor= and critic= of the "
+                "same architecture to load it."
+            )
+        actor, critic = _build_networks(checkpoint["dims"])
+    load_state_strict(actor, checkpoint["state"]["actor"], path)
+    load_state_strict(critic, checkpoint["state"]["critic"], path)
     return SafetyNetworks(
         actor.to(device).eval(), critic.to(device).eval(), dict(checkpoint["metadata"])
     )
+
+
+class _TrainedCritic:
+    """The loss's trained critic as a checkpoint entry (TD3 keeps its weights in the loss)."""
+
+    def __init__(self, loss: ReachAvoidDDPGLoss | ReachAvoidTD3Loss) -> None:
+        self.loss = loss
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return self.loss.trained_critic().state_dict()
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.loss.trained_critic().load_state_dict(state)
+
+
+def _check_action_spec(action_spec, *, unit_box: bool) -> None:
+    low, high = getattr(action_spec.space, "low", None), getattr(action_spec.space, "high", None)
+    if low is None:
+        raise ValueError(
+            f"train_reach_avoid: the env's action must be Bounded (the exploration noise and "
+            f"TD3's smoothing are clamped to it); got {action_spec}."
+        )
+    if unit_box and not (torch.all(low == -1) and torch.all(high == 1)):
+        raise ValueError(
+            "train_reach_avoid: the built-in actor is squashed to [-1, 1], so the env's action "
+            f"must be Bounded in [-1, 1]; got {action_spec}. Rescale it with torchrl's "
+            "ActionScaling or a similar transform, or pass an actor of your own."
+        )
+
+
+def _check_network_inputs(actor, critic, specs) -> None:
+    if "action" not in actor.out_keys:
+        raise ValueError(
+            f"train_reach_avoid: the actor must write 'action', it writes {actor.out_keys}."
+        )
+    if "state_action_value" not in critic.out_keys:
+        raise ValueError(
+            "train_reach_avoid: the critic must write 'state_action_value', it writes "
+            f"{critic.out_keys}."
+        )
+    available = set(specs.keys(True, True)) | {"action"}
+    missing = [key for key in (*actor.in_keys, *critic.in_keys) if key not in available]
+    if missing:
+        raise KeyError(
+            f"train_reach_avoid: the networks read {missing}, which the env does not observe "
+            f"(it has {sorted(map(str, specs.keys(True, True)))})."
+        )
+
+
+def _make_loss(actor, critic, config, margin_key, action_spec) -> LossModule:
+    shared = {
+        "gamma": config.gamma_initial,
+        "margin_key": margin_key,
+        "next_margin": config.next_margin,
+        "delay_actor": True,
+        "loss_function": "l2",
+    }
+    if config.algorithm == "td3":
+        return ReachAvoidTD3Loss(
+            actor,
+            critic,
+            action_spec=action_spec,
+            policy_noise=config.td3_policy_noise,
+            noise_clip=config.td3_noise_clip,
+            delay_qvalue=True,
+            **shared,
+        )
+    return ReachAvoidDDPGLoss(actor, critic, delay_value=True, **shared)
+
+
+def _actor_step_due(config: ReachAvoidTrainingConfig, update_index: int) -> bool:
+    """Whether update ``update_index`` (0-based) also steps the actor."""
+    if update_index < config.warmup_updates:
+        return False
+    return config.algorithm != "td3" or (update_index + 1) % config.td3_policy_delay == 0
+
+
+def _structure(module: torch.nn.Module) -> dict[str, Any]:
+    """A module's class, keys and parameter shapes: what a checkpoint of it must match."""
+    return {
+        "class": type(module).__name__,
+        "in_keys": [str(key) for key in module.in_keys],
+        "out_keys": [str(key) for key in module.out_keys],
+        "shapes": {name: tuple(t.shape) for name, t in module.state_dict().items()},
+    }
 
 
 def _build_networks(dims: dict[str, Any]) -> tuple[TensorDictModule, ValueOperator]:
@@ -454,17 +593,16 @@ def _build_networks(dims: dict[str, Any]) -> tuple[TensorDictModule, ValueOperat
 def _log_values(
     networks: SafetyNetworks,
     sample: TensorDictBase,
-    losses: TensorDictBase,
-    gamma: float,
+    loss_value: torch.Tensor,
+    loss_actor: torch.Tensor,
     unsafe_threshold: float,
 ) -> dict[str, float]:
     values = networks.value(sample)
     return {
-        "loss_value": losses["loss_value"].item(),
-        "loss_actor": losses["loss_actor"].item(),
-        "value_mean": values.mean().item(),
-        "unsafe_fraction": (values <= unsafe_threshold).float().mean().item(),
-        "gamma": gamma,
+        "reach_avoid/loss_value": loss_value.item(),
+        "reach_avoid/loss_actor": loss_actor.item(),
+        "reach_avoid/value_mean": values.mean().item(),
+        "reach_avoid/unsafe_fraction": (values <= unsafe_threshold).float().mean().item(),
     }
 
 
@@ -474,40 +612,3 @@ _BOOKKEEPING = {"updates", "checkpoint_every", "log_every", "compile"}
 
 def _run_settings(config: ReachAvoidTrainingConfig) -> dict[str, Any]:
     return {k: v for k, v in asdict(config).items() if k not in _BOOKKEEPING}
-
-
-def _check_same_run(checkpoint, output, fingerprint, config) -> None:
-    saved = checkpoint["fingerprint"]
-    if saved != fingerprint:
-        changed = sorted(key for key in fingerprint if saved.get(key) != fingerprint[key])
-        raise CheckpointError(
-            f"Checkpoint {output} was made with other networks or settings (differs in "
-            f"{changed}); delete it or write to another file."
-        )
-    if checkpoint["updates"] > config.updates:
-        raise CheckpointError(
-            f"Checkpoint {output} has {checkpoint['updates']} updates, past the "
-            f"{config.updates} asked for."
-        )
-
-
-def _save(
-    output, loss, actor_optimizer, critic_optimizer, noise, updates, frames, config, extra
-) -> None:
-    save_checkpoint(
-        output,
-        CHECKPOINT_KIND,
-        {
-            "loss": loss.state_dict(),
-            "actor": loss.actor_network.state_dict(),
-            "critic": loss.value_network.state_dict(),
-            "actor_optimizer": actor_optimizer.state_dict(),
-            "critic_optimizer": critic_optimizer.state_dict(),
-            "noise": noise.state_dict(),
-            "rng_state": torch.get_rng_state(),
-            "updates": updates,
-            "frames": frames,
-            "complete": updates == config.updates,
-            **extra,
-        },
-    )

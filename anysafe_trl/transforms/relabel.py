@@ -32,7 +32,7 @@ class ConstraintRelabel(Transform):
     Args:
         bank: constraint latents ``[N, latent_dim]`` to draw from.
         margin: module mapping ``(latent, constraint_latent)`` to margins ``[..., 1]``, for
-            example :class:`~anysafe_trl.modules.CosineMargin`.
+            example :class:`~anysafe_trl.modules.CosineMargin` (its output shape is checked).
         condition: maps ``z_c`` to the conditioning representation; identity when ``None``.
         latent_key: key of the latent.
         constraint_latent_key: key ``z_c`` is written to.
@@ -104,9 +104,27 @@ class ConstraintRelabel(Transform):
     @torch.no_grad()
     def _label(self, tensordict: TensorDictBase, constraint: torch.Tensor) -> None:
         """Write ``z_c``, its conditioning representation and the margin into ``tensordict``."""
+        latent = tensordict.get(self.latent_key, None)
+        if latent is None:
+            raise KeyError(
+                f"ConstraintRelabel: no {self.latent_key!r} to compute margins of; the data has "
+                f"{sorted(map(str, tensordict.keys(True, True)))}. Set latent_key."
+            )
+        if latent.shape[-1] != self.bank.shape[-1]:
+            raise ValueError(
+                f"ConstraintRelabel: {self.latent_key!r} has {latent.shape[-1]} entries but the "
+                f"bank's latents have {self.bank.shape[-1]}."
+            )
+        margin = self.margin(latent, constraint)
+        if not isinstance(margin, torch.Tensor) or margin.shape != (*latent.shape[:-1], 1):
+            raise ValueError(
+                f"ConstraintRelabel: the margin module must return [..., 1] margins, shape "
+                f"{(*latent.shape[:-1], 1)} here, got "
+                f"{tuple(margin.shape) if isinstance(margin, torch.Tensor) else type(margin)}."
+            )
         tensordict.set(self.constraint_latent_key, constraint)
         tensordict.set(self.constraint_key, self.condition(constraint))
-        tensordict.set(self.margin_key, self.margin(tensordict.get(self.latent_key), constraint))
+        tensordict.set(self.margin_key, margin)
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
@@ -134,9 +152,26 @@ class ConstraintRelabel(Transform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Add the constraint latent, its representation and the margin to the specs."""
+        """Add the constraint latent, its representation and the margin to the specs.
+
+        Raises:
+            KeyError: the env does not observe ``latent_key``.
+            ValueError: its latent and the bank's differ in size.
+        """
         shape, device = observation_spec.shape, observation_spec.device
         latent_dim = self.bank.shape[-1]
+        if self.latent_key not in observation_spec.keys(True, True):
+            raise KeyError(
+                f"ConstraintRelabel: the env has no {self.latent_key!r} observation (it has "
+                f"{sorted(map(str, observation_spec.keys(True, True)))}). Set latent_key, or "
+                "add the transform that writes the latent first."
+            )
+        env_dim = observation_spec[self.latent_key].shape[-1]
+        if env_dim != latent_dim:
+            raise ValueError(
+                f"ConstraintRelabel: the env's {self.latent_key!r} has {env_dim} entries but "
+                f"the bank's latents have {latent_dim}."
+            )
         condition_dim = self.condition(self.bank[:1]).shape[-1]
         observation_spec[self.constraint_latent_key] = Unbounded(
             (*shape, latent_dim), device=device

@@ -4,19 +4,14 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
-from tqdm.auto import tqdm
+from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import (
-    CheckpointError,
-    load_checkpoint,
-    load_state_strict,
-    save_checkpoint,
-)
-from anysafe_trl.recording import RerunRecorder
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.recording import RerunLogger
+from anysafe_trl.training import ResumableTraining
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
 from anysafe_trl.world_models.rssm import RSSMConfig, RSSMWorldModel
 
@@ -78,7 +73,7 @@ def train_world_model(
     output: str | os.PathLike,
     *,
     split: str = "train",
-    recording: str | os.PathLike | None = None,
+    logger: Logger | None = None,
     device: torch.device | str | None = None,
     progress: bool = True,
 ) -> RSSMWorldModel:
@@ -96,16 +91,28 @@ def train_world_model(
         training: optimisation settings.
         output: checkpoint file.
         split: the dataset split to train on.
-        recording: optional ``.rrd`` file for losses and reconstructions; a resumed run writes
-            ``<name>.from-step-<N>.rrd`` beside it.
+        logger: any torchrl logger for the losses; a :class:`~anysafe_trl.recording.RerunLogger`
+            also gets reconstructions every ``image_every`` steps.
         device: device of the model and of the sampled windows (CPU by default).
         progress: show a tqdm bar.
 
     Returns:
         The trained model, in eval mode.
     """
-    output = Path(output)
-    torch.manual_seed(training.seed)
+    run = ResumableTraining(
+        output,
+        CHECKPOINT_KIND,
+        total_steps=training.steps,
+        seed=training.seed,
+        fingerprint=_fingerprint(model_config, training, dataset.fingerprint),
+        fingerprint_defaults=_fingerprint(RSSMConfig(), WorldModelTrainingConfig()),
+        static={"model_config": asdict(model_config), "training": asdict(training)},
+        checkpoint_every=training.checkpoint_every,
+        log_every=training.log_every,
+        logger=logger,
+        description="world model",
+        progress=progress,
+    )
     model = RSSMWorldModel(model_config).to(device)
     loss_module = RSSMWorldModelLoss(
         model,
@@ -119,60 +126,39 @@ def train_world_model(
     if training.auxiliary_key is not None:
         model.set_auxiliary_statistics(dataset[split][training.auxiliary_key])
     optimizer = torch.optim.Adam(model.parameters(), lr=training.lr)
-    step = 0
-    if output.exists():
-        checkpoint = load_checkpoint(output, CHECKPOINT_KIND)
-        _check_same_run(checkpoint, output, model_config, training, dataset.fingerprint)
-        load_state_strict(model, checkpoint["model"], output)
-        if checkpoint["step"] == training.steps:
-            return model.eval()
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        torch.set_rng_state(checkpoint["rng_state"])
-        step = checkpoint["step"]
+    run.resume(model=model, optimizer=optimizer)
+    if run.complete:
+        return model.eval()
     buffer = dataset.replay_buffer(
         split, batch_size=training.batch_size, slice_len=training.slice_len, device=device
     )
-    recorder = None
-    if recording is not None:
-        # A resumed run records into a file of its own, so the earlier part is kept.
-        recording = Path(recording)
-        if step:
-            recording = recording.with_name(f"{recording.stem}.from-step-{step}{recording.suffix}")
-        recorder = RerunRecorder(recording, "anysafe_trl_world_model")
-    bar = tqdm(total=training.steps, initial=step, desc="world model", disable=not progress)
     model.train()
-    try:
-        while step < training.steps:
+    with run:
+        while not run.complete:
             window = buffer.sample()
             losses = loss_module(window)
             total = sum(value for key, value in losses.items() if key.startswith("loss_"))
             if not torch.isfinite(total):
-                raise FloatingPointError(f"World-model loss became {total.item()} at step {step}.")
+                raise FloatingPointError(
+                    f"World-model loss became {total.item()} at step {run.step}."
+                )
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
             optimizer.step()
-            step += 1
-            bar.update()
-            if step % training.log_every == 0 or step == training.steps:
+            step = run.advance()
+            if run.log_due:
                 values = {f"world_model/{key}": value.item() for key, value in losses.items()}
                 values["world_model/grad_norm"] = grad_norm.item()
-                bar.set_postfix(
+                run.log(
+                    values,
                     pixels=f"{values['world_model/loss_pixels']:.1f}",
                     kl=f"{values['world_model/kl']:.2f}",
                 )
-                if recorder is not None:
-                    recorder.scalars(step, values)
-            if recorder is not None and (
+            if isinstance(logger, RerunLogger) and (
                 step % training.image_every == 0 or step == training.steps
             ):
-                _record_reconstructions(recorder, step, model, window)
-            if step % training.checkpoint_every == 0 or step == training.steps:
-                _save(output, model, optimizer, step, model_config, training, dataset.fingerprint)
-    finally:
-        bar.close()
-        if recorder is not None:
-            recorder.close()
+                _log_reconstructions(logger, step, model, window)
     return model.eval()
 
 
@@ -198,71 +184,32 @@ def load_world_model(
             f"{path} is a partial run (step {checkpoint['step']}); finish training first."
         )
     model = RSSMWorldModel(RSSMConfig(**checkpoint["model_config"]))
-    load_state_strict(model, checkpoint["model"], path)
+    load_state_strict(model, checkpoint["state"]["model"], path)
     return model.to(device).eval()
 
 
-def _save(output, model, optimizer, step, model_config, training, dataset_fingerprint) -> None:
-    save_checkpoint(
-        output,
-        CHECKPOINT_KIND,
-        {
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "rng_state": torch.get_rng_state(),
-            "step": step,
-            "complete": step == training.steps,
-            "model_config": asdict(model_config),
-            "training": asdict(training),
-            "dataset": dataset_fingerprint,
-        },
-    )
+def _fingerprint(model_config, training, dataset_fingerprint=None) -> dict:
+    """What defines a world-model run: the model, the optimisation and (if given) the data."""
+    settings = {k: v for k, v in asdict(training).items() if k not in _BOOKKEEPING}
+    fingerprint = {"model_config": asdict(model_config), "training": settings}
+    if dataset_fingerprint is not None:
+        fingerprint["dataset"] = dataset_fingerprint
+    return fingerprint
 
 
 # Settings that do not change the weights a run produces up to a given step.
 _BOOKKEEPING = {"steps", "checkpoint_every", "log_every", "image_every"}
 
 
-def _check_same_run(checkpoint, output, model_config, training, dataset_fingerprint) -> None:
-    """Raise unless the checkpoint continues this run: same model, data and optimisation."""
-    # Settings added since a checkpoint was written count as their defaults (the old behaviour).
-    saved_training = {**asdict(WorldModelTrainingConfig()), **checkpoint["training"]}
-    saved_training = {k: v for k, v in saved_training.items() if k not in _BOOKKEEPING}
-    wanted_training = {k: v for k, v in asdict(training).items() if k not in _BOOKKEEPING}
-    saved_model = {**asdict(RSSMConfig()), **checkpoint["model_config"]}
-    for name, saved, wanted in (
-        ("model_config", saved_model, asdict(model_config)),
-        ("training", saved_training, wanted_training),
-    ):
-        if saved != wanted:
-            changed = sorted(key for key in wanted if saved.get(key) != wanted[key])
-            raise CheckpointError(
-                f"Checkpoint {output} was made with another {name} (differs in {changed}); "
-                "delete it or write to another file."
-            )
-    if checkpoint["dataset"] != dataset_fingerprint:
-        raise CheckpointError(
-            f"Checkpoint {output} was trained on another dataset (fingerprint "
-            f"{checkpoint['dataset']}, this one {dataset_fingerprint}); delete it to retrain."
-        )
-    if checkpoint["step"] > training.steps:
-        raise CheckpointError(
-            f"Checkpoint {output} is at step {checkpoint['step']}, past the {training.steps} "
-            "steps asked for."
-        )
-
-
 @torch.no_grad()
-def _record_reconstructions(
-    recorder: RerunRecorder, step: int, model: RSSMWorldModel, window
-) -> None:
+def _log_reconstructions(logger: RerunLogger, step: int, model: RSSMWorldModel, window) -> None:
     model.eval()
     sample = window[:4, -1:]
     latents = model.observe(window[:4], sample=False)[:, -1:]
     reconstruction = model.decode(latents)["reco_pixels"][:, 0]
     target = model.image_targets(sample["pixels"])[:, 0]
-    recorder.images(step, "world_model/targets", _to_uint8(target))
-    recorder.images(step, "world_model/reconstructions", _to_uint8(reconstruction))
+    logger.log_image("world_model/targets", _to_uint8(target), step)
+    logger.log_image("world_model/reconstructions", _to_uint8(reconstruction), step)
     model.train()
 
 

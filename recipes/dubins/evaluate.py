@@ -31,10 +31,10 @@ from recipes.dubins.filters import (
     FIXED_CENTRE,
     PRIVILEGED,
     UNCALIBRATED,
-    ProjectLatent,
-    StateFeatures,
     VariantParts,
+    project_latent_transform,
     state_features,
+    state_features_transform,
 )
 
 
@@ -141,11 +141,11 @@ def rollout_env(
     """``num`` true cars with what the variant's networks read: tracked latents or features."""
     if variant in PRIVILEGED:
         return TransformedEnv(
-            DubinsCarEnv(num, from_pixels=False, **asdict(config.env)), StateFeatures()
+            DubinsCarEnv(num, from_pixels=False, **asdict(config.env)), state_features_transform()
         )
     transforms: list = [LatentTracker(context.world_model)]
     if parts.latent_map is not None:
-        transforms.append(ProjectLatent(parts.latent_map))
+        transforms.append(project_latent_transform(parts.latent_map))
     return TransformedEnv(DubinsCarEnv(num, **asdict(config.env)), Compose(*transforms))
 
 

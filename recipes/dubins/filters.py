@@ -13,9 +13,8 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
-from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs.transforms import Compose, UnaryTransform
 
 from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, LatentImaginationEnv
 from anysafe_trl.modules import CosineMargin, NearestPrototype, kmeans_prototypes
@@ -78,51 +77,16 @@ def state_features(state: torch.Tensor) -> torch.Tensor:
     return torch.cat((state[..., :2], state[..., 2:].cos(), state[..., 2:].sin()), -1)
 
 
-class StateFeatures(Transform):
+def state_features_transform() -> UnaryTransform:
     """Write :func:`state_features` of the env's true ``"state"`` under ``"latent"``."""
-
-    def __init__(self) -> None:
-        super().__init__(in_keys=["state"], out_keys=["latent"])
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict.set("latent", state_features(next_tensordict["state"]))
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Add the 4 features."""
-        observation_spec["latent"] = Unbounded(
-            (*observation_spec.shape, 4), device=observation_spec.device
-        )
-        return observation_spec
+    return UnaryTransform(in_keys=["state"], out_keys=["latent"], fn=state_features)
 
 
-class ProjectLatent(Transform):
+def project_latent_transform(projector: nn.Module) -> UnaryTransform:
     """Write ``P(z)`` of ``"latent"`` under ``"projected_latent"`` (the ``Z~ x Z~`` variant)."""
-
-    def __init__(self, projector: nn.Module) -> None:
-        super().__init__(in_keys=["latent"], out_keys=["projected_latent"])
-        self.projector = projector
-
-    @torch.no_grad()
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict.set("projected_latent", self.projector(next_tensordict["latent"]))
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Add the projection."""
-        size = self.projector(torch.zeros(1, observation_spec["latent"].shape[-1])).shape[-1]
-        observation_spec["projected_latent"] = Unbounded(
-            (*observation_spec.shape, size), device=observation_spec.device
-        )
-        return observation_spec
+    return UnaryTransform(
+        in_keys=["latent"], out_keys=["projected_latent"], fn=torch.no_grad()(projector)
+    )
 
 
 @dataclass
@@ -228,11 +192,13 @@ def training_env(
     relabel = ConstraintRelabel(parts.bank, parts.margin, condition=parts.condition, seed=seed)
     if privileged:
         base: EnvBase = DubinsCarEnv(num_envs, from_pixels=False, seed=seed, **asdict(env_params))
-        return TransformedEnv(base, Compose(StateFeatures(), relabel))
+        return TransformedEnv(base, Compose(state_features_transform(), relabel))
     base = LatentImaginationEnv(
         world_model, start_latents, num_envs=num_envs, max_steps=horizon, sample=sample, seed=seed
     )
     transforms = (
-        [relabel] if parts.latent_map is None else [ProjectLatent(parts.latent_map), relabel]
+        [relabel]
+        if parts.latent_map is None
+        else [project_latent_transform(parts.latent_map), relabel]
     )
     return TransformedEnv(base, Compose(*transforms))

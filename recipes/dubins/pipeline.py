@@ -16,24 +16,22 @@ from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.checkpoints import (
-    load_checkpoint,
-    load_state_strict,
-    save_checkpoint,
-)
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.envs import render_dubins
 from anysafe_trl.evaluation import DubinsAvoidSet, plot_heading_slices
 from anysafe_trl.modules import (
     CosineMargin,
-    FailureClassifier,
+    dubins_position_similarity,
+    dubins_positions_within,
     labelled_latents,
+    load_failure_classifier,
     load_projector,
     pair_correlation,
     train_failure_classifier,
     train_projector,
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
+from anysafe_trl.recording import RerunLogger
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.evaluate import (
@@ -71,6 +69,9 @@ from recipes.stages import (
     run_stages,
     training_device,
 )
+
+# The projector's label: the true position, compared by Dubins' position similarity.
+LABELS = {"similarity": dubins_position_similarity, "label_key": "state"}
 
 
 def dataset_expectations(config: DubinsRecipeConfig) -> dict:
@@ -144,7 +145,7 @@ def world_model(config: DubinsRecipeConfig) -> Path:
         model_config,
         config.world_model.training,
         path,
-        recording=config.run_dir / "world_model.rrd",
+        logger=RerunLogger("world_model", config.run_dir, application_id="anysafe_trl_world_model"),
         device=training_device(config.device),
         progress=config.progress,
     )
@@ -156,7 +157,7 @@ def _latent_rows(config: DubinsRecipeConfig, *splits: str) -> list:
     """Posterior and single-image latents of each split's rows, with the privileged state."""
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset")
-    return [labelled_latents(model, dataset[split]) for split in splits]
+    return [labelled_latents(model, dataset[split], label_key="state") for split in splits]
 
 
 def projector(config: DubinsRecipeConfig) -> Path:
@@ -167,13 +168,15 @@ def projector(config: DubinsRecipeConfig) -> Path:
         return path
     path.unlink(missing_ok=True)
     train_rows, test_rows = _latent_rows(config, "train", "test")
-    trained = train_projector(train_rows, config.projector, path, progress=config.progress)
+    trained = train_projector(
+        train_rows, config.projector, path, **LABELS, progress=config.progress
+    )
     record_inputs(path, inputs, asdict(config.projector))
     single = test_rows["single_image"]
     print(
         f"[projector] wrote {path}: correlation with the label on test pairs "
-        f"{pair_correlation(trained, test_rows[~single]):.3f} (posterior latents), "
-        f"{pair_correlation(trained, test_rows[single]):.3f} (single images)"
+        f"{pair_correlation(trained, test_rows[~single], **LABELS):.3f} (posterior latents), "
+        f"{pair_correlation(trained, test_rows[single], **LABELS):.3f} (single images)"
     )
     return path
 
@@ -197,7 +200,14 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
     [calibration_rows] = _latent_rows(config, "calibration")
     settings = config.calibration
     for eps, target in paths.items():
-        scores = similar_pair_scores(calibration_rows, margin, eps=eps, num_pairs=settings.pairs)
+        scores = similar_pair_scores(
+            calibration_rows,
+            margin,
+            eps=eps,
+            num_pairs=settings.pairs,
+            similar=dubins_positions_within(eps),
+            label_key="state",
+        )
         result = CalibrationResult.fit(
             scores,
             alpha=settings.alpha,
@@ -252,19 +262,12 @@ def fixed_classifier(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset)
     path = config.run_dir / "filters" / "latent_fix_classifier.pt"
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
     if is_current(path, inputs, config.ground_truth.eps):
-        checkpoint = load_checkpoint(path, "failure_classifier")
-        classifier = FailureClassifier(model.latent_dim, tuple(checkpoint["hidden"]))
-        load_state_strict(classifier, checkpoint["model"], path)
-        return classifier.eval()
-    rows = labelled_latents(model, dataset["train"])
+        return load_failure_classifier(path)
+    path.unlink(missing_ok=True)
+    rows = labelled_latents(model, dataset["train"], label_key="state")
     centre = torch.tensor(FIXED_CENTRE)
     rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
-    classifier = train_failure_classifier(rows, progress=config.progress)
-    save_checkpoint(
-        path,
-        "failure_classifier",
-        {"model": classifier.state_dict(), "hidden": list(classifier.hidden)},
-    )
+    classifier = train_failure_classifier(rows, path, progress=config.progress)
     record_inputs(path, inputs, config.ground_truth.eps)
     return classifier
 
@@ -333,7 +336,7 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
             config.filter.training,
             filter_path(config, variant),
             latent_key=parts.latent_key,
-            recording=folder / f"{variant}.rrd",
+            logger=RerunLogger(variant, folder, application_id="anysafe_trl_reach_avoid"),
             unsafe_threshold=0.0 if variant in UNCALIBRATED else delta,
             metadata={"variant": variant},
             progress=config.progress,

@@ -10,7 +10,7 @@ from matplotlib.patches import Circle
 from tensordict import TensorDictBase
 
 from anysafe_trl.evaluation import DubinsAvoidSet, heading_slice_states
-from anysafe_trl.recording import RerunRecorder
+from anysafe_trl.recording import RerunLogger
 
 # The paper's Tables I-III (FPR, recall, precision, F1, balanced accuracy, safe rate[, min dist]).
 PAPER = {
@@ -103,7 +103,9 @@ def trajectories_figure(rollout: TensorDictBase, eps: float, path: Path) -> None
 
 def record_rollouts(rollout: TensorDictBase, path: Path) -> None:
     """A rerun recording of example rollouts: images, positions, safety values, switches."""
-    recorder = RerunRecorder(path, "anysafe_trl_dubins_rollouts")
+    recorder = RerunLogger(
+        path.stem, path.parent, application_id="anysafe_trl_dubins_rollouts", overwrite=True
+    )
     try:
         for step in range(rollout.shape[1]):
             row = rollout[:, step]
@@ -113,10 +115,10 @@ def record_rollouts(rollout: TensorDictBase, path: Path) -> None:
                 values[f"rollout_{i}/filtered"] = float(row["filtered"][i].item())
                 values[f"rollout_{i}/x"] = row["next", "state"][i, 0].item()
                 values[f"rollout_{i}/y"] = row["next", "state"][i, 1].item()
-            recorder.scalars(step, values)
-            recorder.images(step, "camera", row["pixels"])
+            recorder.log_metrics(values, step)
+            recorder.log_image("camera", row["pixels"], step)
     finally:
-        recorder.close()
+        recorder.shutdown()
 
 
 def _cells(values) -> str:

@@ -35,6 +35,7 @@ from anysafe_trl.modules import (
     train_projector,
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
+from anysafe_trl.recording import RerunLogger
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import load_world_model, train_world_model
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
@@ -164,7 +165,7 @@ def world_model(config: FrankaSweepRecipeConfig) -> Path:
         world_model_config(config, dataset),
         config.world_model.training,
         path,
-        recording=config.run_dir / "world_model.rrd",
+        logger=RerunLogger("world_model", config.run_dir, application_id="anysafe_trl_world_model"),
         device=training_device(config.device),
         progress=config.progress,
     )
@@ -178,9 +179,9 @@ def label_similarity(config: FrankaSweepRecipeConfig) -> Callable:
 
 
 def latent_rows(config: FrankaSweepRecipeConfig, *splits: str, model=None) -> list[TensorDict]:
-    """Posterior and single-image latents of each split, with ``"state"`` = normalised centroids.
+    """Posterior and single-image latents of each split, with ``"label"`` = normalised centroids.
 
-    ``"state"`` holds each object's pixel centroid divided by the image size, flattened to
+    ``"label"`` holds each object's pixel centroid divided by the image size, flattened to
     ``[2 N]``: what the label and the positive-pair rule read. ``model`` is the run's world
     model, loaded if not given.
     """
@@ -189,7 +190,7 @@ def latent_rows(config: FrankaSweepRecipeConfig, *splits: str, model=None) -> li
     rows = []
     for split in splits:
         latents = labelled_latents(model, dataset[split], label_key="object_pixels")
-        latents["state"] = latents.pop("object_pixels").flatten(-2) / config.env.image_size
+        latents["label"] = latents.pop("object_pixels").flatten(-2) / config.env.image_size
         rows.append(latents)
     return rows
 
@@ -197,13 +198,13 @@ def latent_rows(config: FrankaSweepRecipeConfig, *splits: str, model=None) -> li
 def scene_rows(config: FrankaSweepRecipeConfig, split: str, model=None) -> TensorDict:
     """Single-image latents of the constraint scenes of ``split``, with their regions.
 
-    Labelled like :func:`latent_rows` (``"state"``: the packed objects' normalised pixel
+    Labelled like :func:`latent_rows` (``"label"``: the packed objects' normalised pixel
     centroids); ``"region"`` holds each scene's region.
     """
     model = model if model is not None else load_world_model(config.run_dir / "world_model.pt")
     scenes = load_constraint_scenes(config)[split]
     rows = encode_rows(model, scenes).select("latent")
-    rows["state"] = scenes["object_pixels"][:].flatten(-2) / config.env.image_size
+    rows["label"] = scenes["object_pixels"][:].flatten(-2) / config.env.image_size
     rows["region"] = scenes["region"][:]
     rows["single_image"] = torch.ones(rows.shape[0], dtype=torch.bool)
     return rows
@@ -246,13 +247,14 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
         config.projector,
         path,
         similarity=similarity,
+        label_key="label",
         row_weights=weights,
         progress=config.progress,
     )
     record_inputs(path, inputs, settings)
     single = test_rows["single_image"]
     correlations = [
-        pair_correlation(trained, test_rows[kind], similarity=similarity)
+        pair_correlation(trained, test_rows[kind], similarity=similarity, label_key="label")
         for kind in (~single, single)
     ]
     print(
@@ -425,7 +427,7 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
             env,
             config.filter.training,
             filter_path(config, name),
-            recording=folder / f"{name}.rrd",
+            logger=RerunLogger(name, folder, application_id="anysafe_trl_reach_avoid"),
             unsafe_threshold=threshold,
             metadata={"filter": name},
             progress=config.progress,

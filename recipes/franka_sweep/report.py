@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from anysafe_trl.recording import RerunRecorder  # noqa: E402
+from anysafe_trl.recording import RerunLogger  # noqa: E402
 
 FILTER_TITLES = {
     "unfiltered": "No filter (task sweep)",
@@ -76,22 +76,24 @@ def between_regions_figure(trace: dict, path: Path) -> None:
 
 def record_replays(rollouts: list[TensorDictBase], path: Path) -> None:
     """A rerun recording of filtered replays: camera, distance to the region, V, switches."""
-    recorder = RerunRecorder(path, "anysafe_trl_franka_sweep_replays")
+    recorder = RerunLogger(
+        path.stem, path.parent, application_id="anysafe_trl_franka_sweep_replays", overwrite=True
+    )
     try:
         for index, (rollout, distances) in enumerate(rollouts):
             for step in range(rollout.shape[0]):
                 row = rollout[step]
-                recorder.scalars(
-                    step,
+                recorder.log_metrics(
                     {
                         f"sweep_{index}/safety_value": row["safety_value"].item(),
                         f"sweep_{index}/filtered": float(row["filtered"].item()),
                         f"sweep_{index}/distance_to_region": float(distances[step]),
                     },
+                    step,
                 )
-                recorder.images(step, f"sweep_{index}/camera", row["pixels"].unsqueeze(0))
+                recorder.log_image(f"sweep_{index}/camera", row["pixels"].unsqueeze(0), step)
     finally:
-        recorder.close()
+        recorder.shutdown()
 
 
 def _cell(value: float | None) -> str:
