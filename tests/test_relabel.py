@@ -104,7 +104,9 @@ def test_a_missing_latent_key_or_a_wrong_size_is_named_at_construction(parts):
     with pytest.raises(KeyError, match="no 'obs' to compute margins"):
         wrong_key.reset()
     wrong_size = TransformedEnv(base, ConstraintRelabel(torch.randn(5, 7), MARGIN))
-    with pytest.raises(ValueError, match="bank's latents have 7"):
+    with pytest.raises(
+        ValueError, match="latents of width 10 against the bank's constraints of width 7"
+    ):
         wrong_size.observation_spec  # noqa: B018
 
 

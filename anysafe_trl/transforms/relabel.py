@@ -110,21 +110,28 @@ class ConstraintRelabel(Transform):
                 f"ConstraintRelabel: no {self.latent_key!r} to compute margins of; the data has "
                 f"{sorted(map(str, tensordict.keys(True, True)))}. Set latent_key."
             )
-        if latent.shape[-1] != self.bank.shape[-1]:
+        margin = self._margin(latent, constraint)
+        tensordict.set(self.constraint_latent_key, constraint)
+        tensordict.set(self.constraint_key, self.condition(constraint))
+        tensordict.set(self.margin_key, margin)
+
+    def _margin(self, latent: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
+        """The margin module's output, checked to be ``[..., 1]``; errors name both widths."""
+        try:
+            margin = self.margin(latent, constraint)
+        except RuntimeError as err:
             raise ValueError(
-                f"ConstraintRelabel: {self.latent_key!r} has {latent.shape[-1]} entries but the "
-                f"bank's latents have {self.bank.shape[-1]}."
-            )
-        margin = self.margin(latent, constraint)
+                f"ConstraintRelabel: the margin module fails on latents of width "
+                f"{latent.shape[-1]} against the bank's constraints of width "
+                f"{constraint.shape[-1]}: {err}"
+            ) from err
         if not isinstance(margin, torch.Tensor) or margin.shape != (*latent.shape[:-1], 1):
             raise ValueError(
                 f"ConstraintRelabel: the margin module must return [..., 1] margins, shape "
                 f"{(*latent.shape[:-1], 1)} here, got "
                 f"{tuple(margin.shape) if isinstance(margin, torch.Tensor) else type(margin)}."
             )
-        tensordict.set(self.constraint_latent_key, constraint)
-        tensordict.set(self.constraint_key, self.condition(constraint))
-        tensordict.set(self.margin_key, margin)
+        return margin
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
@@ -156,7 +163,8 @@ class ConstraintRelabel(Transform):
 
         Raises:
             KeyError: the env does not observe ``latent_key``.
-            ValueError: its latent and the bank's differ in size.
+            ValueError: the margin module does not map the env's latent and a bank entry to
+                one margin (for example a latent and a bank of different widths).
         """
         shape, device = observation_spec.shape, observation_spec.device
         latent_dim = self.bank.shape[-1]
@@ -166,12 +174,10 @@ class ConstraintRelabel(Transform):
                 f"{sorted(map(str, observation_spec.keys(True, True)))}). Set latent_key, or "
                 "add the transform that writes the latent first."
             )
-        env_dim = observation_spec[self.latent_key].shape[-1]
-        if env_dim != latent_dim:
-            raise ValueError(
-                f"ConstraintRelabel: the env's {self.latent_key!r} has {env_dim} entries but "
-                f"the bank's latents have {latent_dim}."
-            )
+        latent_spec = observation_spec[self.latent_key]
+        with torch.no_grad():  # one latent against one bank entry: the widths must agree
+            probe = latent_spec.zero().reshape(-1, latent_spec.shape[-1])[:1]
+            self._margin(probe.to(self.bank.device), self.bank[:1])
         condition_dim = self.condition(self.bank[:1]).shape[-1]
         observation_spec[self.constraint_latent_key] = Unbounded(
             (*shape, latent_dim), device=device
