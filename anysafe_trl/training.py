@@ -22,11 +22,35 @@ from anysafe_trl.checkpoints import (
 
 __all__ = [
     "ResumableTraining",
+    "load_finished_checkpoint",
     "random_state",
     "set_random_state",
     "state_fingerprint",
     "tensor_fingerprint",
 ]
+
+
+def load_finished_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:
+    """Read the checkpoint of a finished :class:`ResumableTraining` run.
+
+    Args:
+        path: the checkpoint file.
+        kind: the kind it must hold.
+
+    Raises:
+        CheckpointError: the file is missing, unreadable, of another kind, written by an older
+            version, or of a run that has not finished.
+    """
+    checkpoint = load_checkpoint(path, kind)
+    if "state" not in checkpoint or "complete" not in checkpoint:
+        raise CheckpointError(
+            f"Checkpoint {path} was written by an older version of anysafe_trl; retrain it."
+        )
+    if not checkpoint["complete"]:
+        raise CheckpointError(
+            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
+        )
+    return checkpoint
 
 
 def random_state() -> dict[str, Any]:

@@ -204,3 +204,24 @@ def test_an_interrupted_projector_run_resumes_to_the_same_weights(tmp_path, monk
     other_rows = synthetic_rows(count=300, seed=5)
     with pytest.raises(CheckpointError, match="rows"):
         train_projector(other_rows, config, tmp_path / "cut.pt", **LABELS, progress=False)
+
+
+def test_the_failure_classifier_checkpoints_and_reloads(tmp_path):
+    from anysafe_trl.modules import load_failure_classifier, train_failure_classifier
+
+    rows = synthetic_rows(count=400)
+    rows["failure"] = rows["state"][:, 0] > 0.5
+    trained = train_failure_classifier(
+        rows, tmp_path / "c.pt", steps=30, hidden=(16,), batch_size=64, progress=False
+    )
+    reloaded = load_failure_classifier(tmp_path / "c.pt")
+    torch.testing.assert_close(reloaded(rows["latent"]), trained(rows["latent"]))
+    margins = trained(rows["latent"]).squeeze(-1)
+    assert margins[rows["failure"]].mean() < margins[~rows["failure"]].mean()
+    with pytest.raises(CheckpointError, match="rows"):
+        train_failure_classifier(
+            rows.set("failure", ~rows["failure"]), tmp_path / "c.pt", steps=30, hidden=(16,),
+            batch_size=64, progress=False,
+        )  # fmt: skip
+    with pytest.raises(KeyError, match="failure"):
+        train_failure_classifier(rows.exclude("failure"))

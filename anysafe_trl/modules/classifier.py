@@ -12,8 +12,12 @@ from torch import nn
 from torchrl.modules import MLP
 from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
-from anysafe_trl.training import ResumableTraining, tensor_fingerprint
+from anysafe_trl.checkpoints import load_state_strict
+from anysafe_trl.training import (
+    ResumableTraining,
+    load_finished_checkpoint,
+    tensor_fingerprint,
+)
 
 __all__ = ["FailureClassifier", "load_failure_classifier", "train_failure_classifier"]
 
@@ -156,11 +160,7 @@ def load_failure_classifier(path: str | os.PathLike) -> FailureClassifier:
         CheckpointError: the file is missing, truncated, of another kind, partial, or does
             not fit.
     """
-    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
-    if not checkpoint["complete"]:
-        raise CheckpointError(
-            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
-        )
+    checkpoint = load_finished_checkpoint(path, CHECKPOINT_KIND)
     classifier = FailureClassifier(checkpoint["latent_dim"], checkpoint["hidden"])
     load_state_strict(classifier, checkpoint["state"]["model"], path)
     return classifier.eval()

@@ -12,9 +12,13 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.modules.projector import FailureProjector
-from anysafe_trl.training import ResumableTraining, tensor_fingerprint
+from anysafe_trl.training import (
+    ResumableTraining,
+    load_finished_checkpoint,
+    tensor_fingerprint,
+)
 
 if TYPE_CHECKING:
     from anysafe_trl.world_models import RSSMWorldModel
@@ -275,11 +279,7 @@ def load_projector(path: str | os.PathLike) -> FailureProjector:
         CheckpointError: the file is missing, truncated, of another kind, partial, or does
             not fit.
     """
-    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
-    if not checkpoint["complete"]:
-        raise CheckpointError(
-            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
-        )
+    checkpoint = load_finished_checkpoint(path, CHECKPOINT_KIND)
     config = ProjectorTrainingConfig(
         **{**checkpoint["config"], "hidden": tuple(checkpoint["config"]["hidden"])}
     )

@@ -138,6 +138,11 @@ class _ReachAvoidTarget:
         )
         return self
 
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The parent loss on a batch of transitions, once its keys are checked."""
+        self._check_inputs(tensordict)
+        return super().forward(tensordict)
+
     def _check_inputs(self, tensordict: TensorDictBase) -> None:
         margin = self.tensor_keys.reward
         next_margin = getattr(self._value_estimator, "next_margin", True)
@@ -218,11 +223,6 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
         """The critic module passed in; DDPG trains its weights in place."""
         return self.value_network
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The DDPG losses on a batch of transitions, with the reach-avoid target."""
-        self._check_inputs(tensordict)
-        return super().forward(tensordict)
-
 
 class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
     """:class:`~torchrl.objectives.TD3Loss` whose critics learn the safety value.
@@ -283,11 +283,6 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
 
     def _reach_avoid_value_network(self) -> None:
         return None  # TD3 computes the next value itself and hands it to the estimator.
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The TD3 losses on a batch of transitions, with the reach-avoid target."""
-        self._check_inputs(tensordict)
-        return super().forward(tensordict)
 
     @torch.no_grad()
     def trained_critic(self) -> TensorDictModuleBase:

@@ -19,14 +19,14 @@ from torchrl.modules import AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.checkpoints import CheckpointError, load_state_strict
 from anysafe_trl.modules.conditioned import make_constraint_actor, make_constraint_critic
 from anysafe_trl.objectives.reach_avoid import (
     DiscountSchedule,
     ReachAvoidDDPGLoss,
     ReachAvoidTD3Loss,
 )
-from anysafe_trl.training import ResumableTraining, state_fingerprint
+from anysafe_trl.training import ResumableTraining, load_finished_checkpoint, state_fingerprint
 
 __all__ = [
     "ReachAvoidTrainingConfig",
@@ -474,11 +474,7 @@ def load_safety_networks(
             weights do not fit the networks; or the run used networks of your own and
             ``actor``/``critic`` are not given.
     """
-    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
-    if not checkpoint["complete"]:
-        raise CheckpointError(
-            f"{path} is a partial run ({checkpoint['step']} updates); finish training first."
-        )
+    checkpoint = load_finished_checkpoint(path, CHECKPOINT_KIND)
     if actor is None or critic is None:
         if checkpoint["dims"] is None:
             raise CheckpointError(

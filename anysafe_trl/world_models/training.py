@@ -9,9 +9,9 @@ from typing import TYPE_CHECKING
 import torch
 from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, load_state_strict
+from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.recording import RerunLogger
-from anysafe_trl.training import ResumableTraining
+from anysafe_trl.training import ResumableTraining, load_finished_checkpoint
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
 from anysafe_trl.world_models.rssm import RSSMConfig, RSSMWorldModel
 
@@ -178,11 +178,7 @@ def load_world_model(
         CheckpointError: the file is missing, truncated, of another kind, incomplete, or its
             weights do not fit the model its configuration describes.
     """
-    checkpoint = load_checkpoint(path, CHECKPOINT_KIND)
-    if not checkpoint["complete"]:
-        raise CheckpointError(
-            f"{path} is a partial run (step {checkpoint['step']}); finish training first."
-        )
+    checkpoint = load_finished_checkpoint(path, CHECKPOINT_KIND)
     model = RSSMWorldModel(RSSMConfig(**checkpoint["model_config"]))
     load_state_strict(model, checkpoint["state"]["model"], path)
     return model.to(device).eval()

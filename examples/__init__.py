@@ -1,0 +1,1 @@
+"""Examples: the library used from a TorchRL user's own scripts."""

@@ -1,0 +1,57 @@
+"""examples/pendulum_filter.py: its ground truth is the env's physics, and both paths run."""
+
+import math
+
+import pytest
+import torch
+
+pytest.importorskip("gymnasium")
+from examples import pendulum_filter as example  # noqa: E402
+
+
+def test_the_savable_check_steps_exactly_like_gymnasiums_pendulum():
+    env = example.pendulum_env(4, seed=0)
+    start = env.reset()
+    angle = torch.atan2(start["latent"][:, 1], start["latent"][:, 0])
+    velocity = start["latent"][:, 2]
+    action = torch.tensor([[1.0], [-1.0], [0.5], [0.0]])
+    after = env.step(start.set("action", action))["next", "latent"]
+    angle, velocity = example.pendulum_step(angle, velocity, 2.0 * action.squeeze(-1))
+    torch.testing.assert_close(after[:, 0], angle.cos(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(after[:, 1], angle.sin(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(after[:, 2], velocity, atol=1e-5, rtol=0)
+
+
+def test_savable_starts_are_outside_the_arc_and_can_stay_out():
+    hanging, upright = torch.tensor([math.pi, math.pi]), torch.zeros(2)
+    # Hanging at rest with the arc at the top: savable. Starting inside the arc: not.
+    found = example.savable(torch.cat((hanging[:1], upright[:1])), torch.zeros(2), upright)
+    assert found.tolist() == [True, False]
+    # The margin's threshold is the margin at the arc's edge.
+    edge = torch.tensor([[math.cos(example.RADIUS), math.sin(example.RADIUS), 0.0]])
+    at_edge = example.MARGIN(edge, torch.tensor([[1.0, 0.0, 0.0]])).item()
+    assert math.isclose(at_edge, example.DELTA, rel_tol=1e-5)
+
+
+def test_both_training_paths_run_and_the_unfiltered_swing_up_violates(tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        results = example.main(
+            [
+                "--updates", "64", "--gammas", "0.99", "--switch-margins", "0.0",
+                "--own-loop", "--eval-envs", "24", "--out", str(tmp_path),
+            ]
+        )  # fmt: skip
+    finally:
+        torch.set_num_threads(threads)
+    assert set(results) == {
+        "unfiltered",
+        "ddpg gamma 0.99, switch margin 0.0",
+        "own TD3 loop gamma 0.99, switch margin 0.0",
+    }
+    assert results["unfiltered"]["savable_starts"] > 0
+    assert results["unfiltered"]["violations"] == 1.0  # the swing-up sweeps every angle
+    for values in results.values():
+        assert 0.0 <= values["violations"] <= 1.0 and 0.0 <= values["steps_filtered"] <= 1.0
+    assert (tmp_path / "ddpg-gamma0.99.pt").is_file()
