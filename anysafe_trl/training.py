@@ -136,7 +136,10 @@ class ResumableTraining:
 
     A checkpoint holds ``"state"`` (the objects' state dicts), ``"random_state"``, ``"step"``,
     ``"complete"`` and ``"fingerprint"``, plus the trainer's ``static`` entries (what a loader
-    needs to rebuild the objects) and the values given to :meth:`advance`.
+    needs to rebuild the objects) and the values given to :meth:`advance`. Because seeding comes
+    first, what is only known once the seeded objects exist (a network's structure) may be added
+    to the ``fingerprint``, ``fingerprint_defaults`` and ``static`` attributes up to
+    :meth:`resume`.
 
     Args:
         output: checkpoint file (``None``: no checkpoints, no resume).

@@ -13,8 +13,8 @@ from which at least one simple strategy (hold a constant torque, or brake) stays
 for the whole horizon, checked on an exact copy of the pendulum's dynamics. Run it from the
 repository root::
 
-    python -m examples.pendulum_filter                  # discounts 0.9 and 0.99, DDPG
-    python -m examples.pendulum_filter --own-loop       # also the hand-written TD3 loop
+    python -m examples.pendulum_filter                      # discounts 0.9 and 0.99, DDPG
+    python -m examples.pendulum_filter --algorithms ddpg td3 --own-loop
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def config_for(
         batch_size=256,
         frames_per_batch=512,
         updates_per_batch=64,
-        random_frames=2048,
+        random_frames=8192,
         hidden=(128, 128),
         constraint_embed=32,
         actor_lr=1e-3,
@@ -229,26 +229,28 @@ def evaluate(
 def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     """Train and evaluate each setting; print one line per setting and return the results."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--updates", type=int, default=4000)
+    parser.add_argument("--updates", type=int, default=20_000)
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.9, 0.99])
     parser.add_argument("--switch-margins", type=float, nargs="+", default=[0.0, 0.05])
-    parser.add_argument("--algorithm", choices=["ddpg", "td3"], default="ddpg")
+    parser.add_argument("--algorithms", nargs="+", choices=["ddpg", "td3"], default=["ddpg"])
     parser.add_argument("--own-loop", action="store_true", help="also the hand-written TD3 loop")
     parser.add_argument("--eval-envs", type=int, default=200)
     parser.add_argument("--out", type=Path, default=Path("runs/pendulum"))
     args = parser.parse_args(argv)
     results = {"unfiltered": evaluate(None, args.eval_envs)}
     trained = {}
-    for gamma in args.gammas:
-        start = time.perf_counter()
-        trained[f"{args.algorithm} gamma {gamma}"] = train_reach_avoid(
-            training_env(16, seed=0),
-            config_for(gamma, args.updates, args.algorithm),
-            args.out / f"{args.algorithm}-gamma{gamma}.pt",
-            replay_transform=ConstraintRelabel(angle_bank(1024, seed=2), MARGIN, seed=1),
-            progress=False,
-        )
-        print(f"trained {args.algorithm} gamma {gamma} in {time.perf_counter() - start:.0f} s")
+    for algorithm in args.algorithms:
+        for gamma in args.gammas:
+            name = f"{algorithm} gamma {gamma}"
+            start = time.perf_counter()
+            trained[name] = train_reach_avoid(
+                training_env(16, seed=0),
+                config_for(gamma, args.updates, algorithm),
+                args.out / f"{algorithm}-gamma{gamma}.pt",
+                replay_transform=ConstraintRelabel(angle_bank(1024, seed=2), MARGIN, seed=1),
+                progress=False,
+            )
+            print(f"trained {name} in {time.perf_counter() - start:.0f} s")
     if args.own_loop:
         trained["own TD3 loop gamma 0.99"] = own_td3_loop(args.updates)
     for name, networks in trained.items():

@@ -238,10 +238,11 @@ def train_projector(
         total_steps=config.steps,
         seed=config.seed,
         fingerprint={
-            "config": {k: v for k, v in asdict(config).items() if k != "steps"},
+            "config": _run_settings(config),
             "rows": tensor_fingerprint(latents, labels, row_weights),
             "similarity": getattr(similarity, "__qualname__", repr(similarity)),
         },
+        fingerprint_defaults={"config": _run_settings(ProjectorTrainingConfig())},
         static={"config": asdict(config), "latent_dim": latents.shape[-1]},
         checkpoint_every=checkpoint_every,
         log_every=max(1, min(100, config.steps)),
@@ -267,6 +268,11 @@ def train_projector(
             if run.log_due:
                 run.log({"projector/loss": loss.item()}, loss=f"{loss.item():.4f}")
     return projector.eval()
+
+
+def _run_settings(config: ProjectorTrainingConfig) -> dict:
+    """The settings that decide the weights (all but the number of steps)."""
+    return {k: v for k, v in asdict(config).items() if k != "steps"}
 
 
 def load_projector(path: str | os.PathLike) -> FailureProjector:

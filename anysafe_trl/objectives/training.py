@@ -332,13 +332,14 @@ def train_reach_avoid(
         actor, critic = _build_networks(dims)
     device = env.device if env.device is not None else torch.device("cpu")
     actor, critic = actor.to(device), critic.to(device)
-    run.fingerprint = {
+    run.fingerprint = {  # known once the networks exist, which the seeding precedes
         "settings": _run_settings(config),
         "networks": {"actor": _structure(actor), "critic": _structure(critic)},
         "dims": None if user_networks else dims,
         "margin_key": margin_key,
         "inputs": state_fingerprint(env, replay_transform),
     }
+    run.fingerprint_defaults = {"settings": _run_settings(ReachAvoidTrainingConfig())}
     run.static = {"metadata": metadata or {}, "dims": None if user_networks else dims}
     loss = _make_loss(actor, critic, config, margin_key, env.action_spec_unbatched)
     target_updater = SoftUpdate(loss, tau=config.tau)
