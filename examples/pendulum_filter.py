@@ -13,8 +13,8 @@ from which at least one simple strategy (hold a constant torque, or brake) stays
 for the whole horizon, checked on an exact copy of the pendulum's dynamics. Run it from the
 repository root::
 
-    python -m examples.pendulum_filter                      # discounts 0.9 and 0.99, DDPG
-    python -m examples.pendulum_filter --algorithms ddpg td3 --own-loop
+    python -m examples.pendulum_filter             # DDPG and TD3, discounts 0.9 and 0.99
+    python -m examples.pendulum_filter --own-loop  # also the hand-written TD3 loop
 """
 
 from __future__ import annotations
@@ -231,8 +231,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--updates", type=int, default=20_000)
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.9, 0.99])
-    parser.add_argument("--switch-margins", type=float, nargs="+", default=[0.0, 0.05])
-    parser.add_argument("--algorithms", nargs="+", choices=["ddpg", "td3"], default=["ddpg"])
+    parser.add_argument(
+        "--switch-margins", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.3]
+    )
+    parser.add_argument("--algorithms", nargs="+", choices=["ddpg", "td3"], default=["ddpg", "td3"])
     parser.add_argument("--own-loop", action="store_true", help="also the hand-written TD3 loop")
     parser.add_argument("--eval-envs", type=int, default=200)
     parser.add_argument("--out", type=Path, default=Path("runs/pendulum"))
