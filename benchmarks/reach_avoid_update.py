@@ -17,7 +17,7 @@ import time
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
 from anysafe_trl.envs import LatentImaginationEnv
@@ -105,8 +105,11 @@ def collection_rate(frames: int) -> float:
     starts = model.initial_state(torch.Size([4096])).apply(torch.randn_like)
     bank = torch.randn(4096, model.latent_dim)
     env = TransformedEnv(
-        LatentImaginationEnv(model, starts, num_envs=256, max_steps=16, seed=0),
-        ConstraintRelabel(bank, CosineMargin(FailureProjector(model.latent_dim)), seed=0),
+        LatentImaginationEnv(model, starts, num_envs=256, seed=0),
+        Compose(
+            StepCounter(max_steps=16),
+            ConstraintRelabel(bank, CosineMargin(FailureProjector(model.latent_dim)), seed=0),
+        ),
     )
     actor = make_constraint_actor(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
     collector = Collector(

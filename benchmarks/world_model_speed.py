@@ -12,6 +12,7 @@ import time
 
 import torch
 from tensordict import TensorDict
+from torchrl.envs import StepCounter, TransformedEnv
 
 from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.world_models import RSSMWorldModel, RSSMWorldModelLoss
@@ -48,7 +49,9 @@ def imagined_steps_per_second(model: RSSMWorldModel, num_envs: int, horizon: int
     bank["state"].normal_()
     sizes = [num_envs] if batched else [1] * num_envs
     envs = [
-        LatentImaginationEnv(model, bank, num_envs=size, max_steps=horizon, seed=i)
+        TransformedEnv(
+            LatentImaginationEnv(model, bank, num_envs=size, seed=i), StepCounter(max_steps=horizon)
+        )
         for i, size in enumerate(sizes)
     ]
     for env in envs:

@@ -143,7 +143,7 @@ def test_calibration_result_round_trip_and_threshold_transform_on_env_and_buffer
     )
     starts = model.initial_state(torch.Size([10])).apply(torch.randn_like)
     bank = torch.randn(20, 10)
-    env = TransformedEnv(LatentImaginationEnv(model, starts, num_envs=3, max_steps=4, seed=0))
+    env = TransformedEnv(LatentImaginationEnv(model, starts, num_envs=3, seed=0))
     env.append_transform(ConstraintRelabel(bank, CosineMargin(torch.nn.Identity()), seed=0))
     env.append_transform(ThresholdTransform(result))
     check_env_specs(env)

@@ -40,6 +40,7 @@ def test_both_training_paths_run_and_the_unfiltered_swing_up_violates(tmp_path):
         results = example.main(
             [
                 "--updates", "64", "--gammas", "0.99", "--switch-margins", "0.0",
+                "--algorithms", "ddpg", "td3",
                 "--own-loop", "--eval-envs", "24", "--out", str(tmp_path),
             ]
         )  # fmt: skip
@@ -48,10 +49,11 @@ def test_both_training_paths_run_and_the_unfiltered_swing_up_violates(tmp_path):
     assert set(results) == {
         "unfiltered",
         "ddpg gamma 0.99, switch margin 0.0",
+        "td3 gamma 0.99, switch margin 0.0",
         "own TD3 loop gamma 0.99, switch margin 0.0",
     }
     assert results["unfiltered"]["savable_starts"] > 0
     assert results["unfiltered"]["violations"] == 1.0  # the swing-up sweeps every angle
     for values in results.values():
         assert 0.0 <= values["violations"] <= 1.0 and 0.0 <= values["steps_filtered"] <= 1.0
-    assert (tmp_path / "ddpg-gamma0.99.pt").is_file()
+    assert (tmp_path / "ddpg-gamma0.99.pt").is_file() and (tmp_path / "td3-gamma0.99.pt").is_file()

@@ -152,7 +152,7 @@ def test_constraint_conditioned_actor_and_critic_train_on_relabelled_imagination
     )
     starts = model.initial_state(torch.Size([20])).apply(torch.randn_like)
     env = TransformedEnv(
-        LatentImaginationEnv(model, starts, num_envs=8, max_steps=4, seed=0),
+        LatentImaginationEnv(model, starts, num_envs=8, seed=0),
         ConstraintRelabel(torch.randn(30, 10), CosineMargin(torch.nn.Identity()), seed=0),
     )
     actor = make_constraint_actor(10, 10, 1, hidden=(16, 16), constraint_embed=8)

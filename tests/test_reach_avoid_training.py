@@ -3,7 +3,7 @@ import dataclasses
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
-from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs.transforms import Compose, StepCounter, Transform
 from torchrl.record.loggers import CSVLogger
 
 from anysafe_trl.checkpoints import CheckpointError
@@ -43,7 +43,8 @@ def imagination_env(margin=None, seed=0):
         torch.randn(30, 10), margin or CosineMargin(torch.nn.Identity()), seed=0
     )
     return TransformedEnv(
-        LatentImaginationEnv(model, starts, num_envs=8, max_steps=4, seed=0), relabel
+        LatentImaginationEnv(model, starts, num_envs=8, seed=0),
+        Compose(StepCounter(max_steps=4), relabel),
     )
 
 
@@ -176,7 +177,7 @@ def test_a_changed_margin_or_bank_is_refused_not_reused(tmp_path):
     with pytest.raises(CheckpointError, match="inputs"):
         train_reach_avoid(imagination_env(ScaledMargin(0.5)), CONFIG, path, progress=False)
     other_bank = imagination_env(ScaledMargin(1.0))
-    other_bank.transform.bank.add_(0.01)
+    other_bank.transform[-1].bank.add_(0.01)
     with pytest.raises(CheckpointError, match="inputs"):
         train_reach_avoid(other_bank, CONFIG, path, progress=False)
     relabel = ConstraintRelabel(torch.randn(5, 10), CosineMargin(torch.nn.Identity()), seed=0)

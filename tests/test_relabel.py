@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.envs import LatentImaginationEnv
@@ -25,8 +25,9 @@ def parts():
 
 def make_env(parts, **kwargs):
     model, starts, bank = parts
-    env = LatentImaginationEnv(model, starts, num_envs=4, max_steps=3, seed=0)
-    return TransformedEnv(env, ConstraintRelabel(bank, MARGIN, seed=1, **kwargs))
+    env = LatentImaginationEnv(model, starts, num_envs=4, seed=0)
+    relabel = ConstraintRelabel(bank, MARGIN, seed=1, **kwargs)
+    return TransformedEnv(env, Compose(StepCounter(max_steps=3), relabel))
 
 
 def test_env_margins_follow_the_latent_and_the_constraint_of_each_episode(parts):
@@ -97,7 +98,7 @@ def test_bad_banks_raise():
 
 def test_a_missing_latent_key_or_a_wrong_size_is_named_at_construction(parts):
     model, starts, bank = parts
-    base = LatentImaginationEnv(model, starts, num_envs=4, max_steps=3, seed=0)
+    base = LatentImaginationEnv(model, starts, num_envs=4, seed=0)
     wrong_key = TransformedEnv(base, ConstraintRelabel(bank, MARGIN, latent_key="obs"))
     with pytest.raises(KeyError, match="no 'obs' observation"):
         wrong_key.observation_spec  # noqa: B018 (the specs are built when first read)

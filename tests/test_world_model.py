@@ -3,6 +3,7 @@ import dataclasses
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
@@ -345,9 +346,11 @@ def test_bad_inputs_raise_clear_errors(model, window):
 
 def test_imagination_env_specs_rollout_and_given_starts(model, window):
     bank = model.observe(window, sample=False).reshape(-1)
-    env = LatentImaginationEnv(model, bank, num_envs=5, max_steps=4, sample=False, seed=0)
+    env = LatentImaginationEnv(model, bank, num_envs=5, sample=False, seed=0)
     check_env_specs(env)
-    rollout = env.rollout(10)
+    assert env.rollout(10).batch_size == (5, 10)  # never ends on its own
+    horizon = TransformedEnv(env, StepCounter(max_steps=4))
+    rollout = horizon.rollout(10)
     assert rollout.batch_size == (5, 4)
     assert rollout["next", "truncated"][:, -1].all() and not rollout["next", "terminated"].any()
     starts = bank[:5]
@@ -372,12 +375,12 @@ def test_imagination_env_rejects_bad_banks_and_starts(model):
 
 
 def test_imagination_env_with_a_multidimensional_action_and_a_transform_added_output():
-    from torchrl.envs import TransformedEnv, UnaryTransform
+    from torchrl.envs import UnaryTransform
 
     model = RSSMWorldModel(dataclasses.replace(SMALL, action_dim=3))
     bank = model.initial_state(torch.Size([8]))
     bank["state"].normal_()
-    env = LatentImaginationEnv(model, bank, num_envs=4, max_steps=5, seed=1)
+    env = LatentImaginationEnv(model, bank, num_envs=4, seed=1)
     assert env.action_spec.shape == (4, 3)
     margin = UnaryTransform(
         ["latent"], ["margin"], fn=lambda latent: latent.norm(dim=-1, keepdim=True)

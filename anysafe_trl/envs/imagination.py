@@ -20,27 +20,30 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     posterior latents of a dataset
     (:meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes`), or takes the given
     ones with ``reset(td, set_state=True)``. ``step`` applies the prior dynamics. Episodes
-    are truncated after ``max_steps`` steps and never terminate: what makes a state a failure
-    is written by transforms (for example a margin), not by this env.
+    never end on their own: the imagination horizon is torchrl's
+    :class:`~torchrl.envs.transforms.StepCounter` (``StepCounter(max_steps)`` truncates them),
+    and what makes a state a failure is written by transforms (for example a margin), not by
+    this env.
 
-    Observations: ``"latent"`` (the feature downstream modules read), ``"state"``,
-    ``"belief"`` and ``"step_count"``. The action is bounded in ``[-1, 1]^action_dim``.
+    Observations: ``"latent"`` (the feature downstream modules read), ``"state"`` and
+    ``"belief"``. The action is bounded in ``[-1, 1]^action_dim``.
 
     Args:
         world_model: the world model; it is used without gradients and left unchanged.
         start_latents: bank of start latents with ``"state"`` and ``"belief"`` entries.
         num_envs: imagined rollouts in the batch.
-        max_steps: imagination horizon.
         sample: sample stochastic states during imagination; ``False`` follows prior means.
         seed: seed of the start draws.
 
     Examples:
         >>> import torch
+        >>> from torchrl.envs import StepCounter, TransformedEnv
         >>> from torchrl.envs.utils import check_env_specs
         >>> from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
         >>> model = RSSMWorldModel(RSSMConfig(stoch_dim=4, deter_dim=8, hidden_dim=16, channels=4))
         >>> bank = model.initial_state(torch.Size([10]))
-        >>> env = LatentImaginationEnv(model, bank, num_envs=6, max_steps=16, seed=0)
+        >>> env = TransformedEnv(LatentImaginationEnv(model, bank, num_envs=6, seed=0),
+        ...                      StepCounter(max_steps=16))
         >>> check_env_specs(env)
         >>> env.rollout(20)["next", "latent"].shape  # stops at the 16-step horizon
         torch.Size([6, 16, 12])
@@ -54,17 +57,12 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         start_latents: TensorDictBase,
         *,
         num_envs: int = 256,
-        max_steps: int = 16,
         sample: bool = True,
         seed: int | None = None,
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(
                 f"LatentImaginationEnv: num_envs must be an int >= 1, got {num_envs!r}."
-            )
-        if not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(
-                f"LatentImaginationEnv: max_steps must be an int >= 1, got {max_steps!r}."
             )
         config = world_model.config
         for key, size in (("state", config.stoch_dim), ("belief", config.deter_dim)):
@@ -85,12 +83,10 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         self.start_latents = TensorDictParams(
             start_latents.select("state", "belief").to(device).to_tensordict(), no_convert=True
         )
-        self.max_steps = max_steps
         shape = self.batch_size
         latents = Composite(
             state=Unbounded((*shape, config.stoch_dim), device=device),
             belief=Unbounded((*shape, config.deter_dim), device=device),
-            step_count=Bounded(0, max_steps, (*shape, 1), dtype=torch.int64, device=device),
             shape=shape,
             device=device,
         )
@@ -102,7 +98,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         self.reward_spec = Composite(shape=shape, device=device)
         flag = Categorical(2, (*shape, 1), dtype=torch.bool, device=device)
         self.full_done_spec = Composite(
-            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=shape, device=device
+            done=flag, terminated=flag.clone(), shape=shape, device=device
         )
         self._generator = torch.Generator(device=device)
         self.set_seed(
@@ -130,10 +126,8 @@ class LatentImaginationEnv(ModelBasedEnvBase):
             state=start["state"],
             belief=start["belief"],
             latent=torch.cat((start["state"], start["belief"]), -1),
-            step_count=torch.zeros((*self.batch_size, 1), dtype=torch.int64, device=self.device),
             done=flag,
             terminated=flag.clone(),
-            truncated=flag.clone(),
             batch_size=self.batch_size,
             device=self.device,
         )
@@ -164,12 +158,5 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     @torch.no_grad()
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super()._step(tensordict)
-        step_count = tensordict["step_count"] + 1
-        truncated = step_count >= self.max_steps
-        out.update(
-            step_count=step_count,
-            truncated=truncated,
-            terminated=torch.zeros_like(truncated),
-            done=truncated.clone(),
-        )
-        return out
+        never = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        return out.update(terminated=never, done=never.clone())

@@ -51,7 +51,7 @@ class ConstraintRelabel(Transform):
         >>> bank = model.initial_state(torch.Size([10])).apply(torch.randn_like)
         >>> latents = torch.cat((bank["state"], bank["belief"]), -1)
         >>> env = TransformedEnv(
-        ...     LatentImaginationEnv(model, bank, num_envs=3, max_steps=4, seed=0),
+        ...     LatentImaginationEnv(model, bank, num_envs=3, seed=0),
         ...     ConstraintRelabel(latents, CosineMargin(torch.nn.Identity()), seed=0))
         >>> check_env_specs(env)
         >>> rollout = env.rollout(4)

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.transforms import Compose, UnaryTransform
+from torchrl.envs.transforms import Compose, StepCounter, UnaryTransform
 
 from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, LatentImaginationEnv
 from anysafe_trl.modules import CosineMargin, NearestPrototype, kmeans_prototypes
@@ -194,11 +194,9 @@ def training_env(
         base: EnvBase = DubinsCarEnv(num_envs, from_pixels=False, seed=seed, **asdict(env_params))
         return TransformedEnv(base, Compose(state_features_transform(), relabel))
     base = LatentImaginationEnv(
-        world_model, start_latents, num_envs=num_envs, max_steps=horizon, sample=sample, seed=seed
+        world_model, start_latents, num_envs=num_envs, sample=sample, seed=seed
     )
-    transforms = (
-        [relabel]
-        if parts.latent_map is None
-        else [project_latent_transform(parts.latent_map), relabel]
-    )
+    transforms = [StepCounter(max_steps=horizon), relabel]
+    if parts.latent_map is not None:
+        transforms.insert(1, project_latent_transform(parts.latent_map))
     return TransformedEnv(base, Compose(*transforms))

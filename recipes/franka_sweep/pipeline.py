@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, StepCounter, TransformedEnv
 from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
@@ -415,11 +415,13 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
                 model,
                 starts,
                 num_envs=config.filter.imagined_envs,
-                max_steps=config.filter.horizon,
                 sample=False,
                 seed=config.filter.training.seed,
             ),
-            ConstraintRelabel(constraints, margin, seed=config.filter.training.seed),
+            Compose(
+                StepCounter(max_steps=config.filter.horizon),
+                ConstraintRelabel(constraints, margin, seed=config.filter.training.seed),
+            ),
         )
         start = time.perf_counter()
         record_inputs(filter_path(config, name), inputs, settings)
