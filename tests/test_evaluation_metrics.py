@@ -101,6 +101,24 @@ def test_rollout_check_finds_when_a_car_enters_its_disk():
     assert result["steps"].tolist() == [40, 40, 11]
 
 
+def test_a_car_whose_state_turns_nan_counts_as_failed():
+    env = DubinsCarEnv(num_envs=2, from_pixels=False)
+    starts = torch.tensor([[-1.0, 0.6, 0.0], [-1.0, 0.6, 0.0]])
+
+    def nan_for_the_first_car_at_step_three(td):
+        action = torch.zeros(*td.batch_size, 1)
+        if (td["step_count"] >= 3).all():
+            action[0] = float("nan")
+        return td.set("action", action)
+
+    result = check_rollouts(
+        env, nan_for_the_first_car_at_step_three, starts, torch.zeros(2, 2), eps=0.5, max_steps=10
+    )
+    assert result["failed"].tolist() == [True, False]
+    assert result["failure_step"][0].item() == 4  # the first state that is NaN
+    assert result["min_distance"][0].item() == 0.0 and result["min_distance"][1].item() > 0.5
+
+
 def test_states_after_leaving_the_arena_are_ignored():
     # Leaves the arena at x > 1.5; an auto-reset car might land anywhere afterwards.
     env = DubinsCarEnv(num_envs=1, from_pixels=False, seed=0)

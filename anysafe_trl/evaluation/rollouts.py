@@ -24,8 +24,9 @@ def check_rollouts(
     """Roll a policy out in the true env from given starts and check each car against its disk.
 
     The check is in discrete time, on the states the env visits: a car fails if at some step
-    ``|xy - centre| <= eps``. An episode ends when the car leaves the arena or at the step limit;
-    what happens after is ignored.
+    ``|xy - centre| <= eps``. A state that is NaN or infinite (a policy that output NaN) counts
+    as a failure at distance 0: nothing unknown is scored safe. An episode ends when the car
+    leaves the arena or at the step limit; what happens after is ignored.
 
     Args:
         env: the environment; its batch size is the number of rollouts.
@@ -70,9 +71,10 @@ def check_rollouts(
     )
     done = rollout["next", "done"].squeeze(-1)
     in_episode = (done.cumsum(-1) - done.int()) == 0  # transitions before the first done
-    positions = torch.cat((initial["state"][..., None, :2], rollout["next", "state"][..., :2]), -2)
+    states = torch.cat((initial["state"][..., None, :], rollout["next", "state"]), -2)
     visited = torch.cat((torch.ones_like(in_episode[..., :1]), in_episode), -1)
-    distance = (positions - centres.to(positions.device)[..., None, :]).norm(dim=-1)
+    distance = (states[..., :2] - centres.to(states.device)[..., None, :]).norm(dim=-1)
+    distance = distance.masked_fill(~torch.isfinite(states).all(-1), 0.0)  # unknown: failed
     distance = distance.masked_fill(~visited, float("inf"))
     inside = distance <= eps
     failed = inside.any(-1)
