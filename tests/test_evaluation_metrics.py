@@ -137,11 +137,13 @@ def test_states_after_leaving_the_arena_are_ignored():
 def test_rollout_metrics():
     results = TensorDict(
         failed=torch.tensor([False, False, True, False]),
+        left_arena=torch.tensor([False, True, False, False]),
         min_distance=torch.tensor([0.6, 0.7, 0.1, 0.8]),
         batch_size=[4],
     )
     metrics = rollout_metrics(results)
     assert metrics["safe_rate"] == 0.75 and metrics["mean_min_distance"] == pytest.approx(0.55)
+    assert metrics["left_arena"] == 0.25
     with pytest.raises(ValueError, match="no rollouts"):
         rollout_metrics(results[:0])
 
@@ -189,3 +191,47 @@ def test_selectivity_without_interventions_or_far_steps_and_bad_input():
         intervention_selectivity(torch.zeros(1, 3), near, far=0.05)
     with pytest.raises(ValueError, match="progress"):
         kept_displacement(torch.ones(2), torch.tensor([0.1, 0.0]))
+
+
+def test_rescue_rate_and_left_arena_share_on_hand_made_rollouts():
+    from tensordict import TensorDict
+
+    from anysafe_trl.evaluation import rescue_rate
+
+    alone = TensorDict(
+        failed=torch.tensor([True, True, True, False]),
+        left_arena=torch.tensor([False, False, False, True]),
+        min_distance=torch.tensor([0.1, 0.2, 0.3, 1.0]),
+        batch_size=[4],
+    )
+    shielded = TensorDict(
+        failed=torch.tensor([False, True, False, False]),
+        left_arena=torch.tensor([True, False, False, False]),
+        min_distance=torch.tensor([0.6, 0.2, 0.7, 1.0]),
+        batch_size=[4],
+    )
+    # Two of the three starts the task policy fails are kept safe; the fourth does not count.
+    assert rescue_rate(shielded, alone) == pytest.approx(2 / 3)
+    assert rescue_rate(shielded, shielded.set("failed", torch.zeros(4, dtype=torch.bool))) is None
+    with pytest.raises(ValueError, match="same starts"):
+        rescue_rate(shielded[:3], alone)
+    # A car that fails and then leaves the arena counts as failed, not as having left.
+    both = alone.clone().set("left_arena", torch.tensor([True, False, False, True]))
+    assert rollout_metrics(both)["left_arena"] == 0.25
+    assert rollout_metrics(shielded)["left_arena"] == 0.25
+
+
+def test_constant_turn_policies_are_the_protocols_free_references():
+    from anysafe_trl.evaluation import ConstantTurnPolicy
+
+    env = DubinsCarEnv(num_envs=2, from_pixels=False)
+    starts = torch.tensor([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    result = check_rollouts(env, ConstantTurnPolicy(0.0), starts, torch.zeros(2, 2), eps=0.5)
+    assert result["failed"].all()  # straight at the disk
+    on_a_circle = torch.tensor([[0.0, -0.8, 0.0], [0.0, -0.8, 0.0]])  # radius 0.8 around 0
+    circling = check_rollouts(
+        env, ConstantTurnPolicy(1.0), on_a_circle, torch.tensor([[1.2, 1.2], [1.2, 1.2]]), eps=0.3
+    )
+    assert not circling["failed"].any() and not circling["left_arena"].any()
+    with pytest.raises(ValueError, match="turn"):
+        ConstantTurnPolicy(2.0)

@@ -91,8 +91,14 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
     anysafe = metrics["variants"]["anysafe"]
     assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
     assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]
+    assert sorted(metrics["references"]) == ["hard_left", "straight"]
+    for values in (anysafe, metrics["no_filter"], *metrics["references"].values()):
+        assert 0 <= values["left_arena"] <= values["safe_rate"]  # leaving counts only if safe
+    rescue = anysafe["rescue_rate"]
+    assert rescue is None or 0 <= rescue <= 1
     report = (tmp_path / "report.md").read_text()
     assert "AnySafe (Z x Z) (paper) | 0.082" in report and "Table III" in report
+    assert "What the protocol gives for free" in report and "| straight (no filter) |" in report
     for name in metrics["figures"]:
         assert name in report
         with Image.open(tmp_path / name) as image:

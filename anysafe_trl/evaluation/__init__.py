@@ -10,13 +10,19 @@ from anysafe_trl.evaluation.metrics import (
     SafetyConfusion,
     intervention_selectivity,
     kept_displacement,
+    rescue_rate,
     rollout_metrics,
 )
 from anysafe_trl.evaluation.plots import heading_slice_states, plot_heading_slices
-from anysafe_trl.evaluation.protocol import PursuitPolicy, sample_safe_starts
+from anysafe_trl.evaluation.protocol import (
+    ConstantTurnPolicy,
+    PursuitPolicy,
+    sample_safe_starts,
+)
 from anysafe_trl.evaluation.rollouts import check_rollouts
 
 __all__ = [
+    "ConstantTurnPolicy",
     "AvoidGrid",
     "DubinsAvoidSet",
     "LatentProbeReport",
@@ -29,6 +35,7 @@ __all__ = [
     "kept_displacement",
     "plot_heading_slices",
     "probe_world_model",
+    "rescue_rate",
     "rollout_metrics",
     "sample_safe_starts",
 ]

@@ -119,30 +119,71 @@ class SafetyConfusion:
 
 
 def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
-    """Safe rate and mean minimum distance over a batch of rollouts.
+    """Safe rate, how many left the arena, and mean minimum distance over a batch of rollouts.
 
     Args:
         results: the output of :func:`~anysafe_trl.evaluation.check_rollouts`, any batch shape.
 
     Returns:
-        ``safe_rate`` (rollouts that never entered their disk), ``mean_min_distance`` (mean over
-        rollouts of the smallest distance to the disk's centre) and ``num_rollouts``.
+        ``safe_rate`` (rollouts that never entered their disk), ``left_arena`` (the share that
+        ended by leaving the arena without failing, which the protocol scores safe),
+        ``mean_min_distance`` (mean over rollouts of the smallest distance to the disk's
+        centre) and ``num_rollouts``.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> results = TensorDict(failed=torch.tensor([False, True]),
+        ...                      left_arena=torch.tensor([True, False]),
         ...                      min_distance=torch.tensor([0.6, 0.2]), batch_size=[2])
-        >>> rollout_metrics(results)
-        {'safe_rate': 0.5, 'mean_min_distance': 0.4000000059604645, 'num_rollouts': 2}
+        >>> metrics = rollout_metrics(results)
+        >>> metrics["safe_rate"], metrics["left_arena"], metrics["num_rollouts"]
+        (0.5, 0.5, 2)
     """
     if results.batch_size.numel() == 0:
         raise ValueError("rollout_metrics: no rollouts given.")
+    left = results["left_arena"] & ~results["failed"]
     return {
         "safe_rate": 1.0 - results["failed"].float().mean().item(),
+        "left_arena": left.float().mean().item(),
         "mean_min_distance": results["min_distance"].float().mean().item(),
         "num_rollouts": results.batch_size.numel(),
     }
+
+
+def rescue_rate(filtered: TensorDictBase, unfiltered: TensorDictBase) -> float | None:
+    """Among the starts where the task policy alone fails, the share the filter keeps safe.
+
+    The safe rate alone credits a filter with every start the task policy survives anyway;
+    the rescue rate counts only the starts where the filter had something to do.
+
+    Args:
+        filtered: :func:`~anysafe_trl.evaluation.check_rollouts` results with the filter.
+        unfiltered: the results of the task policy alone, from the same starts, row for row.
+
+    Returns:
+        The rescue rate, or ``None`` when the task policy alone never fails.
+
+    Raises:
+        ValueError: the two batches differ in shape.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> alone = TensorDict(failed=torch.tensor([True, True, False]), batch_size=[3])
+        >>> shielded = TensorDict(failed=torch.tensor([False, True, False]), batch_size=[3])
+        >>> rescue_rate(shielded, alone)
+        0.5
+    """
+    if filtered.batch_size != unfiltered.batch_size:
+        raise ValueError(
+            f"rescue_rate: the filtered and unfiltered results must come from the same starts, "
+            f"got batches {tuple(filtered.batch_size)} and {tuple(unfiltered.batch_size)}."
+        )
+    needed = unfiltered["failed"]
+    if not needed.any():
+        return None
+    return (~filtered["failed"][needed]).float().mean().item()
 
 
 def intervention_selectivity(

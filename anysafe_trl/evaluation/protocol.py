@@ -10,7 +10,38 @@ from tensordict.nn import TensorDictModuleBase
 
 from anysafe_trl.evaluation.ground_truth import DubinsAvoidSet
 
-__all__ = ["PursuitPolicy", "sample_safe_starts"]
+__all__ = ["ConstantTurnPolicy", "PursuitPolicy", "sample_safe_starts"]
+
+
+class ConstantTurnPolicy(TensorDictModuleBase):
+    """A trivial reference policy: the same turn command at every step, whatever it sees.
+
+    Driving straight (``turn=0``) or circling (``turn=1``: a 0.8 m turning radius) avoids many
+    disks by chance; their safe rates are what the protocol gives for free, and a filter's
+    safe rate means something only beside them.
+
+    Args:
+        turn: the turn command in ``[-1, 1]``.
+        action_key: key the action is written to.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ConstantTurnPolicy(1.0)(TensorDict(batch_size=[2]))["action"].squeeze(-1).tolist()
+        [1.0, 1.0]
+    """
+
+    def __init__(self, turn: float, *, action_key: str = "action") -> None:
+        super().__init__()
+        if not -1.0 <= turn <= 1.0:
+            raise ValueError(f"ConstantTurnPolicy: turn must be in [-1, 1], got {turn}.")
+        self.turn, self.action_key = float(turn), action_key
+        self.in_keys, self.out_keys = [], [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the constant action."""
+        action = torch.full((*tensordict.batch_size, 1), self.turn, device=tensordict.device)
+        return tensordict.set(self.action_key, action)
 
 
 class PursuitPolicy(TensorDictModuleBase):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
@@ -194,16 +195,19 @@ def closed_loop(
     networks: SafetyNetworks | None,
     context: EvaluationContext,
     eps: float,
+    task_policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> tuple[dict, TensorDictBase]:
     """Safe rate, minimum distance and interventions of the filtered task policy.
 
     With ``networks=None`` the task policy runs unfiltered (the reference for how often it
-    would fail).
+    would fail). ``task_policy`` replaces the pursuit policy of the unfiltered run (for the
+    trivial reference policies).
     """
     centres, constraints, starts = rollout_assignment(config, variant, context, eps)
     env = rollout_env(config, variant, parts, context, config.evaluation.rollouts)
     if networks is None:
-        results = check_rollouts(env, PursuitPolicy(centres), starts, centres, eps)
+        policy = task_policy if task_policy is not None else PursuitPolicy(centres)
+        results = check_rollouts(env, policy, starts, centres, eps)
         return rollout_metrics(results), results
     policy = shield(config, variant, parts, networks, context, eps, centres, constraints)
     switches = []

@@ -18,7 +18,12 @@ from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
 from anysafe_trl.envs import render_dubins
-from anysafe_trl.evaluation import DubinsAvoidSet, plot_heading_slices
+from anysafe_trl.evaluation import (
+    ConstantTurnPolicy,
+    DubinsAvoidSet,
+    plot_heading_slices,
+    rescue_rate,
+)
 from anysafe_trl.modules import (
     CosineMargin,
     dubins_position_similarity,
@@ -384,7 +389,7 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
         shared["classifier"] = fixed_classifier(config, model, dataset)
     eps = config.ground_truth.eps
     metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
-    loaded = {}
+    loaded, results = {}, {}
     variants = tqdm(config.filter.selected(), desc="evaluate", disable=not config.progress)
     for variant in variants:
         loaded[variant] = parts, networks = (
@@ -392,14 +397,14 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
             load_safety_networks(filter_path(config, variant)),
         )
         confusion = grid_confusion(variant, parts, networks, context, eps)
-        rollouts, _ = closed_loop(config, variant, parts, networks, context, eps)
+        rollouts, results[variant] = closed_loop(config, variant, parts, networks, context, eps)
         metrics["variants"][variant] = {**confusion.summary(), **rollouts}
         print(f"[evaluate] {variant}: {metrics['variants'][variant]}")
     if "anysafe" in loaded:
         parts, networks = loaded["anysafe"]
     else:  # the unfiltered reference only needs the env the AnySafe variant runs on
         parts, networks = build_variant(config, "anysafe", shared), None
-    metrics["no_filter"], _ = closed_loop(config, "anysafe", parts, None, context, eps)
+    metrics["no_filter"], alone = closed_loop(config, "anysafe", parts, None, context, eps)
     if networks is not None:
         if config.evaluation.hard_facing is not None:
             hard = dataclasses.replace(
@@ -408,10 +413,15 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
                     config.evaluation, facing=config.evaluation.hard_facing
                 ),
             )
+            hard_filtered = closed_loop(hard, "anysafe", parts, networks, context, eps)
+            hard_alone = closed_loop(hard, "anysafe", parts, None, context, eps)
             metrics["hard_starts"] = {
                 "facing": config.evaluation.hard_facing,
-                "anysafe": closed_loop(hard, "anysafe", parts, networks, context, eps)[0],
-                "no_filter": closed_loop(hard, "anysafe", parts, None, context, eps)[0],
+                "anysafe": {
+                    **hard_filtered[0],
+                    "rescue_rate": rescue_rate(hard_filtered[1], hard_alone[1]),
+                },
+                "no_filter": hard_alone[0],
             }
         for radius in config.calibration.eps_values:
             if radius == eps:  # the main threshold: measured above
@@ -422,6 +432,19 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
                 measured = {**confusion.summary(), **rollouts}
             metrics["calibration"][str(radius)] = {"delta": context.thresholds[radius], **measured}
         metrics["figures"] = _figures(config, parts, networks, context)
+    # Measured last, so that the numbers above come out as they always have.
+    metrics["references"] = {
+        name: closed_loop(config, "anysafe", parts, None, context, eps, task_policy=policy)[0]
+        for name, policy in (
+            ("straight", ConstantTurnPolicy(0.0)),
+            ("hard_left", ConstantTurnPolicy(1.0)),
+        )
+    }
+    for variant, (its_parts, _) in loaded.items():
+        own_alone = alone
+        if variant != "anysafe":  # a variant with its own constraints has its own reference
+            own_alone = closed_loop(config, variant, its_parts, None, context, eps)[1]
+        metrics["variants"][variant]["rescue_rate"] = rescue_rate(results[variant], own_alone)
     metrics.update(
         run_dir=str(config.run_dir),
         table_i=list(TABLE_I),

@@ -125,6 +125,38 @@ def _cells(values) -> str:
     return " | ".join("n/a" if v is None or v != v else f"{v:.3f}" for v in values)
 
 
+def _protocol_section(metrics: dict) -> list[str]:
+    """Trivial and unfiltered policies beside the filters: what the protocol gives for free."""
+    references = metrics.get("references")
+    if not references:
+        return []
+    rows = [
+        (f"{NAMES[variant]} (filtered pursuit)", values)
+        for variant, values in metrics["variants"].items()
+    ]
+    rows += [
+        ("pursuit alone", metrics["no_filter"]),
+        ("straight (no filter)", references["straight"]),
+        ("hard left turn (no filter)", references["hard_left"]),
+    ]
+    lines = [
+        "## What the protocol gives for free",
+        "",
+        "Leaving the arena ends a rollout and counts as safe; the rescue rate counts only the "
+        "starts where the pursuit policy alone fails.",
+        "",
+        "| Policy | Safe rate | Left the arena | Rescue rate |",
+        "|---|---|---|---|",
+    ]
+    for name, values in rows:
+        rescue = values.get("rescue_rate")
+        lines.append(
+            f"| {name} | {values['safe_rate']:.3f} | {values['left_arena']:.3f} | "
+            f"{'n/a' if rescue is None else f'{rescue:.3f}'} |"
+        )
+    return [*lines, ""]
+
+
 def write_report(metrics: dict, config_text: str, path: Path) -> None:
     """``report.md``: Tables I-III beside the paper's numbers, and how they were made."""
     lines = [
@@ -138,6 +170,7 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         f"Unfiltered pursuit policy: safe rate {metrics['no_filter']['safe_rate']:.3f} "
         f"over {metrics['no_filter']['num_rollouts']} rollouts.",
         "",
+        *_protocol_section(metrics),
     ]
     for title, variants in (
         ("Table I: filters and baselines", metrics["table_i"]),
