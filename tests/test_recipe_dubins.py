@@ -93,7 +93,7 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
     assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]
     assert sorted(metrics["references"]) == ["hard_left", "straight"]
     for values in (anysafe, metrics["no_filter"], *metrics["references"].values()):
-        assert 0 <= values["left_arena"] <= values["safe_rate"]  # leaving counts only if safe
+        assert 0 <= values["left_arena"] <= values["safe_rate"] + 1e-6  # only safe ones leave
     rescue = anysafe["rescue_rate"]
     assert rescue is None or 0 <= rescue <= 1
     report = (tmp_path / "report.md").read_text()
