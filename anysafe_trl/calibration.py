@@ -13,6 +13,7 @@ from torch import nn
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from anysafe_trl._checks import require_entries
 from anysafe_trl.checkpoints import load_checkpoint, save_checkpoint
 
 __all__ = [
@@ -162,12 +163,7 @@ def similar_pair_scores(
         raise ValueError(
             f"similar_pair_scores: eps and num_pairs must be positive, got {eps}, {num_pairs}."
         )
-    for key in ("latent", label_key):
-        if key not in rows.keys():
-            raise KeyError(
-                f"similar_pair_scores: the rows have no {key!r} entry (they have "
-                f"{sorted(map(str, rows.keys()))})."
-            )
+    require_entries(rows, ("latent", label_key), "similar_pair_scores")
     generator = torch.Generator().manual_seed(seed)
     latents, states, count = rows["latent"], rows[label_key], rows.shape[0]
     scores, draws, batch = [], 0, max(4 * num_pairs, 4096)

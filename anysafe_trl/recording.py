@@ -118,10 +118,6 @@ class RerunLogger(Logger):
         self._at(kwargs.get("step"))
         self.experiment.log(name, rr.BarChart(counts.numpy()))
 
-    def flush(self, timeout: float | None = None) -> None:
-        """Write everything logged so far to the file."""
-        self.experiment.flush()
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}(path={str(self.path)!r})"
 

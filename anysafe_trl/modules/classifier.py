@@ -12,6 +12,7 @@ from torch import nn
 from torchrl.modules import MLP
 from torchrl.record.loggers import Logger
 
+from anysafe_trl._checks import require_entries
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.training import (
     ResumableTraining,
@@ -101,12 +102,7 @@ def train_failure_classifier(
         KeyError: the rows lack ``"latent"`` or ``"failure"``.
         ValueError: a class is missing from the labels.
     """
-    for key in ("latent", "failure"):
-        if key not in rows.keys():
-            raise KeyError(
-                f"train_failure_classifier: the rows have no {key!r} entry (they have "
-                f"{sorted(map(str, rows.keys()))})."
-            )
+    require_entries(rows, ("latent", "failure"), "train_failure_classifier")
     latents, failure = rows["latent"], rows["failure"].reshape(-1)
     if failure.all() or not failure.any():
         raise ValueError(
@@ -121,7 +117,6 @@ def train_failure_classifier(
         fingerprint={**settings, "rows": tensor_fingerprint(latents, failure)},
         static={"latent_dim": latents.shape[-1], "hidden": tuple(hidden)},
         checkpoint_every=checkpoint_every,
-        log_every=max(1, min(100, steps)),
         logger=logger,
         description="failure classifier",
         progress=progress,

@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import Logger
 
+from anysafe_trl._checks import require_entries
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.modules.projector import FailureProjector
 from anysafe_trl.training import (
@@ -215,12 +216,7 @@ def train_projector(
         KeyError: the rows lack ``"latent"`` or ``label_key``.
         ValueError: ``row_weights`` has the wrong shape or is not a valid weighting.
     """
-    for key in ("latent", label_key):
-        if key not in train_rows.keys():
-            raise KeyError(
-                f"train_projector: the rows have no {key!r} entry (they have "
-                f"{sorted(map(str, train_rows.keys()))})."
-            )
+    require_entries(train_rows, ("latent", label_key), "train_projector")
     if row_weights is not None and (
         row_weights.shape != (train_rows.shape[0],)
         or not torch.isfinite(row_weights).all()
@@ -245,7 +241,6 @@ def train_projector(
         fingerprint_defaults={"config": _run_settings(ProjectorTrainingConfig())},
         static={"config": asdict(config), "latent_dim": latents.shape[-1]},
         checkpoint_every=checkpoint_every,
-        log_every=max(1, min(100, config.steps)),
         logger=logger,
         description="failure projector",
         progress=progress,

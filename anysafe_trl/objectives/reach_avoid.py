@@ -94,6 +94,10 @@ class _ReachAvoidTarget:
     def _reach_avoid_value_network(self) -> TensorDictModuleBase | None:
         raise NotImplementedError
 
+    def _use_reach_avoid_target(self, gamma: float, margin_key: str, next_margin: bool) -> None:
+        self.make_value_estimator(gamma=gamma, next_margin=next_margin)
+        self.set_keys(reward=margin_key)
+
     def make_value_estimator(self, value_type: Any = None, **hyperparams: Any):
         """Set the reach-avoid target; torchrl's sum-of-rewards estimators are refused.
 
@@ -213,8 +217,7 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
         **kwargs: Any,
     ) -> None:
         super().__init__(actor_network, value_network, **kwargs)
-        self.make_value_estimator(gamma=gamma, next_margin=next_margin)
-        self.set_keys(reward=margin_key)
+        self._use_reach_avoid_target(gamma, margin_key, next_margin)
 
     def _reach_avoid_value_network(self) -> TensorDictModuleBase:
         return self.actor_critic
@@ -278,8 +281,7 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
     ) -> None:
         super().__init__(actor_network, qvalue_network, action_spec=action_spec, **kwargs)
         self._critic_module = qvalue_network
-        self.make_value_estimator(gamma=gamma, next_margin=next_margin)
-        self.set_keys(reward=margin_key)
+        self._use_reach_avoid_target(gamma, margin_key, next_margin)
 
     def _reach_avoid_value_network(self) -> None:
         return None  # TD3 computes the next value itself and hands it to the estimator.
