@@ -22,6 +22,7 @@ __all__ = [
     "conformal_rank",
     "conformal_threshold",
     "failure_pair_scores",
+    "one_row_per_group",
     "similar_pair_scores",
 ]
 
@@ -119,34 +120,56 @@ def similar_pair_scores(
     num_pairs: int,
     similar: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     label_key: str = "label",
-    max_draws: int = 10_000_000,
+    group_key: str | None = "episode",
+    constraint_mask: torch.Tensor | None = None,
     seed: int = 0,
 ) -> torch.Tensor:
-    """Nonconformity scores ``l(z_j; z_j')`` of independently drawn pairs labelled similar.
+    """Nonconformity scores ``l(z; z_c)`` of disjoint similar pairs, no image used twice.
 
-    Pairs of rows are drawn independently and uniformly; a pair is kept when ``similar`` says
-    its labels are similar (for Dubins,
-    :func:`~anysafe_trl.modules.dubins_positions_within`), until ``num_pairs`` are kept. Each
-    kept pair is its own independent draw, so the scores are exchangeable with those of new
-    similar pairs, as split conformal prediction requires.
+    One row is drawn at random from each group of rows sharing a ``group_key`` value (by
+    default an episode: its frames are not independent of each other, and the posterior and
+    single-image latents of one image share it too), among the group's rows that
+    ``constraint_mask`` allows if it has any (:func:`one_row_per_group`). The drawn rows are
+    visited in a random order; each one not used yet that ``constraint_mask`` allows becomes
+    a constraint ``z_c`` and is paired with a row drawn uniformly among the unused rows that
+    ``similar`` accepts (for Dubins, :func:`~anysafe_trl.modules.dubins_positions_within`);
+    its score is ``l(z; z_c)``. A row without an unused similar row is skipped. So no image,
+    and no group, enters two pairs.
+
+    The guarantee this serves: if groups are independent draws, ``P(l(z; z_c) <= delta | z
+    similar to z_c) >= 1 - alpha`` for a new constraint drawn like these (an allowed image of
+    a new episode) and a new state drawn among the states similar to it, with ``delta`` from
+    :func:`conformal_threshold` on these scores. Restricting the constraints to the kind of
+    image users will show (``constraint_mask``) keeps rare images no one shows as a
+    constraint (a car half out of view) from setting ``delta``, which at a small ``alpha`` is
+    decided by a handful of the largest scores. The pairs are independent up to sampling
+    without replacement: each pair removes its two groups from the candidates of the later
+    ones, so as the pool empties, rows in sparse regions of the label space find no partner
+    more often; keep ``num_pairs`` at most half the number of groups. The bound says nothing
+    for states or constraints drawn otherwise (a filter's evaluation grid, say): measure the
+    recall there.
 
     Args:
-        rows: ``"latent"`` and ``label_key`` entries (a held-out split).
+        rows: ``"latent"``, ``label_key`` and ``group_key`` entries (a held-out split).
         margin: maps ``(latent, constraint_latent)`` to margins ``[..., 1]``.
         eps: the similarity radius ``similar`` applies (stored with the result; checked > 0).
         num_pairs: similar pairs to keep.
-        similar: ``similar(label, other) -> bool``.
+        similar: ``similar(label, other) -> bool``, broadcasting one label against many.
         label_key: key of the labels ``similar`` compares.
-        max_draws: give up after drawing this many pairs.
+        group_key: key whose equal values mark rows that may not be used twice (an episode,
+            an image); ``None`` makes every row its own group (independent rows).
+        constraint_mask: optional boolean ``[len(rows)]``, ``True`` on the rows that may be a
+            pair's constraint (the other rows can only be its state); any row if ``None``.
         seed: seed of the draws.
 
     Returns:
         The ``num_pairs`` scores, a 1-D tensor.
 
     Raises:
-        KeyError: the rows lack ``"latent"`` or ``label_key``.
-        ValueError: ``eps`` or ``num_pairs`` is not positive.
-        RuntimeError: fewer than ``num_pairs`` similar pairs turn up in ``max_draws`` draws.
+        KeyError: the rows lack ``"latent"``, ``label_key`` or ``group_key``.
+        ValueError: ``eps`` or ``num_pairs`` is not positive, or ``constraint_mask`` is not a
+            boolean tensor of shape ``[len(rows)]``.
+        RuntimeError: the groups give fewer than ``num_pairs`` disjoint similar pairs.
 
     Examples:
         >>> import torch
@@ -155,7 +178,7 @@ def similar_pair_scores(
         >>> state = torch.rand(400, 3)
         >>> rows = TensorDict(latent=state[:, :2] + 1.0, label=state, batch_size=[400])
         >>> margin = CosineMargin(torch.nn.Identity())
-        >>> similar_pair_scores(rows, margin, eps=0.3, num_pairs=50,
+        >>> similar_pair_scores(rows, margin, eps=0.3, num_pairs=50, group_key=None,
         ...                     similar=dubins_positions_within(0.3)).shape
         torch.Size([50])
     """
@@ -163,23 +186,90 @@ def similar_pair_scores(
         raise ValueError(
             f"similar_pair_scores: eps and num_pairs must be positive, got {eps}, {num_pairs}."
         )
-    require_entries(rows, ("latent", label_key), "similar_pair_scores")
+    keys = ("latent", label_key) if group_key is None else ("latent", label_key, group_key)
+    require_entries(rows, keys, "similar_pair_scores")
+    if constraint_mask is None:
+        constraint_mask = torch.ones(rows.shape[0], dtype=torch.bool)
+    if constraint_mask.dtype != torch.bool or constraint_mask.shape != rows.shape[:1]:
+        raise ValueError(
+            f"similar_pair_scores: constraint_mask must be a bool tensor of shape "
+            f"[{rows.shape[0]}], got {constraint_mask.dtype} of shape "
+            f"{tuple(constraint_mask.shape)}."
+        )
     generator = torch.Generator().manual_seed(seed)
-    latents, states, count = rows["latent"], rows[label_key], rows.shape[0]
-    scores, draws, batch = [], 0, max(4 * num_pairs, 4096)
-    while sum(len(s) for s in scores) < num_pairs:
-        if draws >= max_draws:
-            raise RuntimeError(
-                f"similar_pair_scores: only {sum(len(s) for s in scores)} of {num_pairs} similar "
-                f"pairs in {draws} draws; use more rows or a larger eps."
-            )
-        first = torch.randint(count, (batch,), generator=generator)
-        second = torch.randint(count, (batch,), generator=generator)
-        keep = similar(states[first], states[second]) & (first != second)
-        with torch.no_grad():
-            scores.append(margin(latents[first[keep]], latents[second[keep]]).squeeze(-1))
-        draws += batch
-    return torch.cat(scores)[:num_pairs]
+    candidates = one_row_per_group(rows, group_key, generator, prefer=constraint_mask)
+    order = candidates[torch.randperm(candidates.numel(), generator=generator)]
+    labels = rows[label_key][order]
+    may_constrain = constraint_mask[order]
+    unused = torch.ones(order.numel(), dtype=torch.bool)
+    states, constraints = [], []
+    for position in range(order.numel()):
+        if len(states) == num_pairs:
+            break
+        if not (unused[position] and may_constrain[position]):
+            continue
+        unused[position] = False
+        partners = (similar(labels[position], labels) & unused).nonzero().squeeze(-1)
+        if partners.numel() == 0:
+            continue
+        partner = partners[torch.randint(partners.numel(), (1,), generator=generator)]
+        unused[partner] = False
+        states.append(order[partner])
+        constraints.append(order[position : position + 1])
+    if len(states) < num_pairs:
+        raise RuntimeError(
+            f"similar_pair_scores: {candidates.numel()} groups give only {len(states)} of "
+            f"{num_pairs} disjoint similar pairs ({int(may_constrain.sum())} may be a "
+            "constraint); use more groups (episodes), fewer pairs or a larger eps."
+        )
+    latents = rows["latent"]
+    with torch.no_grad():
+        return margin(latents[torch.cat(states)], latents[torch.cat(constraints)]).squeeze(-1)
+
+
+def one_row_per_group(
+    rows: TensorDictBase,
+    group_key: str | None,
+    generator: torch.Generator | None = None,
+    *,
+    prefer: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Indices of one row drawn uniformly from each group of rows sharing a ``group_key`` value.
+
+    Args:
+        rows: the rows; ``group_key`` must be a 1-D entry when given.
+        group_key: the grouping entry; ``None`` keeps every row (each its own group).
+        generator: source of the draws.
+        prefer: optional boolean ``[len(rows)]``; a group with preferred rows gives one of
+            them (uniformly), a group without any gives any of its rows.
+
+    Returns:
+        Row indices, one per group, in increasing group order.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict(episode=torch.tensor([0, 0, 0, 1, 1, 5]), batch_size=[6])
+        >>> picked = one_row_per_group(rows, "episode")
+        >>> rows["episode"][picked].tolist()
+        [0, 1, 5]
+    """
+    if group_key is None:
+        return torch.arange(rows.shape[0])
+    groups = rows[group_key]
+    if groups.ndim != 1:
+        raise ValueError(
+            f"one_row_per_group: {group_key!r} must be 1-D, got shape {tuple(groups.shape)}."
+        )
+    keys = torch.rand(groups.shape, generator=generator, dtype=torch.float64)
+    if prefer is not None:
+        keys = keys + (~prefer).double()  # every preferred row sorts before the others
+    # Sort by a random key, then stably by group: the first row of each group is a uniform draw.
+    shuffled = keys.argsort()
+    by_group = shuffled[groups[shuffled].argsort(stable=True)]
+    first = torch.ones(by_group.numel(), dtype=torch.bool)
+    first[1:] = groups[by_group][1:] != groups[by_group][:-1]
+    return by_group[first]
 
 
 def failure_pair_scores(

@@ -1,11 +1,14 @@
 """Coverage of conformally calibrated failure sets on a disjoint test split.
 
-Run from the repository root after the recipe's world-model stage:
+Run from the repository root after the recipe's projector stage:
 ``python -m benchmarks.calibration_coverage --run-dir runs/dubins-quick``. The run's projector
-is used (trained on train-split posterior and single-image latents), ``delta`` is calibrated on
-similar pairs of the calibration split's latents of both kinds, and the recall of the failure
-set (similar pairs with ``l <= delta``) is measured on similar pairs of the test split, with a
-95% Clopper-Pearson interval.
+is used (trained on train-split posterior and single-image latents). ``delta`` is calibrated,
+as the recipe does, on disjoint similar pairs of the calibration split (one image per episode,
+latents of both kinds) whose constraint is a car in the constraint box ``[-0.5, 0.5]^2``, for
+several seeds of the draw; ``--any-constraint`` lets any image be the constraint instead. The
+recall of the failure set (similar pairs with ``l <= delta``) is measured on disjoint similar
+pairs of the test split drawn the same way (each image once: its 100 episodes are too few for
+one image each), with a 95% Clopper-Pearson interval.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
 from scipy.stats import beta
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
@@ -34,13 +38,16 @@ def clopper_pearson(successes: int, trials: int, level: float = 0.95) -> tuple[f
 
 
 def main() -> None:
-    """Print delta and test recall for each alpha and eps."""
+    """Print delta and test recall for each eps, alpha and seed."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--run-dir", type=Path, default=Path("runs/dubins-quick"))
-    parser.add_argument("--pairs", type=int, default=3000, help="calibration pairs")
-    parser.add_argument("--test-pairs", type=int, default=20000)
-    parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.05, 0.01, 0.005])
+    parser.add_argument("--pairs", type=int, default=750, help="calibration pairs")
+    parser.add_argument("--test-pairs", type=int, default=600)
+    parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.01, 0.005])
     parser.add_argument("--eps", type=float, nargs="+", default=[0.3, 0.4, 0.5])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--box", type=float, default=0.5, help="constraint box half width")
+    parser.add_argument("--any-constraint", action="store_true")
     args = parser.parse_args()
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
@@ -48,27 +55,50 @@ def main() -> None:
         split: labelled_latents(model, dataset[split], label_key="state")
         for split in ("calibration", "test")
     }
+    shown = {
+        split: None
+        if args.any_constraint
+        else (rows[split]["state"][:, :2].abs() <= args.box).all(-1)
+        for split in rows
+    }
     margin = CosineMargin(load_projector(args.run_dir / "projector.pt"))
-    header = ("eps", "alpha", "delta", "test recall", "95% interval", "1 - alpha")
-    print("{:>4} {:>6} {:>8} {:>12} {:>18} {:>9}".format(*header))
+    header = ("eps", "alpha", "seed", "delta", "test recall", "95% interval", "1 - alpha")
+    print("{:>4} {:>6} {:>4} {:>8} {:>12} {:>18} {:>9}".format(*header))
     for eps in args.eps:
         near = {"similar": dubins_positions_within(eps), "label_key": "state"}
-        calibration = similar_pair_scores(
-            rows["calibration"], margin, eps=eps, num_pairs=args.pairs, **near
-        )
         test = similar_pair_scores(
-            rows["test"], margin, eps=eps, num_pairs=args.test_pairs, seed=1, **near
+            rows["test"],
+            margin,
+            eps=eps,
+            num_pairs=args.test_pairs,
+            group_key="image",
+            constraint_mask=shown["test"],
+            seed=1000,
+            **near,
         )
-        for alpha in args.alphas:
-            result = CalibrationResult.fit(
-                calibration, alpha=alpha, eps=eps, split="calibration", projector="the run's"
+        for seed in args.seeds:
+            calibration = similar_pair_scores(
+                rows["calibration"],
+                margin,
+                eps=eps,
+                num_pairs=args.pairs,
+                constraint_mask=shown["calibration"],
+                seed=seed,
+                **near,
             )
-            covered = int((test <= result.delta).sum())
-            low, high = clopper_pearson(covered, len(test))
-            print(
-                f"{eps:>4} {alpha:>6} {result.delta:>8.4f} {covered / len(test):>12.4f} "
-                f"{f'[{low:.4f}, {high:.4f}]':>18} {1 - alpha:>9.3f}"
-            )
+            top = calibration.sort(descending=True).values[:5]
+            for alpha in args.alphas:
+                result = CalibrationResult.fit(
+                    calibration, alpha=alpha, eps=eps, split="calibration", projector="run's"
+                )
+                covered = int((test <= result.delta).sum())
+                low, high = clopper_pearson(covered, len(test))
+                print(
+                    f"{eps:>4} {alpha:>6} {seed:>4} {result.delta:>8.4f} "
+                    f"{covered / len(test):>12.4f} {f'[{low:.4f}, {high:.4f}]':>18} "
+                    f"{1 - alpha:>9.3f}"
+                )
+            print(f"     five largest calibration scores: {torch.round(top, decimals=3).tolist()}")
 
 
 if __name__ == "__main__":

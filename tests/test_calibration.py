@@ -78,44 +78,102 @@ def test_threshold_runs_on_the_scores_device():
     assert conformal_threshold(scores, 0.1).device == scores.device
 
 
-def test_similar_pairs_are_within_eps_and_exchangeable_draws():
+def _episode_rows(num_episodes: int, frames: int, seed: int = 1):
+    """Rows of ``num_episodes`` episodes; the latent is the position, tagged with its row index."""
     from tensordict import TensorDict
 
+    count = num_episodes * frames
+    state = torch.rand(count, 3, generator=torch.Generator().manual_seed(seed))
+    latent = torch.cat((state[:, :2], torch.arange(count, dtype=torch.float32)[:, None]), -1)
+    episode = torch.arange(num_episodes).repeat_interleave(frames)
+    return TensorDict(latent=latent, state=state, episode=episode, batch_size=[count])
+
+
+def test_similar_pairs_are_similar_disjoint_and_use_one_image_per_episode():
     from anysafe_trl.calibration import similar_pair_scores
     from anysafe_trl.modules import CosineMargin, dubins_positions_within
 
-    state = torch.rand(300, 3, generator=torch.Generator().manual_seed(1))
-    rows = TensorDict(
-        latent=torch.cat((state[:, :2], torch.ones(300, 1)), -1), state=state, batch_size=[300]
-    )
+    rows = _episode_rows(num_episodes=600, frames=5)
     recorded = []
 
-    def recording_margin(latent, other):
-        recorded.append((latent[:, :2] - other[:, :2]).norm(dim=-1))
-        return CosineMargin(torch.nn.Identity())(latent, other)
+    def recording_margin(latent, constraint):
+        recorded.append((latent, constraint))
+        return CosineMargin(torch.nn.Identity())(latent[:, :2], constraint[:, :2])
 
     near = {"similar": dubins_positions_within(0.2), "label_key": "state"}
-    scores = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=100, seed=0, **near)
-    assert scores.shape == (100,) and (scores >= -1 - 1e-6).all() and (scores <= 1 + 1e-6).all()
-    assert (torch.cat(recorded) < 0.2).all()
-    again = similar_pair_scores(
-        rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=100, seed=0, **near
-    )
+    scores = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=150, seed=0, **near)
+    [(states, constraints)] = recorded
+    assert scores.shape == (150,)
+    assert ((states[:, :2] - constraints[:, :2]).norm(dim=-1) < 0.2).all()
+    used = torch.cat((states[:, 2], constraints[:, 2])).long()
+    assert used.unique().numel() == 300  # no image twice
+    assert rows["episode"][used].unique().numel() == 300  # no episode twice
+    again = similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=150, seed=0, **near)
     torch.testing.assert_close(scores, again)
-    with pytest.raises(RuntimeError, match="similar pairs"):
+    # Without a grouping every row is its own image: frames of one episode may then pair up.
+    similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=400, group_key=None, **near)
+    states, constraints = recorded[-1]
+    assert torch.cat((states[:, 2], constraints[:, 2])).unique().numel() == 800
+    with pytest.raises(RuntimeError, match="600 groups give only"):
+        similar_pair_scores(rows, recording_margin, eps=0.2, num_pairs=301, **near)
+    with pytest.raises(KeyError, match="'episode'"):
         similar_pair_scores(
-            rows,
-            CosineMargin(torch.nn.Identity()),
-            eps=1e-6,
-            num_pairs=10,
-            max_draws=10_000,
-            similar=dubins_positions_within(1e-6),
-            label_key="state",
+            rows.exclude("episode"), recording_margin, eps=0.2, num_pairs=10, **near
         )
     with pytest.raises(KeyError, match="label"):
         similar_pair_scores(
             rows, CosineMargin(torch.nn.Identity()), eps=0.2, num_pairs=10, similar=near["similar"]
         )
+
+
+def test_similar_pairs_take_their_constraints_from_the_allowed_rows():
+    from anysafe_trl.calibration import similar_pair_scores
+    from anysafe_trl.modules import dubins_positions_within
+
+    rows = _episode_rows(num_episodes=800, frames=5)
+    allowed = rows["state"][:, 0] < 0.3
+    recorded = []
+
+    def recording_margin(latent, constraint):
+        recorded.append((latent, constraint))
+        return (latent[:, :2] - constraint[:, :2]).norm(dim=-1, keepdim=True)
+
+    near = {"similar": dubins_positions_within(0.2), "label_key": "state"}
+    similar_pair_scores(
+        rows, recording_margin, eps=0.2, num_pairs=150, constraint_mask=allowed, **near
+    )
+    [(states, constraints)] = recorded
+    assert allowed[constraints[:, 2].long()].all()
+    assert not allowed[states[:, 2].long()].all()  # states may be any row
+    # No episode twice, constraints included.
+    used = torch.cat((states[:, 2], constraints[:, 2])).long()
+    assert rows["episode"][used].unique().numel() == 300
+    with pytest.raises(ValueError, match="constraint_mask"):
+        similar_pair_scores(
+            rows, recording_margin, eps=0.2, num_pairs=5, constraint_mask=allowed[:10], **near
+        )
+
+
+def test_one_row_per_group_draws_every_row_of_a_group():
+    from tensordict import TensorDict
+
+    from anysafe_trl.calibration import one_row_per_group
+
+    rows = TensorDict(episode=torch.tensor([3, 3, 3, 0, 7, 7]), batch_size=[6])
+    seen = set()
+    for seed in range(40):
+        picked = one_row_per_group(rows, "episode", torch.Generator().manual_seed(seed))
+        assert rows["episode"][picked].tolist() == [0, 3, 7]
+        seen.update(picked.tolist())
+    assert seen == set(range(6))
+    preferred = torch.tensor([False, True, False, False, False, False])
+    for seed in range(10):
+        picked = one_row_per_group(
+            rows, "episode", torch.Generator().manual_seed(seed), prefer=preferred
+        )
+        assert picked[1].item() == 1  # episode 3 always gives its preferred row
+    with pytest.raises(ValueError, match="1-D"):
+        one_row_per_group(TensorDict(episode=torch.zeros(4, 2), batch_size=[4]), "episode")
 
 
 def test_calibration_result_round_trip_and_threshold_transform_on_env_and_buffer(tmp_path):

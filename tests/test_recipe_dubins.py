@@ -79,7 +79,7 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
     assert load_world_model(tmp_path / "world_model.pt").config.image_size == 64
     assert "[projector] wrote" in result.stdout and "[calibrate] wrote" in result.stdout
     calibration = CalibrationResult.load(tmp_path / "calibration.pt")
-    assert (calibration.alpha, calibration.eps, calibration.num_scores) == (0.1, 0.5, 50)
+    assert (calibration.alpha, calibration.eps, calibration.num_scores) == (0.1, 0.5, 20)
     assert OfflineDataset.load(tmp_path / "dataset").split_names == [
         "train",
         "val",

@@ -1,6 +1,6 @@
 """Evaluation: the Dubins ground truth and closed-loop checks, filter metrics, figures."""
 
-from anysafe_trl.evaluation.ground_truth import AvoidGrid, DubinsAvoidSet
+from anysafe_trl.evaluation.ground_truth import AvoidGrid, AvoidSet, DubinsAvoidSet, EulerAvoidSet
 from anysafe_trl.evaluation.latent_probe import (
     LatentProbeReport,
     dubins_probe_targets,
@@ -24,7 +24,9 @@ from anysafe_trl.evaluation.rollouts import check_rollouts
 __all__ = [
     "ConstantTurnPolicy",
     "AvoidGrid",
+    "AvoidSet",
     "DubinsAvoidSet",
+    "EulerAvoidSet",
     "LatentProbeReport",
     "PursuitPolicy",
     "SafetyConfusion",

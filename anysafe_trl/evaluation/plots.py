@@ -10,7 +10,7 @@ import torch
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from anysafe_trl.evaluation.ground_truth import DubinsAvoidSet
+from anysafe_trl.evaluation.ground_truth import AvoidSet
 
 __all__ = ["plot_heading_slices", "heading_slice_states"]
 
@@ -41,7 +41,7 @@ def heading_slice_states(
 
 
 def plot_heading_slices(
-    truth: DubinsAvoidSet,
+    truth: AvoidSet,
     centre: Sequence[float] | torch.Tensor,
     *,
     headings: Sequence[float] = (0.0, math.pi / 4, math.pi / 2),

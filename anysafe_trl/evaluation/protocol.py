@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from anysafe_trl.evaluation.ground_truth import DubinsAvoidSet
+from anysafe_trl.evaluation.ground_truth import AvoidSet
 
 __all__ = ["ConstantTurnPolicy", "PursuitPolicy", "sample_safe_starts"]
 
@@ -96,7 +96,7 @@ class PursuitPolicy(TensorDictModuleBase):
 
 
 def sample_safe_starts(
-    truth: DubinsAvoidSet,
+    truth: AvoidSet,
     centres: torch.Tensor,
     *,
     half_width: float = 1.1,
@@ -121,8 +121,8 @@ def sample_safe_starts(
 
     Examples:
         >>> import torch
-        >>> from anysafe_trl.evaluation import AvoidGrid
-        >>> truth = DubinsAvoidSet.solve(0.5, grid=AvoidGrid(extent=2.4, num_xy=41, num_theta=24))
+        >>> from anysafe_trl.evaluation import EulerAvoidSet
+        >>> truth = EulerAvoidSet(0.5, speed=1.0, dt=0.05, max_turn_rate=1.25)
         >>> starts = sample_safe_starts(truth, torch.zeros(8, 2), generator=torch.Generator())
         >>> bool(truth.is_safe(starts, torch.zeros(8, 2)).all())
         True

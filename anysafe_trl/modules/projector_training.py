@@ -144,10 +144,13 @@ def labelled_latents(
         chunk: single images encoded at once.
 
     Returns:
-        ``"latent"``, ``label_key`` and ``"single_image"`` (``True`` on single-image rows), the
-        posterior rows first.
+        ``"latent"``, ``label_key``, ``"single_image"`` (``True`` on single-image rows),
+        ``"episode"`` and ``"image"`` (the index of the source row, shared by an image's two
+        latents), the posterior rows first.
     """
     labels = rows[label_key][:]
+    episodes = rows["episode"][:]
+    images = torch.arange(rows.shape[0])
     posterior = world_model.observe_episodes(rows)["latent"]
     parts = [(posterior, False)]
     if single_images:
@@ -168,6 +171,8 @@ def labelled_latents(
                     "latent": latent,
                     label_key: labels,
                     "single_image": torch.full((len(latent),), flag),
+                    "episode": episodes,
+                    "image": images,
                 },
                 batch_size=[len(latent)],
             )

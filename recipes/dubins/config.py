@@ -41,7 +41,7 @@ class CollectConfig:
 
     train_episodes: int = 1000
     val_episodes: int = 100
-    calibration_episodes: int = 300
+    calibration_episodes: int = 3000
     test_episodes: int = 100
     seed: int = 0
     num_envs: int = 1024
@@ -97,13 +97,16 @@ class CalibrationConfig:
 
     Args:
         alpha: miscoverage level (the paper: 0.005).
-        pairs: similar pairs drawn from the calibration split (the paper: 3000 images).
+        pairs: disjoint similar pairs from the calibration split, one image per episode, each
+            pair's constraint an image of the kind the evaluation shows (a car in the filter's
+            constraint box); the paper calibrates on 3000 held-out images, ``quick`` holds
+            3000 episodes.
         eps_values: radii of the calibration sets (Table III); one threshold each. The ground
             truth's ``eps`` must be among them: it is the filter's main threshold.
     """
 
     alpha: float = 0.005
-    pairs: int = 3000
+    pairs: int = 750
     eps_values: tuple[float, ...] = (0.3, 0.4, 0.5)
 
 
@@ -216,7 +219,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
         DubinsRecipeConfig(
             run_dir=Path("runs/dubins-smoke"),
             collect=CollectConfig(
-                train_episodes=24, val_episodes=4, calibration_episodes=8, test_episodes=4
+                train_episodes=24, val_episodes=4, calibration_episodes=120, test_episodes=4
             ),
             ground_truth=GroundTruthConfig(grid=AvoidGrid(extent=2.4, num_xy=49, num_theta=24)),
             world_model=WorldModelStageConfig(
@@ -233,7 +236,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
                 ),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
-            calibration=CalibrationConfig(alpha=0.1, pairs=50),
+            calibration=CalibrationConfig(alpha=0.1, pairs=20),
             evaluation=EvaluationConfig(constraints=3, grid_resolution=9, rollouts=6),
             filter=FilterStageConfig(
                 training=SMOKE_REACH_AVOID,
@@ -262,7 +265,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
                 ),
             ),
             collect=CollectConfig(
-                train_episodes=4000, val_episodes=200, calibration_episodes=600, test_episodes=200
+                train_episodes=4000, val_episodes=200, calibration_episodes=3000, test_episodes=200
             ),
         ),
     ),

@@ -14,7 +14,7 @@ from torchrl.envs.transforms import Compose
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.envs import DubinsCarEnv
 from anysafe_trl.evaluation import (
-    DubinsAvoidSet,
+    EulerAvoidSet,
     PursuitPolicy,
     SafetyConfusion,
     check_rollouts,
@@ -60,7 +60,7 @@ class EvaluationContext:
     fixed_latent: torch.Tensor
     grid_states: torch.Tensor
     grid_latents: torch.Tensor
-    truths: dict[float, DubinsAvoidSet]
+    truths: dict[float, EulerAvoidSet]
     thresholds: dict[float, float]
 
 
@@ -130,6 +130,29 @@ def grid_confusion(
         )
         total = confusion if total is None else total + confusion
     return total
+
+
+@torch.no_grad()
+def failure_set_recall(
+    margin: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    context: EvaluationContext,
+    eps: float,
+) -> dict[str, float]:
+    """Share of the evaluation's similar pairs inside the calibrated failure set.
+
+    The pairs are the grid images against each evaluation constraint's image, similar when the
+    true positions are closer than ``eps``: the states the failure set of a shown constraint
+    should hold. Their recall ``P(l(z; z_c) <= delta)`` is what calibration at ``1 - alpha``
+    aims at, measured on pairs drawn unlike the calibration pairs.
+    """
+    delta = context.thresholds[eps]
+    inside = pairs = 0
+    for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
+        near = (context.grid_states[:, :2] - centre).norm(dim=-1) < eps
+        scores = margin(context.grid_latents[near], constraint.expand(int(near.sum()), -1))
+        inside += int((scores.squeeze(-1) <= delta).sum())
+        pairs += int(near.sum())
+    return {"set_recall": inside / pairs, "set_recall_pairs": pairs}
 
 
 def rollout_env(

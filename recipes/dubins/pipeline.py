@@ -21,6 +21,7 @@ from anysafe_trl.envs import render_dubins
 from anysafe_trl.evaluation import (
     ConstantTurnPolicy,
     DubinsAvoidSet,
+    EulerAvoidSet,
     plot_heading_slices,
     rescue_rate,
 )
@@ -45,6 +46,7 @@ from recipes.dubins.evaluate import (
     closed_loop,
     evaluation_grid,
     example_rollouts,
+    failure_set_recall,
     grid_confusion,
     pick_constraints,
     thresholds,
@@ -111,8 +113,14 @@ def truth_radii(config: DubinsRecipeConfig) -> list[float]:
     return sorted({config.ground_truth.eps, *config.calibration.eps_values})
 
 
-def load_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
-    """The cached ground truth of radius ``eps`` (solved if missing)."""
+def load_truth(config: DubinsRecipeConfig, eps: float) -> EulerAvoidSet:
+    """The ground truth of radius ``eps`` for the env's own Euler dynamics."""
+    env = config.env
+    return EulerAvoidSet(eps, speed=env.speed, dt=env.dt, max_turn_rate=env.max_turn_rate)
+
+
+def continuous_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
+    """The cached continuous-time avoid set of radius ``eps`` (solved if missing)."""
     return DubinsAvoidSet.cached(
         config.run_dir / "ground_truth",
         eps,
@@ -124,15 +132,25 @@ def load_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
 
 
 def ground_truth(config: DubinsRecipeConfig) -> Path:
-    """Solve the failure disks' avoid sets into ``run_dir/ground_truth``, or reuse them."""
+    """Solve the continuous-time avoid sets into ``run_dir/ground_truth``, or reuse them.
+
+    The evaluation labels with :class:`~anysafe_trl.evaluation.EulerAvoidSet`, the env's own
+    dynamics; the continuous-time solve is its cross-check, and the share of evaluation-grid
+    states the two label differently is printed.
+    """
     folder = config.run_dir / "ground_truth"
     if config.redo and folder.exists():
         shutil.rmtree(folder)
+    grid, centre = evaluation_grid(config).reshape(-1, 3), torch.zeros(2)
     for eps in truth_radii(config):
-        info = load_truth(config, eps).info
+        solved = continuous_truth(config, eps)
+        info = solved.info
+        differ = solved.is_safe(grid, centre) != load_truth(config, eps).is_safe(grid, centre)
         print(
             f"[ground_truth] eps {eps}: {info['iterations']} iterations, "
-            f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s"
+            f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s; "
+            f"Euler and continuous-time labels differ on {differ.float().mean().item():.2%} "
+            "of the evaluation grid (disk at its centre)"
         )
     return folder
 
@@ -203,6 +221,9 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
     [calibration_rows] = _latent_rows(config, "calibration")
+    positions = calibration_rows["state"][:, :2]
+    # Constraints are images of the kind shown at evaluation: a car in the constraint box.
+    shown = (positions.abs() <= config.filter.constraint_half_width).all(-1)
     settings = config.calibration
     for eps, target in paths.items():
         scores = similar_pair_scores(
@@ -212,6 +233,8 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
             num_pairs=settings.pairs,
             similar=dubins_positions_within(eps),
             label_key="state",
+            group_key="episode",
+            constraint_mask=shown,
         )
         result = CalibrationResult.fit(
             scores,
@@ -222,8 +245,8 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         )
         result.save(target)
         print(
-            f"[calibrate] wrote {target}: delta {result.delta:.4f} "
-            f"(alpha {result.alpha}, eps {eps})"
+            f"[calibrate] wrote {target}: delta {result.delta:.4f} (alpha {result.alpha}, "
+            f"eps {eps}, {result.num_scores} disjoint pairs, one image per episode)"
         )
     record_inputs(path, inputs, asdict(config.calibration))
     return path
@@ -432,6 +455,12 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
                 measured = {**confusion.summary(), **rollouts}
             metrics["calibration"][str(radius)] = {"delta": context.thresholds[radius], **measured}
         metrics["figures"] = _figures(config, parts, networks, context)
+    for radius in config.calibration.eps_values:  # the calibrated set on evaluation pairs
+        metrics["calibration"].setdefault(str(radius), {"delta": context.thresholds[radius]})
+        metrics["calibration"][str(radius)].update(
+            failure_set_recall(parts.margin, context, radius),
+            coverage_target=1 - config.calibration.alpha,
+        )
     # Measured last, so that the numbers above come out as they always have.
     metrics["references"] = {
         name: closed_loop(config, "anysafe", parts, None, context, eps, task_policy=policy)[0]

@@ -9,7 +9,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from tensordict import TensorDictBase
 
-from anysafe_trl.evaluation import DubinsAvoidSet, heading_slice_states
+from anysafe_trl.evaluation import EulerAvoidSet, heading_slice_states
 from anysafe_trl.recording import RerunLogger
 
 # The paper's Tables I-III (FPR, recall, precision, F1, balanced accuracy, safe rate[, min dist]).
@@ -45,7 +45,7 @@ HEADER = ("FPR", "Recall", "Precision", "F1", "B.Acc.", "Safe rate")
 
 
 def calibrated_sets_figure(
-    truths: dict[float, DubinsAvoidSet],
+    truths: dict[float, EulerAvoidSet],
     centre: torch.Tensor,
     value_of_states,
     thresholds: dict[float, float],
@@ -210,15 +210,24 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         lines += [
             "## Table III: thresholds calibrated at several radii (the AnySafe filter)",
             "",
-            "| Threshold | delta | " + " | ".join(HEADER) + " | Min. dist |",
-            "|---|---|" + "---|" * (len(HEADER) + 1),
+            "Set recall: the share of the evaluation's similar pairs (grid images within eps of "
+            "a constraint image) inside the calibrated failure set, beside the calibration's "
+            "target 1 - alpha.",
+            "",
+            "| Threshold | delta | Set recall (1 - alpha) | "
+            + " | ".join(HEADER)
+            + " | Min. dist |",
+            "|---|---|---|" + "---|" * (len(HEADER) + 1),
         ]
         for eps, ours in sorted(metrics["calibration"].items(), key=lambda item: float(item[0])):
-            values = [ours[c] for c in COLUMNS] + [ours["mean_min_distance"]]
-            lines.append(f"| delta_{eps} (ours) | {ours['delta']:.4f} | {_cells(values)} |")
+            measured = [ours.get(c) for c in (*COLUMNS, "mean_min_distance")]
+            recall = f"{ours['set_recall']:.4f} ({ours['coverage_target']:.3f})"
+            lines.append(
+                f"| delta_{eps} (ours) | {ours['delta']:.4f} | {recall} | {_cells(measured)} |"
+            )
             paper = PAPER_CALIBRATION.get(float(eps))
             if paper is not None:
-                lines.append(f"| delta_{eps} (paper) | | {_cells(paper)} |")
+                lines.append(f"| delta_{eps} (paper) | | | {_cells(paper)} |")
         lines.append("")
     lines += [
         "## Figures",

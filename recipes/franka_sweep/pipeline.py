@@ -243,7 +243,7 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
         )
     )
     trained = train_projector(
-        torch.cat((train_rows, scenes)),
+        torch.cat((train_rows.select(*scenes.keys()), scenes)),
         config.projector,
         path,
         similarity=similarity,
@@ -303,7 +303,6 @@ def calibrate(config: FrankaSweepRecipeConfig) -> Path:
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     rows = labelled_latents(model, dataset["calibration"], label_key="object_positions")
-    rows["image"] = torch.arange(dataset["calibration"].shape[0]).repeat(2)
     scores = failure_pair_scores(
         rows,
         scene_rows(config, "calibration", model),

@@ -1,0 +1,120 @@
+"""Where the Dubins filter's recall goes: the calibrated failure set or the learned value.
+
+Run from the repository root on a run folder whose ``anysafe`` filter is trained:
+``python -m benchmarks.dubins_recall --run-dir runs/dubins-quick``. On the evaluation's grid
+images and constraints (the recipe's own), it prints
+
+- the share of grid states inside the calibrated failure set ``l(z; z_c) <= delta``, by true
+  distance to the constraint (the failure set's true extent);
+- the failure set's effective radius per constraint: the largest distance at which at least
+  half of a 0.01 m ring of grid states is inside;
+- the filter's confusion against the ground truth of the disk of radius ``eps``, and against
+  the ground truth of a disk of that effective radius (what the filter was taught to avoid);
+- the share of truly safe grid states the filter calls unsafe, by the angle between the car's
+  heading and the bearing to the constraint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from pathlib import Path
+
+import torch
+
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.evaluation import EulerAvoidSet, SafetyConfusion
+from anysafe_trl.objectives import load_safety_networks
+from anysafe_trl.world_models import load_world_model
+from recipes.dubins import pipeline
+from recipes.dubins.config import PRESETS
+
+DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
+
+
+def effective_radius(inside: torch.Tensor, distance: torch.Tensor, floor: float) -> float:
+    """Largest ring radius (0.01 m rings from ``floor``) at which half the states are inside."""
+    radii = torch.arange(floor, 1.0, 0.01)
+    share = torch.stack(
+        [inside[(distance >= r) & (distance < r + 0.01)].float().mean() for r in radii]
+    )
+    return float(radii[share >= 0.5].max()) + 0.01 if (share >= 0.5).any() else floor
+
+
+@torch.no_grad()
+def main() -> None:
+    """Print the failure set's extent and the filter's confusion against both truths."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--run-dir", type=Path, default=Path("runs/dubins-quick"))
+    parser.add_argument("--preset", default="quick")
+    args = parser.parse_args()
+    config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
+    model = load_world_model(args.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(args.run_dir / "dataset")
+    shared = pipeline.filter_parts(config, model, dataset)
+    context = pipeline.evaluation_context(config, model, dataset, shared["fixed_latent"])
+    parts = pipeline.build_variant(config, "anysafe", shared)
+    networks = load_safety_networks(args.run_dir / "filters" / "anysafe.pt")
+    eps, env = config.ground_truth.eps, config.env
+    delta = context.thresholds[eps]
+    grid = context.grid_states
+    bins = torch.tensor(DISTANCE_BINS)
+    inside_count, ring_count = torch.zeros(len(bins) - 1), torch.zeros(len(bins) - 1)
+    angle_bins = 8
+    missed, safe_count = torch.zeros(angle_bins), torch.zeros(angle_bins)
+    radii, against_eps, against_effective = [], None, None
+    for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
+        distance = (grid[:, :2] - centre).norm(dim=-1)
+        margin = parts.margin(context.grid_latents, constraint.expand(len(grid), -1))
+        inside = margin.squeeze(-1) <= delta
+        ring = torch.bucketize(distance, bins, right=True) - 1
+        inside_count += torch.bincount(ring[inside], minlength=len(bins) - 1)[: len(bins) - 1]
+        ring_count += torch.bincount(ring, minlength=len(bins) - 1)[: len(bins) - 1]
+        radius = effective_radius(inside, distance, floor=eps - 0.2)
+        radii.append(radius)
+        value = networks.value(parts.network_inputs(context.grid_latents, constraint))
+        predicted_safe = value.squeeze(-1) > delta
+        dynamics = {"speed": env.speed, "dt": env.dt, "max_turn_rate": env.max_turn_rate}
+        truth = context.truths[eps].is_safe(grid, centre)
+        effective = EulerAvoidSet(radius, **dynamics).is_safe(grid, centre)
+        for name, labels in (("eps", truth), ("effective", effective)):
+            confusion = SafetyConfusion.from_labels(predicted_safe, labels)
+            if name == "eps":
+                against_eps = confusion if against_eps is None else against_eps + confusion
+            else:
+                against_effective = (
+                    confusion if against_effective is None else against_effective + confusion
+                )
+        bearing = torch.atan2(centre[1] - grid[:, 1], centre[0] - grid[:, 0])
+        offset = torch.remainder(grid[:, 2] - bearing + math.pi, 2 * math.pi) - math.pi
+        sector = (offset.abs() / (math.pi / angle_bins)).long().clamp(max=angle_bins - 1)
+        safe_count += torch.bincount(sector[truth], minlength=angle_bins)
+        missed += torch.bincount(sector[truth & ~predicted_safe], minlength=angle_bins)
+    print(f"eps {eps}, delta {delta:.4f}, {len(context.centres)} constraints")
+    print("share of grid states inside the calibrated failure set, by true distance:")
+    for low, high, share in zip(bins[:-1], bins[1:], inside_count / ring_count, strict=True):
+        print(f"  [{low:.2f}, {high:.2f}) m: {share:.3f}")
+    radii = torch.tensor(radii)
+    print(
+        f"effective radius: mean {radii.mean():.3f}, min {radii.min():.3f}, max {radii.max():.3f} m"
+    )
+    for name, confusion in (
+        ("disk of radius eps", against_eps),
+        ("effective disk", against_effective),
+    ):
+        summary = confusion.summary()
+        print(
+            f"against the truth of the {name}: recall {summary['recall']:.4f}, "
+            f"FPR {summary['fpr']:.4f}, B.Acc. {summary['balanced_accuracy']:.4f}"
+        )
+    shares = (missed / safe_count).tolist()
+    sectors = ", ".join(
+        f"{180 * k / angle_bins:.1f}-{180 * (k + 1) / angle_bins:.1f} deg: {share:.3f}"
+        for k, share in enumerate(shares)
+    )
+    print(f"safe states called unsafe, by |heading - bearing to the constraint|: {sectors}")
+
+
+if __name__ == "__main__":
+    main()
