@@ -91,6 +91,9 @@ def test_command_line_runs_the_smoke_preset(tmp_path):
     anysafe = metrics["variants"]["anysafe"]
     assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
     assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]
+    for measured in metrics["calibration"].values():
+        assert 0 <= measured["set_recall"] <= 1 and measured["set_recall_pairs"] > 0
+        assert measured["coverage_target"] == pytest.approx(1 - 0.1)  # the smoke preset's alpha
     assert sorted(metrics["references"]) == ["hard_left", "straight"]
     for values in (anysafe, metrics["no_filter"], *metrics["references"].values()):
         assert 0 <= values["left_arena"] <= values["safe_rate"] + 1e-6  # only safe ones leave
@@ -175,3 +178,26 @@ def test_every_filter_variant_trains_and_is_reported(tmp_path):
     report = (tmp_path / "report.md").read_text()
     for name in ("Privileged-Fix", "Latent-Fix (ours)", "Z~ x Z~ (ours)", "Z x P (9 prototypes)"):
         assert name in report
+
+
+def test_failure_set_recall_counts_the_similar_grid_pairs_inside_the_set():
+    from recipes.dubins.evaluate import EvaluationContext, failure_set_recall
+
+    grid = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.45, 0.0, 1.0], [0.9, 0.0, 0.0]])
+    context = EvaluationContext(
+        world_model=None,
+        centres=torch.zeros(2, 2),
+        constraint_latents=torch.zeros(2, 2),
+        fixed_latent=torch.zeros(2),
+        grid_states=grid,
+        grid_latents=grid[:, :2],  # the "latent" is the position
+        truths={},
+        thresholds={0.5: 0.2},
+    )
+
+    def distance_margin(latent, constraint):  # inside the set when within 0.2 of the constraint
+        return (latent - constraint).norm(dim=-1, keepdim=True)
+
+    # Three grid states lie within 0.5 of each constraint; only the one at it has margin <= 0.2.
+    measured = failure_set_recall(distance_margin, context, 0.5)
+    assert measured == {"set_recall": 1 / 3, "set_recall_pairs": 6}
