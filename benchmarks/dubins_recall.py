@@ -11,7 +11,10 @@ images and constraints (the recipe's own), it prints
 - the filter's confusion against the ground truth of the disk of radius ``eps``, and against
   the ground truth of a disk of that effective radius (what the filter was taught to avoid);
 - the share of truly safe grid states the filter calls unsafe, by the angle between the car's
-  heading and the bearing to the constraint.
+  heading and the bearing to the constraint;
+- for the hard starts (every start heads at its constraint), the true value at the start of
+  the rollouts the filter lost against those it kept: how close to the edge of the safe set
+  the lost ones began.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import pipeline
 from recipes.dubins.config import PRESETS
+from recipes.dubins.evaluate import closed_loop, rollout_assignment
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
 
@@ -114,6 +118,23 @@ def main() -> None:
         for k, share in enumerate(shares)
     )
     print(f"safe states called unsafe, by |heading - bearing to the constraint|: {sectors}")
+    hard = dataclasses.replace(
+        config,
+        evaluation=dataclasses.replace(config.evaluation, facing=config.evaluation.hard_facing),
+    )
+    _, results = closed_loop(hard, "anysafe", parts, networks, context, eps)
+    centres, _, starts = rollout_assignment(hard, "anysafe", context, eps)
+    start_value = context.truths[eps].value(starts, centres)
+    lost = results["failed"].reshape(-1)
+    for name, chosen in (("lost", lost), ("kept", ~lost)):
+        values = start_value[chosen]
+        quantiles = (
+            torch.quantile(values, torch.tensor([0.0, 0.5, 1.0])).tolist() if len(values) else []
+        )
+        print(
+            f"hard starts {name}: {int(chosen.sum())}, true value at the start (min, median, "
+            f"max): {', '.join(f'{q:.3f}' for q in quantiles)} m"
+        )
 
 
 if __name__ == "__main__":

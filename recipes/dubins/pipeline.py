@@ -216,7 +216,9 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
     }
     inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
-    if reuse_artefact("calibrate", path, inputs, asdict(config.calibration), redo=config.redo):
+    # The constraint box picks which images may be a pair's constraint.
+    settings = {**asdict(config.calibration), "constraint_box": config.filter.constraint_half_width}
+    if reuse_artefact("calibrate", path, inputs, settings, redo=config.redo):
         return path
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
@@ -224,13 +226,12 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
     positions = calibration_rows["state"][:, :2]
     # Constraints are images of the kind shown at evaluation: a car in the constraint box.
     shown = (positions.abs() <= config.filter.constraint_half_width).all(-1)
-    settings = config.calibration
     for eps, target in paths.items():
         scores = similar_pair_scores(
             calibration_rows,
             margin,
             eps=eps,
-            num_pairs=settings.pairs,
+            num_pairs=config.calibration.pairs,
             similar=dubins_positions_within(eps),
             label_key="state",
             group_key="episode",
@@ -238,7 +239,7 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         )
         result = CalibrationResult.fit(
             scores,
-            alpha=settings.alpha,
+            alpha=config.calibration.alpha,
             eps=eps,
             split="calibration",
             projector=str(projector_path),
@@ -248,7 +249,7 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
             f"[calibrate] wrote {target}: delta {result.delta:.4f} (alpha {result.alpha}, "
             f"eps {eps}, {result.num_scores} disjoint pairs, one image per episode)"
         )
-    record_inputs(path, inputs, asdict(config.calibration))
+    record_inputs(path, inputs, settings)
     return path
 
 
@@ -399,7 +400,11 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
         *(config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values),
         *(filter_path(config, variant) for variant in config.filter.selected()),
     ]
-    settings = {"evaluation": asdict(config.evaluation), "variants": config.filter.selected()}
+    settings = {
+        "evaluation": asdict(config.evaluation),
+        "variants": config.filter.selected(),
+        "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
+    }
     if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
         return path
     start = time.perf_counter()
