@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -10,6 +11,7 @@ import tyro
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
+from recipes.stages import RunFolderBusy
 
 
 def run_recipe(
@@ -20,17 +22,41 @@ def run_recipe(
 ) -> None:
     """Parse ``[preset] [--options]`` (``quick`` when no preset is named) and run the recipe.
 
-    A dataset or checkpoint that does not match the configuration ends the program with its
-    message instead of a traceback.
+    A dataset or checkpoint that does not match the configuration, an unknown preset and a run
+    folder in use by another process end the program with a one-line message instead of a
+    traceback. Ctrl-C and SIGTERM end it with a short message saying that what was saved is
+    kept and how to resume, and exit codes 130 and 143, so that a scheduler sees the run as
+    unfinished.
     """
     args = sys.argv[1:] if argv is None else argv
+    if args and not args[0].startswith("-") and args[0] not in presets:
+        sys.exit(f"error: unknown preset {args[0]!r}; the presets are {', '.join(presets)}.")
     if not args or args[0] not in (*presets, "-h", "--help"):
         args = ["quick", *args]
     defaults = {name: config for name, (_, config) in presets.items()}
     descriptions = {name: text for name, (text, _) in presets.items()}
     preset_type = tyro.extras.subcommand_type_from_defaults(defaults, descriptions)
     config = tyro.cli(preset_type, args=args, default=defaults["quick"], description=description)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         run(config)
-    except (DatasetError, CheckpointError) as err:
+    except (DatasetError, CheckpointError, RunFolderBusy) as err:
         sys.exit(f"error: {err}")
+    except KeyboardInterrupt as interrupt:
+        code = 143 if isinstance(interrupt, _Terminated) else 130
+        print(
+            f"\ninterrupted: finished stages and the last checkpoint are kept in "
+            f"{config.run_dir}; run the same command again to resume.",
+            file=sys.stderr,
+        )
+        sys.exit(code)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, delivered as an interrupt so that it unwinds like Ctrl-C."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated

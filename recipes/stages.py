@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
 import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -51,20 +54,61 @@ def training_device(device: str | None) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+class RunFolderBusy(RuntimeError):
+    """Another process holds the run folder's lock."""
+
+
+@contextmanager
+def run_folder_lock(run_dir: Path) -> Iterator[None]:
+    """Hold an exclusive advisory lock on ``run_dir`` (``fcntl.flock`` on ``run_dir/.lock``).
+
+    One process at a time writes a run folder: a second one would resume the first one's
+    partial checkpoints and write them too. The lock file holds the owner's PID, and the lock
+    goes with the process, so a killed run leaves nothing to clean up.
+
+    Raises:
+        RunFolderBusy: another process holds the lock; the message names its PID.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(run_dir / ".lock", "a+")  # held, and locked, until the context ends
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            raise RunFolderBusy(
+                f"{run_dir} is in use by process {holder}; wait for it to end or pick another "
+                "--run-dir."
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        yield
+    finally:
+        handle.close()  # closing the file releases the lock
+
+
 def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict[str, Path]:
-    """Run the stages named in ``config.stages``, in the order of ``stages``.
+    """Run the stages named in ``config.stages``, in the order of ``stages``, holding the lock.
 
     Args:
         stages: every stage of a recipe, in pipeline order.
-        config: the recipe configuration (with a ``stages`` field).
+        config: the recipe configuration (with ``stages`` and ``run_dir`` fields).
 
     Returns:
         The artefact path of each stage that ran.
+
+    Raises:
+        ValueError: a stage name is unknown.
+        RunFolderBusy: another process is running in ``config.run_dir``.
     """
     unknown = set(config.stages) - set(stages)
     if unknown:
         raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(stages)}.")
-    return {name: stage(config) for name, stage in stages.items() if name in config.stages}
+    with run_folder_lock(Path(config.run_dir)):
+        return {name: stage(config) for name, stage in stages.items() if name in config.stages}
 
 
 def collect_dataset(

@@ -1,0 +1,67 @@
+import os
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from recipes.cli import run_recipe
+from recipes.stages import RunFolderBusy, run_folder_lock, run_stages
+
+
+@dataclass(frozen=True)
+class _Config:
+    run_dir: Path
+    stages: tuple[str, ...] = ("only",)
+
+
+def _presets(run_dir: Path) -> dict:
+    return {"quick": ("the default", _Config(run_dir)), "smoke": ("small", _Config(run_dir))}
+
+
+def test_a_second_process_on_a_run_folder_is_refused_with_the_holders_pid(tmp_path):
+    with run_folder_lock(tmp_path):
+        with pytest.raises(RunFolderBusy, match=f"in use by process {os.getpid()}"):
+            with run_folder_lock(tmp_path):
+                pass
+    with run_folder_lock(tmp_path):  # released when the first one ended
+        pass
+
+
+def test_stages_run_under_the_lock_and_a_busy_folder_ends_with_one_line(tmp_path, capsys):
+    seen = []
+
+    def stage(config):
+        with pytest.raises(RunFolderBusy):  # the stage runs while the folder is locked
+            with run_folder_lock(config.run_dir):
+                pass
+        seen.append(config.run_dir)
+        return config.run_dir
+
+    assert run_stages({"only": stage}, _Config(tmp_path)) == {"only": tmp_path}
+    assert seen == [tmp_path]
+    with run_folder_lock(tmp_path):
+        with pytest.raises(SystemExit) as exit_info:
+            run_recipe(_presets(tmp_path), lambda c: run_stages({"only": stage}, c), "d", [])
+    assert "in use by process" in str(exit_info.value.code)
+
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_an_interrupt_ends_with_a_short_message_and_a_nonzero_code(tmp_path, capsys, signum, code):
+    def interrupted(config):
+        signal.raise_signal(signum)
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe(_presets(tmp_path), interrupted, "d", [])
+    assert exit_info.value.code == code
+    assert "run the same command again to resume" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is before  # the recipe's handler is gone
+
+
+def test_an_unknown_preset_lists_the_presets(tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe(_presets(tmp_path), lambda c: None, "d", ["quikc"])
+    assert (
+        str(exit_info.value.code) == "error: unknown preset 'quikc'; the presets are quick, smoke."
+    )
