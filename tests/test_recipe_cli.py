@@ -65,3 +65,32 @@ def test_an_unknown_preset_lists_the_presets(tmp_path):
     assert (
         str(exit_info.value.code) == "error: unknown preset 'quikc'; the presets are quick, smoke."
     )
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        (["--calibration.alpha", "1.5"], "alpha must be in (0, 1)"),
+        (["--ground-truth.eps", "0.45"], "must include the ground truth's eps 0.45"),
+        (["--world-model.training.steps", "0"], "steps must be an int >= 1"),
+        (["--collect.test-episodes", "0"], "test_episodes must be an int >= 1"),
+    ],
+)
+def test_bad_settings_stop_the_recipe_before_any_stage(tmp_path, capsys, override, message):
+    from recipes.dubins.__main__ import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["smoke", "--run-dir", str(run_dir), *override])
+    assert exit_info.value.code == 2
+    assert message in " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert not run_dir.exists()
+
+
+def test_franka_settings_are_checked_when_built():
+    from recipes.franka_sweep.config import SweepCalibrationConfig, SweepCollectConfig
+
+    with pytest.raises(ValueError, match=r"alphas must be in \(0, 1\), got 0.0"):
+        SweepCalibrationConfig(alphas=(0.1, 0.0))
+    with pytest.raises(ValueError, match="steps must be an int >= 1"):
+        SweepCollectConfig(steps=0)

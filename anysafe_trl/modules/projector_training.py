@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import Logger
 
-from anysafe_trl._checks import require_entries
+from anysafe_trl._checks import require_counts, require_entries, require_positive
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.modules.projector import FailureProjector
 from anysafe_trl.training import (
@@ -59,6 +59,10 @@ class ProjectorTrainingConfig:
     batch_size: int = 512
     lr: float = 1e-3
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        require_counts(self, "out_dim", "steps", "batch_size")
+        require_positive(self, "lr")
 
 
 def _pairs(

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import torch
 from torchrl.record.loggers import Logger
 
+from anysafe_trl._checks import require_counts, require_positive
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.training import ResumableTraining, load_finished_checkpoint
@@ -64,6 +65,12 @@ class WorldModelTrainingConfig:
     log_every: int = 10
     image_every: int = 100
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        require_counts(
+            self, "steps", "batch_size", "slice_len", "checkpoint_every", "log_every", "image_every"
+        )
+        require_positive(self, "lr", "grad_clip")
 
 
 def train_world_model(

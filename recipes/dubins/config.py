@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
 
+from anysafe_trl._checks import require_counts, require_level, require_positive
 from anysafe_trl.envs import DubinsCarParams
 from anysafe_trl.evaluation import AvoidGrid
 from anysafe_trl.modules import ProjectorTrainingConfig
@@ -13,6 +14,8 @@ from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
 from recipes.stages import SMOKE_REACH_AVOID
+
+SPLITS = ("train", "val", "calibration", "test")
 
 Stage = Literal[
     "collect",
@@ -46,14 +49,12 @@ class CollectConfig:
     seed: int = 0
     num_envs: int = 1024
 
+    def __post_init__(self) -> None:
+        require_counts(self, *(f"{split}_episodes" for split in SPLITS), "num_envs")
+
     def episodes(self) -> dict[str, int]:
         """Episodes per split, in the order the splits are collected."""
-        return {
-            "train": self.train_episodes,
-            "val": self.val_episodes,
-            "calibration": self.calibration_episodes,
-            "test": self.test_episodes,
-        }
+        return {split: getattr(self, f"{split}_episodes") for split in SPLITS}
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,9 @@ class GroundTruthConfig:
 
     eps: float = 0.5
     grid: AvoidGrid = AvoidGrid()
+
+    def __post_init__(self) -> None:
+        require_positive(self, "eps")
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,14 @@ class CalibrationConfig:
     pairs: int = 750
     eps_values: tuple[float, ...] = (0.3, 0.4, 0.5)
 
+    def __post_init__(self) -> None:
+        require_level(self, "alpha", self.alpha)
+        require_counts(self, "pairs")
+        if not self.eps_values or any(not eps > 0 for eps in self.eps_values):
+            raise ValueError(
+                f"CalibrationConfig: eps_values must be positive radii, got {self.eps_values}."
+            )
+
 
 @dataclass(frozen=True)
 class EvaluationConfig:
@@ -139,6 +151,10 @@ class EvaluationConfig:
     switch_margin: float = 0.1
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        require_counts(self, "constraints", "headings", "grid_resolution", "rollouts")
+        require_positive(self, "half_width")
+
 
 @dataclass(frozen=True)
 class FilterStageConfig:
@@ -168,6 +184,10 @@ class FilterStageConfig:
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
     single_image_starts: int = 16_384
+
+    def __post_init__(self) -> None:
+        require_counts(self, "imagined_envs", "horizon", "constraint_bank")
+        require_positive(self, "constraint_half_width")
 
     def selected(self) -> tuple[Variant, ...]:
         """The variants to run, with ``all`` expanded, in report order."""
@@ -211,6 +231,13 @@ class DubinsRecipeConfig:
     redo: bool = False
     device: str | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.ground_truth.eps not in self.calibration.eps_values:
+            raise ValueError(
+                f"calibration.eps_values {self.calibration.eps_values} must include the ground "
+                f"truth's eps {self.ground_truth.eps}: it is the filter's main threshold."
+            )
 
 
 PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {

@@ -207,11 +207,6 @@ def projector(config: DubinsRecipeConfig) -> Path:
 def calibrate(config: DubinsRecipeConfig) -> Path:
     """Calibrate ``delta`` on similar calibration-split pairs, one file per radius."""
     path = config.run_dir / "calibration.pt"
-    if config.ground_truth.eps not in config.calibration.eps_values:
-        raise ValueError(
-            f"calibration.eps_values {config.calibration.eps_values} must include the ground "
-            f"truth's eps {config.ground_truth.eps}."
-        )
     paths = {
         eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
     }

@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, get_args
 
+from anysafe_trl._checks import require_counts, require_level
 from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
@@ -46,6 +47,11 @@ class SweepCollectConfig:
     steps: int = 40
     scripted_fraction: float = 0.25
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        require_counts(
+            self, "train_episodes", "val_episodes", "calibration_episodes", "test_episodes", "steps"
+        )
 
     def episodes(self) -> dict[str, int]:
         """Episodes per split, in the order the splits are collected."""
@@ -144,6 +150,14 @@ class SweepCalibrationConfig:
     alphas: tuple[float, ...] = (0.1, 0.01)
     eps: float = 0.0
 
+    def __post_init__(self) -> None:
+        if not self.alphas:
+            raise ValueError("SweepCalibrationConfig: alphas must name at least one level.")
+        for alpha in self.alphas:
+            require_level(self, "alphas", alpha)
+        if not self.eps >= 0:
+            raise ValueError(f"SweepCalibrationConfig: eps must be >= 0, got {self.eps!r}.")
+
 
 # The fixed filters' regions (LatentSafe's three), along the table's far edge, and a region
 # between the second and the third (the paper's o^2.5), touching neither, that none of them was
@@ -213,6 +227,9 @@ class SweepEvaluationConfig:
     far: float = 0.05
     switch_margin: float = 0.1
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        require_counts(self, "sweeps", "steps", "negative_sweeps")
 
 
 @dataclass(frozen=True)
