@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -46,6 +47,29 @@ def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator
         else:
             staging.unlink(missing_ok=True)
         raise
+
+
+# What atomic_path stages under: "." + the final name + "." + tempfile's 8 random characters.
+_STAGING_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}$")
+
+
+def remove_staging(folder: str | os.PathLike) -> list[Path]:
+    """Remove what interrupted :func:`atomic_path` writes left anywhere under ``folder``.
+
+    Only call it while no other process writes there (a recipe holds its run folder's lock).
+
+    Returns:
+        The removed paths.
+    """
+    removed = []
+    for entry in sorted(Path(folder).rglob(".*")):
+        if _STAGING_NAME.match(entry.name) and entry.exists():
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+    return removed
 
 
 def _fsync(path: Path) -> None:

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from anysafe_trl._io import remove_staging
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
@@ -93,6 +94,9 @@ def run_folder_lock(run_dir: Path) -> Iterator[None]:
 def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict[str, Path]:
     """Run the stages named in ``config.stages``, in the order of ``stages``, holding the lock.
 
+    What interrupted writes left in the run folder (staging files and folders) is removed
+    first.
+
     Args:
         stages: every stage of a recipe, in pipeline order.
         config: the recipe configuration (with ``stages`` and ``run_dir`` fields).
@@ -108,6 +112,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     if unknown:
         raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(stages)}.")
     with run_folder_lock(Path(config.run_dir)):
+        for leftover in remove_staging(config.run_dir):
+            print(f"[run] removed {leftover}, left by an interrupted write")
         return {name: stage(config) for name, stage in stages.items() if name in config.stages}
 
 

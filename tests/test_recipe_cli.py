@@ -94,3 +94,31 @@ def test_franka_settings_are_checked_when_built():
         SweepCalibrationConfig(alphas=(0.1, 0.0))
     with pytest.raises(ValueError, match="steps must be an int >= 1"):
         SweepCollectConfig(steps=0)
+
+
+def test_a_run_removes_what_interrupted_writes_left_and_nothing_else(tmp_path):
+    import tempfile
+
+    from anysafe_trl._io import atomic_path
+
+    (tmp_path / "filters").mkdir()
+    kept = [tmp_path / "metrics.json", tmp_path / "filters" / "anysafe.pt", tmp_path / ".hidden"]
+    for path in kept:
+        path.write_text("x")
+    left = [
+        Path(tempfile.mkdtemp(prefix=".dataset.", dir=tmp_path)),
+        Path(tempfile.mkstemp(prefix=".anysafe.pt.", dir=tmp_path / "filters")[1]),
+    ]
+    (left[0] / "train").mkdir()
+    with pytest.raises(KeyboardInterrupt), atomic_path(tmp_path / "report.md") as staging:
+        staging.write_text("half")
+        raise KeyboardInterrupt  # atomic_path cleans up after itself when it can
+    run_stages({"only": lambda config: config.run_dir}, _Config(tmp_path))
+    assert all(path.exists() for path in kept)
+    assert not any(path.exists() for path in left)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".hidden",
+        ".lock",
+        "filters",
+        "metrics.json",
+    ]
