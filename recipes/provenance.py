@@ -2,7 +2,8 @@
 
 Beside an artefact ``name`` a stage writes ``name.inputs.json``: the SHA-256 of each input file
 (a dataset folder is represented by its ``metadata.json``) and the stage's settings. A later run
-reuses the artefact only when both match.
+reuses the artefact only when both match. Settings that change only when a stage saves or logs
+(:data:`BOOKKEEPING`), never what it makes, are left out at any depth.
 """
 
 from __future__ import annotations
@@ -26,6 +27,18 @@ def digest(path: Path) -> str:
     return sha.hexdigest()
 
 
+BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every"})
+
+
+def _outcome(settings: Any) -> Any:
+    """``settings`` without the :data:`BOOKKEEPING` keys of its dicts, at any depth."""
+    if isinstance(settings, dict):
+        return {k: _outcome(v) for k, v in settings.items() if k not in BOOKKEEPING}
+    if isinstance(settings, list | tuple):
+        return [_outcome(v) for v in settings]
+    return settings
+
+
 def _sidecar(artefact: Path) -> Path:
     return artefact.with_name(artefact.name + ".inputs.json")
 
@@ -33,7 +46,7 @@ def _sidecar(artefact: Path) -> Path:
 def _record(inputs: Sequence[Path], settings: Any) -> dict:
     return {
         "inputs": {str(path.name): digest(path) for path in inputs},
-        "settings": json.loads(json.dumps(settings, default=str)),
+        "settings": _outcome(json.loads(json.dumps(settings, default=str))),
     }
 
 
