@@ -147,6 +147,26 @@ def test_a_changed_input_remakes_what_depends_on_it(tmp_path, capsys):
     assert "projector.pt was made from other inputs or settings" in out
     assert "calibration.pt was made from other inputs" in out
     assert "[filter] anysafe trained" in out
+    # Saving and logging intervals change nothing that a stage makes.
+    training = dataclasses.replace(changed.filter.training, checkpoint_every=3, log_every=2)
+    relogged = dataclasses.replace(
+        changed, filter=dataclasses.replace(changed.filter, training=training)
+    )
+    run(relogged)
+    assert "[filter] reusing" in capsys.readouterr().out
+    # A missing per-radius threshold, or another main radius, remakes the calibration.
+    (tmp_path / "calibration-eps0.3.pt").unlink()
+    run(relogged)
+    out = capsys.readouterr().out
+    assert "[calibrate] wrote" in out and (tmp_path / "calibration-eps0.3.pt").exists()
+    other_eps = dataclasses.replace(
+        relogged, ground_truth=dataclasses.replace(relogged.ground_truth, eps=0.4)
+    )
+    run(other_eps)
+    out = capsys.readouterr().out
+    assert "[calibrate] wrote" in out
+    assert "[filter] anysafe trained" in out
+    assert CalibrationResult.load(tmp_path / "calibration.pt").eps == 0.4
 
 
 def test_command_line_without_a_preset_runs_quick_with_overrides(tmp_path, capsys):

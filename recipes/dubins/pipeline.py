@@ -211,9 +211,15 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
     }
     inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
-    # The constraint box picks which images may be a pair's constraint.
-    settings = {**asdict(config.calibration), "constraint_box": config.filter.constraint_half_width}
-    if reuse_artefact("calibrate", path, inputs, settings, redo=config.redo):
+    # The constraint box picks which images may be a pair's constraint; the ground truth's eps
+    # picks which radius is the main threshold, calibration.pt.
+    settings = {
+        **asdict(config.calibration),
+        "constraint_box": config.filter.constraint_half_width,
+        "main_eps": config.ground_truth.eps,
+    }
+    complete = all(target.exists() for target in paths.values())
+    if complete and reuse_artefact("calibrate", path, inputs, settings, redo=config.redo):
         return path
     projector_path = config.run_dir / "projector.pt"
     margin = CosineMargin(load_projector(projector_path))
@@ -317,7 +323,11 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
     folder = config.run_dir / "filters"
     # The threshold is applied after training, so the filters do not depend on calibration.
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
-    settings = asdict(dataclasses.replace(config.filter, variants=()))
+    # The privileged margins and Latent-Fix's classifier are drawn at the ground truth's eps.
+    settings = {
+        **asdict(dataclasses.replace(config.filter, variants=())),
+        "eps": config.ground_truth.eps,
+    }
     paths = {variant: filter_path(config, variant) for variant in config.filter.selected()}
     todo = filters_to_train(paths, inputs, settings, redo=config.redo)
     if not todo:
