@@ -181,6 +181,23 @@ def test_interrupted_write_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_write_the_disk_cannot_hold_is_refused_before_it_starts(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    pixels = torch.zeros(1, 3, 64, 64, dtype=torch.uint8).expand(1000, 3, 64, 64)  # 12.3 MB
+    rows = TensorDict(
+        episode=torch.zeros(1000, dtype=torch.int64), pixels=pixels, batch_size=[1000]
+    )
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9, 50 * 2**20))
+    with pytest.raises(DatasetError, match=r"needs 0\.01 GB, but .* has only 0\.05 GB free"):
+        write_offline_dataset(
+            tmp_path / "d", {"train": rows}, {}, placeholders=["pixels"], fill=lambda n, s: None
+        )
+    assert list(tmp_path.iterdir()) == []  # no staging folder left behind
+
+
 def test_broadcast_entries_are_stored_and_placeholders_need_a_fill(tmp_path):
     rows = TensorDict(
         episode=torch.zeros(4, dtype=torch.int64),

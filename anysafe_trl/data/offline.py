@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -255,6 +256,7 @@ def write_offline_dataset(
         )
     if placeholders and fill is None:
         raise ValueError(f"write_offline_dataset: placeholders {list(placeholders)} need a fill.")
+    _check_free_space(path, splits)
     with atomic_path(path, directory=True) as staging:
         split_info = {}
         for name, data in splits.items():
@@ -292,6 +294,26 @@ def _split_records(metadata: Mapping[str, Any], meta_file: Path) -> dict[str, di
                 "it was written by another version: collect the dataset again."
             )
     return records
+
+
+def _check_free_space(path: Path, splits: Mapping[str, TensorDictBase]) -> None:
+    """Refuse a write the disk cannot hold: a memory-mapped write to a full disk is a SIGBUS."""
+    needed = sum(
+        tensor.numel() * tensor.element_size()
+        for data in splits.values()
+        for tensor in data.values(include_nested=True, leaves_only=True)
+    )
+    parent = path.parent if path.parent.exists() else Path.cwd()
+    free = shutil.disk_usage(parent).free
+    if needed + _FREE_SPACE_MARGIN > free:
+        raise DatasetError(
+            f"Writing the dataset {path} needs {needed / 1e9:.2f} GB, but {parent} has only "
+            f"{free / 1e9:.2f} GB free; free some space or write elsewhere."
+        )
+
+
+# Kept free beside the dataset's own bytes (metadata, file system overhead).
+_FREE_SPACE_MARGIN = 64 * 2**20
 
 
 def _file_sizes(folder: Path) -> dict[str, int]:
