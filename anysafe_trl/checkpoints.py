@@ -1,7 +1,9 @@
-"""Atomic, validated checkpoints: a half-written or mismatched file never loads silently."""
+"""Atomic, validated checkpoints: a partial, corrupt or mismatched file never loads silently."""
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 from pathlib import Path
 from typing import Any
@@ -13,7 +15,9 @@ from anysafe_trl._io import atomic_path
 
 __all__ = ["CheckpointError", "load_checkpoint", "load_state_strict", "save_checkpoint"]
 
-_FORMAT = "anysafe_trl.checkpoint/1"
+_FORMAT = "anysafe_trl.checkpoint/2"
+# Checkpoints of this format were written without a digest of their contents.
+_FORMAT_WITHOUT_DIGEST = "anysafe_trl.checkpoint/1"
 
 
 class CheckpointError(RuntimeError):
@@ -21,7 +25,10 @@ class CheckpointError(RuntimeError):
 
 
 def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically: a temporary file renamed once complete.
+    """Write ``payload`` to ``path`` atomically, with a SHA-256 digest of its serialised bytes.
+
+    The file appears under its name only once complete (a temporary file is renamed), and
+    :func:`load_checkpoint` refuses it if a single byte of the payload has changed since.
 
     Args:
         path: destination file.
@@ -42,8 +49,12 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
         anysafe_trl.checkpoints.CheckpointError: ... holds a 'demo' checkpoint, not 'other'.
     """
     path = Path(path)
+    serialised = io.BytesIO()
+    torch.save(payload, serialised)
+    data = serialised.getvalue()
+    sealed = {"format": _FORMAT, "kind": kind, "sha256": _digest(data), "payload": data}
     with atomic_path(path) as staging:
-        torch.save({"format": _FORMAT, "kind": kind, **payload}, staging)
+        torch.save(sealed, staging)
     return path
 
 
@@ -54,24 +65,51 @@ def load_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:
         path: the file.
         kind: the kind it must hold.
 
+    Returns:
+        The payload given to :func:`save_checkpoint`, with ``"format"`` and ``"kind"``.
+
     Raises:
-        CheckpointError: the file is missing, unreadable (truncated or corrupt), not a
-            checkpoint of this library, or of another kind.
+        CheckpointError: the file is missing, unreadable (truncated or corrupt), changed since
+            it was written (its digest does not match), not a checkpoint of this library,
+            written by a version that stored no digest, or of another kind.
     """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"No checkpoint at {path}.")
+    sealed = _read(path, path)
+    if not isinstance(sealed, dict) or sealed.get("format") not in (
+        _FORMAT,
+        _FORMAT_WITHOUT_DIGEST,
+    ):
+        raise CheckpointError(f"{path} is not an anysafe_trl checkpoint.")
+    if sealed["format"] == _FORMAT_WITHOUT_DIGEST:
+        raise CheckpointError(
+            f"{path} was written by an older version of anysafe_trl, with no digest to check "
+            "its contents against; remake it (a recipe stage: run it again with --redo)."
+        )
+    if sealed.get("kind") != kind:
+        raise CheckpointError(f"{path} holds a {sealed.get('kind')!r} checkpoint, not {kind!r}.")
+    data = sealed.get("payload")
+    if not isinstance(data, bytes) or _digest(data) != sealed.get("sha256"):
+        raise CheckpointError(
+            f"Checkpoint {path} is corrupt: its contents do not match the digest written with "
+            "them; remake it."
+        )
+    return {"format": _FORMAT, "kind": kind, **_read(io.BytesIO(data), path)}
+
+
+def _read(source: Path | io.BytesIO, path: Path) -> Any:
+    """``torch.load`` of a file or buffer, with an error naming ``path`` when it fails."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(source, map_location="cpu", weights_only=True)
     except Exception as err:
         raise CheckpointError(
             f"Checkpoint {path} cannot be read (truncated or corrupt): {err}"
         ) from err
-    if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-        raise CheckpointError(f"{path} is not an anysafe_trl checkpoint.")
-    if payload.get("kind") != kind:
-        raise CheckpointError(f"{path} holds a {payload.get('kind')!r} checkpoint, not {kind!r}.")
-    return payload
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
 def load_state_strict(

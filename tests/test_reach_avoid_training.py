@@ -6,7 +6,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Compose, StepCounter, Transform
 from torchrl.record.loggers import CSVLogger
 
-from anysafe_trl.checkpoints import CheckpointError
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint
 from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.modules import CosineMargin
 from anysafe_trl.objectives import (
@@ -15,6 +15,7 @@ from anysafe_trl.objectives import (
     load_safety_networks,
     train_reach_avoid,
 )
+from anysafe_trl.objectives.training import CHECKPOINT_KIND
 from anysafe_trl.training import ResumableTraining
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
@@ -85,7 +86,7 @@ def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path,
     with pytest.raises(CheckpointError, match="partial"):
         load_safety_networks(tmp_path / "cut.pt")
     resumed = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "cut.pt", progress=False)
-    assert torch.load(tmp_path / "cut.pt", weights_only=True)["step"] == CONFIG.updates
+    assert load_checkpoint(tmp_path / "cut.pt", CHECKPOINT_KIND)["step"] == CONFIG.updates
     td = imagination_env().reset()
     assert torch.isfinite(resumed.value(td)).all()
     again = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "full.pt", progress=False)

@@ -2,7 +2,7 @@ import pytest
 import torch
 from torchrl.record.loggers import CSVLogger
 
-from anysafe_trl.checkpoints import CheckpointError, save_checkpoint
+from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.training import ResumableTraining, random_state, set_random_state
 
@@ -47,7 +47,7 @@ def test_a_resumed_run_restores_every_generator_and_ends_where_an_uninterrupted_
         fit(run(tmp_path / "cut.pt"), stop_at=3)
     torch.manual_seed(123)  # whatever happened in between is overwritten by the checkpoint
     assert torch.equal(fit(run(tmp_path / "cut.pt")), full)
-    checkpoint = torch.load(tmp_path / "cut.pt", weights_only=True)
+    checkpoint = load_checkpoint(tmp_path / "cut.pt", "demo")
     assert checkpoint["complete"] and checkpoint["step"] == 4 and checkpoint["extra"] == 3
 
 
