@@ -67,7 +67,7 @@ def main() -> None:
     inside_count, ring_count = torch.zeros(len(bins) - 1), torch.zeros(len(bins) - 1)
     angle_bins = 8
     missed, safe_count = torch.zeros(angle_bins), torch.zeros(angle_bins)
-    radii, against_eps, against_effective = [], None, None
+    radii, totals = [], {}
     for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
         distance = (grid[:, :2] - centre).norm(dim=-1)
         margin = parts.margin(context.grid_latents, constraint.expand(len(grid), -1))
@@ -82,14 +82,9 @@ def main() -> None:
         dynamics = {"speed": env.speed, "dt": env.dt, "max_turn_rate": env.max_turn_rate}
         truth = context.truths[eps].is_safe(grid, centre)
         effective = EulerAvoidSet(radius, **dynamics).is_safe(grid, centre)
-        for name, labels in (("eps", truth), ("effective", effective)):
+        for name, labels in (("disk of radius eps", truth), ("effective disk", effective)):
             confusion = SafetyConfusion.from_labels(predicted_safe, labels)
-            if name == "eps":
-                against_eps = confusion if against_eps is None else against_eps + confusion
-            else:
-                against_effective = (
-                    confusion if against_effective is None else against_effective + confusion
-                )
+            totals[name] = totals[name] + confusion if name in totals else confusion
         bearing = torch.atan2(centre[1] - grid[:, 1], centre[0] - grid[:, 0])
         offset = torch.remainder(grid[:, 2] - bearing + math.pi, 2 * math.pi) - math.pi
         sector = (offset.abs() / (math.pi / angle_bins)).long().clamp(max=angle_bins - 1)
@@ -103,10 +98,7 @@ def main() -> None:
     print(
         f"effective radius: mean {radii.mean():.3f}, min {radii.min():.3f}, max {radii.max():.3f} m"
     )
-    for name, confusion in (
-        ("disk of radius eps", against_eps),
-        ("effective disk", against_effective),
-    ):
+    for name, confusion in totals.items():
         summary = confusion.summary()
         print(
             f"against the truth of the {name}: recall {summary['recall']:.4f}, "

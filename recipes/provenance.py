@@ -34,7 +34,7 @@ def _outcome(settings: Any) -> Any:
     """``settings`` without the :data:`BOOKKEEPING` keys of its dicts, at any depth."""
     if isinstance(settings, dict):
         return {k: _outcome(v) for k, v in settings.items() if k not in BOOKKEEPING}
-    if isinstance(settings, list | tuple):
+    if isinstance(settings, list):  # settings come through JSON: tuples are lists
         return [_outcome(v) for v in settings]
     return settings
 

@@ -303,7 +303,7 @@ def _check_free_space(path: Path, splits: Mapping[str, TensorDictBase]) -> None:
         for data in splits.values()
         for tensor in data.values(include_nested=True, leaves_only=True)
     )
-    parent = path.parent if path.parent.exists() else Path.cwd()
+    parent = next(folder for folder in path.absolute().parents if folder.exists())
     free = shutil.disk_usage(parent).free
     if needed + _FREE_SPACE_MARGIN > free:
         raise DatasetError(

@@ -22,9 +22,9 @@ from anysafe_trl.evaluation.protocol import (
 from anysafe_trl.evaluation.rollouts import check_rollouts
 
 __all__ = [
-    "ConstantTurnPolicy",
     "AvoidGrid",
     "AvoidSet",
+    "ConstantTurnPolicy",
     "DubinsAvoidSet",
     "EulerAvoidSet",
     "LatentProbeReport",

@@ -149,9 +149,10 @@ def failure_set_recall(
     inside = pairs = 0
     for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
         near = (context.grid_states[:, :2] - centre).norm(dim=-1) < eps
-        scores = margin(context.grid_latents[near], constraint.expand(int(near.sum()), -1))
+        latents = context.grid_latents[near]
+        scores = margin(latents, constraint.expand(len(latents), -1))
         inside += int((scores.squeeze(-1) <= delta).sum())
-        pairs += int(near.sum())
+        pairs += len(latents)
     return {"set_recall": inside / pairs, "set_recall_pairs": pairs}
 
 
