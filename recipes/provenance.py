@@ -27,7 +27,7 @@ def digest(path: Path) -> str:
     return sha.hexdigest()
 
 
-BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every"})
+BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every", "workers"})
 
 
 def _outcome(settings: Any) -> Any:

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import fcntl
+import multiprocessing
 import os
 import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -175,3 +177,36 @@ def filters_to_train(
         except CheckpointError:
             todo.append(name)
     return todo
+
+
+def _one_torch_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def run_in_processes(function: Callable[[Any], Any], jobs: Sequence[Any], workers: int) -> list:
+    """Call ``function(job)`` for every job, in up to ``workers`` processes of one torch thread.
+
+    Independent trainings (the Franka recipe's filters) then use every core without the
+    slowdown of torch threads that wait on each other. ``function`` and the jobs must pickle
+    (a module-level function, frozen dataclasses); processes are spawned, not forked. With
+    one worker or one job, the jobs run here, in order.
+
+    Args:
+        function: the work of one job.
+        jobs: the jobs.
+        workers: processes at most.
+
+    Returns:
+        The jobs' results, in the order of ``jobs``.
+
+    Raises:
+        Whatever a job raised (the others still finish).
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        return [function(job) for job in jobs]
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        min(workers, len(jobs)), mp_context=context, initializer=_one_torch_thread
+    ) as pool:
+        futures = [pool.submit(function, job) for job in jobs]
+        return [future.result() for future in futures]

@@ -1,4 +1,6 @@
+import functools
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -8,6 +10,7 @@ from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.modules import (
     CosineMargin,
     FailureProjector,
+    OccupancyFeatures,
     ProjectorTrainingConfig,
     dubins_position_similarity,
     load_projector,
@@ -145,6 +148,54 @@ def test_occupancy_similarity_is_a_cosine_kernel_in_zero_one():
         for x in (0.9, 0.7, 0.6, 0.52)
     ]
     assert labels == sorted(labels) and labels[0] < 0.01 and labels[-1] > 0.3
+
+
+def test_occupancy_features_are_the_feature_map_of_the_occupancy_label():
+    generator = torch.Generator().manual_seed(0)
+    scenes, others = (0.1 + 0.8 * torch.rand(500, 8, generator=generator) for _ in range(2))
+    features = OccupancyFeatures(bandwidth=0.05)
+    cosine = torch.cosine_similarity(features(scenes), features(others), dim=-1)
+    label = object_occupancy_similarity(scenes, others, bandwidth=0.05)
+    torch.testing.assert_close(cosine, label, atol=1e-5, rtol=0)
+    # The map does not depend on the order of the objects.
+    swapped = torch.cat((scenes[:, 2:4], scenes[:, :2], scenes[:, 4:]), -1)
+    torch.testing.assert_close(features(swapped), features(scenes))
+    with pytest.raises(ValueError, match="flattened"):
+        features(torch.zeros(3))
+    with pytest.raises(ValueError, match="bandwidth"):
+        OccupancyFeatures(bandwidth=0.0)
+
+
+def test_an_occupancy_projector_predicts_positions_and_reloads(tmp_path):
+    """Latents that hold two objects' positions; the label is their occupancy similarity."""
+    generator = torch.Generator().manual_seed(0)
+    positions = 0.2 + 0.6 * torch.rand(3000, 4, generator=generator)
+    latent = torch.cat((torch.tanh(positions), torch.randn(3000, 6, generator=generator)), -1)
+    rows = TensorDict(latent=latent, label=positions, batch_size=[3000])
+    train, held_out = rows[:2500], rows[2500:]
+    similarity = {"similarity": object_occupancy_similarity, "label_key": "label"}
+    config = ProjectorTrainingConfig(out_dim=4, hidden=(128,), steps=2000, occupancy_bandwidth=0.05)
+    projector = train_projector(train, config, tmp_path / "p.pt", **similarity, progress=False)
+    kinds = [type(layer).__name__ for layer in projector.layers]
+    assert kinds[-1] == "Linear" and isinstance(projector.head, OccupancyFeatures)
+    predicted = projector.layers(held_out["latent"])
+    assert (predicted - held_out["label"]).abs().mean() < 0.02
+    # Its cosines are the label of the predicted positions, exactly.
+    cosine = torch.cosine_similarity(
+        projector(held_out["latent"][:-1]), projector(held_out["latent"][1:]), -1
+    )
+    torch.testing.assert_close(
+        cosine, object_occupancy_similarity(predicted[:-1], predicted[1:]), atol=1e-5, rtol=0
+    )
+    reloaded = load_projector(tmp_path / "p.pt")
+    torch.testing.assert_close(reloaded(held_out["latent"]), projector(held_out["latent"]))
+    with pytest.raises(ValueError, match="even"):
+        ProjectorTrainingConfig(out_dim=5, occupancy_bandwidth=0.05)
+    with pytest.raises(ValueError, match="out_dim must be their size 4"):
+        train_projector(train, replace(config, out_dim=6), **similarity)
+    wider = functools.partial(object_occupancy_similarity, bandwidth=0.1)
+    with pytest.raises(ValueError, match="bandwidth=0.05"):
+        train_projector(train, config, similarity=wider, label_key="label")
 
 
 def test_row_weights_decide_which_rows_the_pairs_come_from():

@@ -1,12 +1,14 @@
 import os
 import signal
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import torch
 
 from recipes.cli import run_recipe
-from recipes.stages import RunFolderBusy, run_folder_lock, run_stages
+from recipes.stages import RunFolderBusy, run_folder_lock, run_in_processes, run_stages
 
 
 @dataclass(frozen=True)
@@ -122,3 +124,20 @@ def test_a_run_removes_what_interrupted_writes_left_and_nothing_else(tmp_path):
         "filters",
         "metrics.json",
     ]
+
+
+def _process_and_threads(job):
+    if job == "fail":
+        raise RuntimeError("job failed")
+    time.sleep(0.5)  # long enough that both workers take a job
+    return os.getpid(), torch.get_num_threads()
+
+
+def test_jobs_run_in_separate_single_threaded_processes_and_errors_come_back():
+    results = run_in_processes(_process_and_threads, ["a", "b"], workers=2)
+    assert len({pid for pid, _ in results}) == 2 and os.getpid() not in {p for p, _ in results}
+    assert all(threads == 1 for _, threads in results)
+    # One worker: the jobs run here, in order.
+    assert run_in_processes(_process_and_threads, ["a"], workers=2)[0][0] == os.getpid()
+    with pytest.raises(RuntimeError, match="job failed"):
+        run_in_processes(_process_and_threads, ["a", "fail"], workers=2)

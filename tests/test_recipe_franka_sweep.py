@@ -37,7 +37,9 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     [rows] = latent_rows(config, "test")
     assert rows["label"].shape[-1] == 2 * config.env.num_objects
     assert rows["label"].min() >= 0 and rows["label"].max() <= 1
-    assert projector(rows["latent"][:2]).shape == (2, 32)
+    # The projector predicts every box's position and ends in their occupancy map.
+    assert projector.layers(rows["latent"][:2]).shape == (2, 2 * config.env.num_objects)
+    assert projector(rows["latent"][:2]).shape == (2, projector.head.out_dim)
     scenes = OfflineDataset.load(paths["constraints"])
     assert scenes["train"].shape[0] == config.constraints.train_scenes
     result = CalibrationResult.load(paths["calibrate"])

@@ -13,6 +13,7 @@ from anysafe_trl.modules.conditioned import (
 from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
+    OccupancyFeatures,
     dubins_position_similarity,
     dubins_positions_within,
     nearest_object_distance,
@@ -36,6 +37,7 @@ __all__ = [
     "FailureProjector",
     "LeastRestrictiveFilter",
     "NearestPrototype",
+    "OccupancyFeatures",
     "ProjectorTrainingConfig",
     "dubins_position_similarity",
     "dubins_positions_within",

@@ -12,6 +12,7 @@ from torch import nn
 __all__ = [
     "CosineMargin",
     "FailureProjector",
+    "OccupancyFeatures",
     "dubins_position_similarity",
     "dubins_positions_within",
     "nearest_object_distance",
@@ -24,21 +25,34 @@ class FailureProjector(nn.Module):
     """MLP ``P: z -> z~`` whose cosine similarities regress a failure-relevant similarity.
 
     Each layer is ``Linear`` then ``LayerNorm`` (the paper's architecture: two layers, out 32),
-    with SiLU between layers.
+    with SiLU between layers. With a ``head``, the MLP's last layer is a plain ``Linear`` whose
+    ``out_dim`` outputs feed the head: :class:`OccupancyFeatures` makes the MLP predict object
+    positions, and the projector's cosines are then exactly the occupancy label of the
+    predicted scenes.
 
     Args:
         latent_dim: size of the world model's latent.
-        out_dim: size of the projection.
+        out_dim: size of the projection (with a ``head``: of the head's input).
         hidden: widths of the hidden layers.
+        head: optional fixed module applied last.
 
     Examples:
         >>> import torch
         >>> projector = FailureProjector(latent_dim=544, out_dim=32, hidden=(512,))
         >>> projector(torch.randn(7, 544)).shape
         torch.Size([7, 32])
+        >>> positions = FailureProjector(544, out_dim=8, head=OccupancyFeatures(0.05))
+        >>> positions(torch.randn(7, 544)).shape  # occupancy maps of 4 predicted objects
+        torch.Size([7, 2809])
     """
 
-    def __init__(self, latent_dim: int, out_dim: int = 32, hidden: Sequence[int] = (512,)) -> None:
+    def __init__(
+        self,
+        latent_dim: int,
+        out_dim: int = 32,
+        hidden: Sequence[int] = (512,),
+        head: nn.Module | None = None,
+    ) -> None:
         super().__init__()
         if latent_dim < 1 or out_dim < 1 or any(width < 1 for width in hidden):
             raise ValueError(
@@ -48,14 +62,19 @@ class FailureProjector(nn.Module):
         widths = [latent_dim, *hidden, out_dim]
         layers: list[nn.Module] = []
         for i, (width_in, width_out) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
-            layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out)]
-            if i < len(widths) - 2:
+            last = i == len(widths) - 2
+            layers.append(nn.Linear(width_in, width_out))
+            if not (last and head is not None):
+                layers.append(nn.LayerNorm(width_out))
+            if not last:
                 layers.append(nn.SiLU())
         self.layers = nn.Sequential(*layers)
+        self.head = head
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
-        """Project latents ``[..., latent_dim]`` to ``[..., out_dim]``."""
-        return self.layers(latent)
+        """Project latents ``[..., latent_dim]``."""
+        projected = self.layers(latent)
+        return projected if self.head is None else self.head(projected)
 
 
 class CosineMargin(nn.Module):
@@ -211,6 +230,70 @@ def object_occupancy_similarity(
     cross = _pairwise_kernel(first, second, bandwidth)
     norms = _pairwise_kernel(first, first, bandwidth) * _pairwise_kernel(second, second, bandwidth)
     return (cross / norms.sqrt()).clamp(0.0, 1.0)
+
+
+class OccupancyFeatures(nn.Module):
+    """The occupancy map of object positions on a grid: the features of the occupancy label.
+
+    Every object puts a Gaussian bump ``exp(-|g - p|^2 / (2 bandwidth^2))`` on each grid point
+    ``g``, and the map is their sum. The inner product of two maps is a Riemann sum of the
+    integral that equals, up to a constant, the kernel ``sum_ab exp(-|p_a - q_b|^2 /
+    (4 bandwidth^2))`` of :func:`object_occupancy_similarity`, so the cosine of two maps *is*
+    that label (up to the grid's quadrature error, below ``1e-6`` at the default spacing).
+    A projector that ends in this module predicts object positions and its cosine margin is
+    the label of the predicted scenes: nothing about the label is left to be fitted.
+
+    Args:
+        bandwidth: width of each bump, as in :func:`object_occupancy_similarity`.
+        low: lower bound of the grid in both coordinates; positions should lie at least three
+            bandwidths inside ``[low, high]``.
+        high: upper bound of the grid.
+        spacing: distance between grid points; ``None``: half the bandwidth.
+
+    Examples:
+        >>> import torch
+        >>> features = OccupancyFeatures(bandwidth=0.05)
+        >>> scene, other = torch.tensor([0.2, 0.2, 0.8, 0.8]), torch.tensor([0.2, 0.2, 0.5, 0.5])
+        >>> cosine = torch.cosine_similarity(features(scene), features(other), dim=-1)
+        >>> round(cosine.item(), 2), round(object_occupancy_similarity(scene, other).item(), 2)
+        (0.5, 0.5)
+    """
+
+    def __init__(
+        self,
+        bandwidth: float = 0.05,
+        *,
+        low: float = -0.15,
+        high: float = 1.15,
+        spacing: float | None = None,
+    ) -> None:
+        super().__init__()
+        spacing = bandwidth / 2 if spacing is None else spacing
+        if not (bandwidth > 0 and spacing > 0 and high > low):
+            raise ValueError(
+                "OccupancyFeatures: need bandwidth > 0, spacing > 0 and high > low, got "
+                f"bandwidth={bandwidth}, spacing={spacing}, low={low}, high={high}."
+            )
+        self.bandwidth = bandwidth
+        axis = torch.arange(low, high + spacing / 2, spacing)
+        grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
+        self.register_buffer("grid", grid, persistent=False)
+
+    @property
+    def out_dim(self) -> int:
+        """Number of grid points: the size of a map."""
+        return self.grid.shape[0]
+
+    def forward(self, positions: torch.Tensor) -> torch.Tensor:
+        """Maps ``[..., out_dim]`` of flattened positions ``[..., 2 N]``."""
+        if positions.shape[-1] % 2:
+            raise ValueError(
+                "OccupancyFeatures: positions must be flattened (x, y) pairs, got size "
+                f"{positions.shape[-1]}."
+            )
+        objects = positions.unflatten(-1, (-1, 2)).unsqueeze(-2)
+        squared = (objects - self.grid.to(positions.dtype)).pow(2).sum(-1)
+        return torch.exp(-squared / (2 * self.bandwidth**2)).sum(-2)
 
 
 def nearest_object_distance(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from torchrl.record.loggers import Logger
 
 from anysafe_trl._checks import require_counts, require_entries, require_positive
 from anysafe_trl.checkpoints import load_state_strict
-from anysafe_trl.modules.projector import FailureProjector
+from anysafe_trl.modules.projector import FailureProjector, OccupancyFeatures
 from anysafe_trl.training import (
     ResumableTraining,
     load_finished_checkpoint,
@@ -47,6 +47,11 @@ class ProjectorTrainingConfig:
         batch_size: pairs per step.
         lr: learning rate.
         seed: seed of initialisation and pair sampling.
+        occupancy_bandwidth: end the projector in
+            :class:`~anysafe_trl.modules.OccupancyFeatures` of this bandwidth: the MLP's
+            ``out_dim`` outputs are then object positions (``out_dim / 2`` objects) and the
+            projected cosine is :func:`~anysafe_trl.modules.object_occupancy_similarity` of
+            the predicted scenes. Use it with that label, at the label's bandwidth.
 
     Examples:
         >>> ProjectorTrainingConfig(steps=100).out_dim
@@ -59,10 +64,25 @@ class ProjectorTrainingConfig:
     batch_size: int = 512
     lr: float = 1e-3
     seed: int = 0
+    occupancy_bandwidth: float | None = None
 
     def __post_init__(self) -> None:
         require_counts(self, "out_dim", "steps", "batch_size")
         require_positive(self, "lr")
+        if self.occupancy_bandwidth is not None:
+            require_positive(self, "occupancy_bandwidth")
+            if self.out_dim % 2:
+                raise ValueError(
+                    "ProjectorTrainingConfig: with occupancy_bandwidth, out_dim holds (x, y) "
+                    f"positions and must be even, got {self.out_dim}."
+                )
+
+    def build(self, latent_dim: int) -> FailureProjector:
+        """The untrained projector these settings describe, for latents of ``latent_dim``."""
+        head = None
+        if self.occupancy_bandwidth is not None:
+            head = OccupancyFeatures(self.occupancy_bandwidth)
+        return FailureProjector(latent_dim, self.out_dim, self.hidden, head=head)
 
 
 def _pairs(
@@ -201,7 +221,14 @@ def train_projector(
 
     The world model is frozen: the rows hold precomputed latents (for example from
     :func:`labelled_latents`). Both rows of a pair are drawn independently at every step,
-    uniformly or in proportion to ``row_weights``. With an ``output`` file the run is
+    uniformly or in proportion to ``row_weights``.
+
+    With ``config.occupancy_bandwidth`` the projector ends in
+    :class:`~anysafe_trl.modules.OccupancyFeatures`, whose cosines are the occupancy label
+    itself, so there is nothing pairwise left to fit: the MLP regresses each row's label (its
+    objects' flattened positions) by mean squared error, a per-row target that is better
+    posed and far cheaper than cosines through the occupancy maps. ``similarity`` must then
+    be that label; it is checked on the rows. With an ``output`` file the run is
     resumable (:class:`~anysafe_trl.training.ResumableTraining`): a checkpoint every
     ``checkpoint_every`` steps, tied to the rows, the weights and the similarity's name.
 
@@ -223,7 +250,9 @@ def train_projector(
 
     Raises:
         KeyError: the rows lack ``"latent"`` or ``label_key``.
-        ValueError: ``row_weights`` has the wrong shape or is not a valid weighting.
+        ValueError: ``row_weights`` has the wrong shape or is not a valid weighting; with
+            ``occupancy_bandwidth``, the labels are not ``out_dim`` positions or
+            ``similarity`` is not the occupancy label of that bandwidth.
     """
     require_entries(train_rows, ("latent", label_key), "train_projector")
     if row_weights is not None and (
@@ -237,6 +266,9 @@ def train_projector(
             f"with a positive sum, got shape {tuple(row_weights.shape)}."
         )
     latents, labels = train_rows["latent"].float(), train_rows[label_key]
+    projector = config.build(latents.shape[-1])
+    if projector.head is not None:
+        _check_occupancy_labels(projector.head, labels, similarity, config.out_dim)
     run = ResumableTraining(
         output,
         CHECKPOINT_KIND,
@@ -255,16 +287,19 @@ def train_projector(
         progress=progress,
     )
     generator = torch.Generator().manual_seed(config.seed)
-    projector = FailureProjector(latents.shape[-1], config.out_dim, config.hidden)
     optimizer = torch.optim.Adam(projector.parameters(), lr=config.lr)
     run.resume(model=projector, optimizer=optimizer, generator=generator)
     with run:
         while not run.complete:
             first, second = _pairs(train_rows, config.batch_size, generator, row_weights)
-            cosine = F.cosine_similarity(
-                projector(latents[first]), projector(latents[second]), dim=-1
-            )
-            loss = (cosine - similarity(labels[first], labels[second])).pow(2).mean()
+            if projector.head is None:
+                cosine = F.cosine_similarity(
+                    projector(latents[first]), projector(latents[second]), dim=-1
+                )
+                loss = (cosine - similarity(labels[first], labels[second])).pow(2).mean()
+            else:
+                rows = torch.cat((first, second))
+                loss = (projector.layers(latents[rows]) - labels[rows]).pow(2).mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -272,6 +307,29 @@ def train_projector(
             if run.log_due:
                 run.log({"projector/loss": loss.item()}, loss=f"{loss.item():.4f}")
     return projector.eval()
+
+
+def _check_occupancy_labels(
+    head: torch.nn.Module, labels: torch.Tensor, similarity: Similarity, out_dim: int
+) -> None:
+    """Raise unless the labels are ``out_dim`` positions whose ``similarity`` the head gives."""
+    if labels.shape[-1] != out_dim:
+        raise ValueError(
+            f"train_projector: with occupancy_bandwidth the labels are the positions the MLP "
+            f"predicts, so out_dim must be their size {labels.shape[-1]}, got {out_dim}."
+        )
+    sample = labels[
+        torch.randperm(labels.shape[0], generator=torch.Generator().manual_seed(0))[:64]
+    ]
+    sample = sample.float()
+    cosine = F.cosine_similarity(head(sample).unsqueeze(1), head(sample).unsqueeze(0), dim=-1)
+    gap = (cosine - similarity(sample.unsqueeze(1), sample.unsqueeze(0))).abs().max().item()
+    if gap > 1e-3:
+        raise ValueError(
+            "train_projector: similarity is not the occupancy label the projector's head "
+            f"computes (largest difference {gap:.3f} on the rows); pass "
+            f"object_occupancy_similarity with bandwidth={head.bandwidth}."
+        )
 
 
 def _run_settings(config: ProjectorTrainingConfig) -> dict:
@@ -293,6 +351,6 @@ def load_projector(path: str | os.PathLike) -> FailureProjector:
     config = ProjectorTrainingConfig(
         **{**checkpoint["config"], "hidden": tuple(checkpoint["config"]["hidden"])}
     )
-    projector = FailureProjector(checkpoint["latent_dim"], config.out_dim, config.hidden)
+    projector = config.build(checkpoint["latent_dim"])
     load_state_strict(projector, checkpoint["state"]["model"], path)
     return projector.eval()

@@ -127,9 +127,23 @@ class SweepLabelConfig:
     Args:
         bandwidth: width of each object's bump in
             :func:`~anysafe_trl.modules.object_occupancy_similarity`, the projector's label.
+        occupancy_projector: end the projector in
+            :class:`~anysafe_trl.modules.OccupancyFeatures` at ``bandwidth``: it predicts
+            every object's position, and its cosine margin is the label of the predicted
+            scenes (the projector's ``out_dim`` and ``occupancy_bandwidth`` are then set from
+            the env and ``bandwidth``). ``False``: the paper's MLP projector, fitted to pairs.
     """
 
     bandwidth: float = 0.05
+    occupancy_projector: bool = True
+
+    def projector(
+        self, training: ProjectorTrainingConfig, num_objects: int
+    ) -> ProjectorTrainingConfig:
+        """The projector's settings for these labels and ``num_objects`` objects."""
+        if not self.occupancy_projector:
+            return training
+        return replace(training, out_dim=2 * num_objects, occupancy_bandwidth=self.bandwidth)
 
 
 @dataclass(frozen=True)
@@ -185,6 +199,9 @@ class SweepFilterConfig:
         fixed: also train the three fixed filters (one failure classifier and filter per
             region of ``FIXED_REGIONS``), the LatentSafe baseline.
         classifier_steps: Adam steps of each fixed filter's failure classifier.
+        workers: filters trained at once, each in its own process with one torch thread
+            (:func:`~recipes.stages.run_in_processes`); a bookkeeping setting, so changing
+            it retrains nothing.
     """
 
     # A shorter effective horizon than the Dubins car's (0.95: about 20 steps, 1.6 s): the
@@ -197,6 +214,18 @@ class SweepFilterConfig:
     single_image_starts: int = 8192
     fixed: bool = True
     classifier_steps: int = 2000
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        require_counts(
+            self,
+            "imagined_envs",
+            "horizon",
+            "constraint_bank",
+            "single_image_starts",
+            "classifier_steps",
+            "workers",
+        )
 
 
 @dataclass(frozen=True)

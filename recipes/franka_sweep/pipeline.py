@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -59,6 +61,7 @@ from recipes.stages import (
     encode_rows,
     filters_to_train,
     reuse_artefact,
+    run_in_processes,
     run_stages,
     training_device,
 )
@@ -244,7 +247,7 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
     )
     trained = train_projector(
         torch.cat((train_rows.select(*scenes.keys()), scenes)),
-        config.projector,
+        config.labels.projector(config.projector, config.env.num_objects),
         path,
         similarity=similarity,
         label_key="label",
@@ -366,19 +369,25 @@ def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region)
     )
 
 
-def train_filters(config: FrankaSweepRecipeConfig) -> Path:
-    """Train AnySafe (and the fixed filters) in imagination into ``run_dir/filters``."""
-    folder = config.run_dir / "filters"
-    inputs = [
+def filter_inputs(config: FrankaSweepRecipeConfig) -> list[Path]:
+    """The artefacts the filters are trained from."""
+    return [
         config.run_dir / "world_model.pt",
         config.run_dir / "projector.pt",
         config.run_dir / "constraint_scenes",
     ]
-    settings = asdict(config.filter)
-    paths = {name: filter_path(config, name) for name in filter_names(config)}
-    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
-    if not todo:
-        return folder
+
+
+def imagination_inputs(config: FrankaSweepRecipeConfig, *, classifier_rows: bool) -> dict:
+    """What every filter's training reads, computed once for all of them.
+
+    Returns:
+        ``"starts"`` (the imagination's start latents: the training episodes' posteriors and
+        single-image latents of ``single_image_starts`` training images), ``"bank"`` (the
+        constraint latents: training images and the train split's constraint scenes) and,
+        with ``classifier_rows``, the training latents with their ``"object_positions"`` that
+        the fixed filters' classifiers learn from.
+    """
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     train = dataset["train"]
@@ -397,43 +406,86 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
             scene_rows(config, "train", model)["latent"],
         )
     )
-    delta = CalibrationResult.load(calibration_path(config, config.calibration.alphas[0])).delta
-    classifier_rows = None
-    for name in todo:
-        if name == "anysafe":
-            margin, constraints, threshold = CosineMargin(load_projector(inputs[1])), bank, delta
-        else:
-            region = FIXED_REGIONS[int(name.removeprefix("fixed"))]
-            if classifier_rows is None:
-                classifier_rows = labelled_latents(model, train, label_key="object_positions")
-            margin = region_classifier(config, classifier_rows, region)
-            # One constant constraint: the classifier ignores it, the networks always see it.
-            constraints, threshold = bank[:1], 0.0
-        env = TransformedEnv(
-            LatentImaginationEnv(
-                model,
-                starts,
-                num_envs=config.filter.imagined_envs,
-                sample=False,
-                seed=config.filter.training.seed,
-            ),
-            Compose(
-                StepCounter(max_steps=config.filter.horizon),
-                ConstraintRelabel(constraints, margin, seed=config.filter.training.seed),
-            ),
-        )
-        start = time.perf_counter()
-        record_inputs(filter_path(config, name), inputs, settings)
-        train_reach_avoid(
-            env,
-            config.filter.training,
-            filter_path(config, name),
-            logger=RerunLogger(name, folder, application_id="anysafe_trl_reach_avoid"),
-            unsafe_threshold=threshold,
-            metadata={"filter": name},
-            progress=config.progress,
-        )
-        print(f"[filter] {name} trained in {time.perf_counter() - start:.1f} s")
+    shared = {"starts": starts, "bank": bank}
+    if classifier_rows:
+        shared["classifier_rows"] = labelled_latents(model, train, label_key="object_positions")
+    return shared
+
+
+def train_filter(config: FrankaSweepRecipeConfig, shared_path: Path, name: str) -> None:
+    """Train one filter (``"anysafe"`` or ``"fixed<k>"``) in imagination.
+
+    Args:
+        config: the recipe configuration.
+        shared_path: a file holding :func:`imagination_inputs`.
+        name: the filter.
+    """
+    shared = torch.load(shared_path, weights_only=False)
+    model = load_world_model(config.run_dir / "world_model.pt")
+    if name == "anysafe":
+        margin = CosineMargin(load_projector(config.run_dir / "projector.pt"))
+        constraints = shared["bank"]
+        threshold = CalibrationResult.load(
+            calibration_path(config, config.calibration.alphas[0])
+        ).delta
+    else:
+        region = FIXED_REGIONS[int(name.removeprefix("fixed"))]
+        margin = region_classifier(config, shared["classifier_rows"], region)
+        # One constant constraint: the classifier ignores it, the networks always see it.
+        constraints, threshold = shared["bank"][:1], 0.0
+    env = TransformedEnv(
+        LatentImaginationEnv(
+            model,
+            shared["starts"],
+            num_envs=config.filter.imagined_envs,
+            sample=False,
+            seed=config.filter.training.seed,
+        ),
+        Compose(
+            StepCounter(max_steps=config.filter.horizon),
+            ConstraintRelabel(constraints, margin, seed=config.filter.training.seed),
+        ),
+    )
+    start = time.perf_counter()
+    train_reach_avoid(
+        env,
+        config.filter.training,
+        filter_path(config, name),
+        logger=RerunLogger(
+            name, config.run_dir / "filters", application_id="anysafe_trl_reach_avoid"
+        ),
+        unsafe_threshold=threshold,
+        metadata={"filter": name},
+        progress=config.progress,
+    )
+    print(f"[filter] {name} trained in {time.perf_counter() - start:.1f} s", flush=True)
+
+
+def train_filters(config: FrankaSweepRecipeConfig) -> Path:
+    """Train AnySafe (and the fixed filters) in imagination into ``run_dir/filters``.
+
+    The filters train ``filter.workers`` at a time, each in its own process.
+    """
+    folder = config.run_dir / "filters"
+    inputs = filter_inputs(config)
+    settings = asdict(config.filter)
+    paths = {name: filter_path(config, name) for name in filter_names(config)}
+    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
+    if not todo:
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    shared = imagination_inputs(config, classifier_rows=any(name != "anysafe" for name in todo))
+    # Named like a staging file, so that an interrupted run's copy is removed at the next start.
+    handle, shared_path = tempfile.mkstemp(prefix=".imagination-inputs.", dir=folder)
+    os.close(handle)
+    try:
+        torch.save(shared, shared_path)
+        for name in todo:
+            record_inputs(filter_path(config, name), inputs, settings)
+        train = functools.partial(train_filter, config, Path(shared_path))
+        run_in_processes(train, todo, config.filter.workers)
+    finally:
+        Path(shared_path).unlink(missing_ok=True)
     return folder
 
 
