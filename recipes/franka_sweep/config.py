@@ -254,7 +254,9 @@ class SweepEvaluationConfig:
     negative_sweeps: int = 30
     negative_clearance: float = 0.1
     far: float = 0.05
-    switch_margin: float = 0.1
+    # 0.1 kept one more sweep out of 30 and filtered 2.5 times more negative-sweep steps
+    # (docs/franka_sweep.md).
+    switch_margin: float = 0.05
     seed: int = 0
 
     def __post_init__(self) -> None:
