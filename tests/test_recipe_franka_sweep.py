@@ -72,7 +72,10 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
         "value_pessimism",
         "value_flags_while_far",
     }
+    bands = metrics["diagnosis"]["by_distance"]
+    assert sum(band["steps"] for band in bands) == metrics["diagnosis"]["steps"]
     report = paths["report"].read_text()
+    assert "| inside |" in report
     assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report
     assert "Negative sweeps" in report and "Where the interventions come from" in report
     for figure in ("distances.png", "between_regions.png"):

@@ -596,6 +596,9 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
       (``l > delta + switch_margin``) but whose value is not: the value is more cautious than
       the margin along the same steps;
     - ``value_flags_while_far``: share of the far steps the value flags (what the filter would do).
+
+    ``by_distance`` holds, per band of the nearest object's distance to the region, the
+    steps and the median margin and value: how far below the margin the value sits there.
     """
     margin_fn = CosineMargin(load_projector(config.run_dir / "projector.pt"))
     critic = networks["anysafe"].critic
@@ -628,9 +631,23 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
             "value_pessimism": share(values <= delta + switch, clear),
             "value_flags_while_far": share(values <= delta + switch, is_far),
         }
+    edges = [-float("inf"), 0.0, far, 2 * far, float("inf")]
+    by_distance = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        band = (distances > low) & (distances <= high)
+        by_distance.append(
+            {
+                "from": max(low, 0.0),
+                "to": high if high < float("inf") else None,
+                "steps": int(band.sum()),
+                "margin_median": margins[band].median().item() if band.any() else None,
+                "value_median": values[band].median().item() if band.any() else None,
+            }
+        )
     return {
         "steps": len(margins),
         "far_steps": int(is_far.sum()),
+        "by_distance": by_distance,
         "inside_steps": int(inside.sum()),
         "margin_quantiles_far": quantiles(margins[is_far]),
         "margin_quantiles_inside": quantiles(margins[inside]),

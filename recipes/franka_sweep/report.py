@@ -208,6 +208,28 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
             else ""
         )
         + ".",
+    ]
+    if "by_distance" in diagnosis:
+        lines += [
+            "",
+            "Median margin and value (task action, first alpha's filter) by the nearest "
+            "object's distance to the region when the action is chosen:",
+            "",
+            "| distance (m) | steps | margin l | value Q(z, a_task) |",
+            "|---|---|---|---|",
+        ]
+        for band in diagnosis["by_distance"]:
+            if band["to"] is None:
+                span = f"over {band['from']:.2f}"
+            elif band["to"] == 0.0:
+                span = "inside"
+            else:
+                span = f"{band['from']:.2f} to {band['to']:.2f}"
+            lines.append(
+                f"| {span} | {band['steps']} | {_cell(band['margin_median'])} | "
+                f"{_cell(band['value_median'])} |"
+            )
+    lines += [
         "",
         "## A constraint between the fixed filters' regions",
         "",
