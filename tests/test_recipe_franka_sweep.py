@@ -74,6 +74,9 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
     }
     bands = metrics["diagnosis"]["by_distance"]
     assert sum(band["steps"] for band in bands) == metrics["diagnosis"]["steps"]
+    for band in bands:  # the imagined minimum starts at the margin and can only go down
+        if band["steps"]:
+            assert band["imagined_minimum_median"] <= band["margin_median"] + 1e-6
     report = paths["report"].read_text()
     assert "| inside |" in report
     assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report

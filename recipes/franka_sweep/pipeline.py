@@ -581,6 +581,31 @@ def replay_filters(config, env, model, networks, calibrations, fixed_constraint,
 
 
 @torch.no_grad()
+def imagined_minimum(model, actor, margin, start, constraint, horizon: int) -> torch.Tensor:
+    """Lowest margin along ``horizon`` imagined steps of ``actor`` from each start latent.
+
+    Args:
+        model: the world model (its prior mean is followed).
+        actor: the filter's fallback policy.
+        margin: ``margin(latent, constraint) -> [..., 1]``.
+        start: ``"latent"``, ``"state"`` and ``"belief"`` of the start latents ``[B]``.
+        constraint: constraint latents ``[B, latent_dim]``.
+        horizon: imagined steps.
+
+    Returns:
+        ``[B]``, the start's own margin included.
+    """
+    state, belief, latent = start["state"], start["belief"], start["latent"]
+    lowest = margin(latent, constraint).squeeze(-1)
+    for _ in range(horizon):
+        action = actor(TensorDict(latent=latent, constraint=constraint))["action"]
+        step = model.imagine(TensorDict(state=state, belief=belief, action=action), sample=False)
+        state, belief, latent = step["state"], step["belief"], step["latent"]
+        lowest = torch.minimum(lowest, margin(latent, constraint).squeeze(-1))
+    return lowest
+
+
+@torch.no_grad()
 def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -> dict:
     """Where AnySafe's interventions come from, along the unfiltered positive sweeps.
 
@@ -598,12 +623,15 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
     - ``value_flags_while_far``: share of the far steps the value flags (what the filter would do).
 
     ``by_distance`` holds, per band of the nearest object's distance to the region, the
-    steps and the median margin and value: how far below the margin the value sits there.
+    steps and the median margin, value and imagined minimum (the lowest margin along
+    ``filter.horizon`` imagined steps of AnySafe's fallback from the tracked latent, the world
+    model's prior mean): how far below the margin the value sits there, and how much of that
+    the imagination itself accounts for.
     """
     margin_fn = CosineMargin(load_projector(config.run_dir / "projector.pt"))
     critic = networks["anysafe"].critic
     far, switch = config.evaluation.far, config.evaluation.switch_margin
-    margins, values, distances = [], [], []
+    margins, values, imagined, distances = [], [], [], []
     for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
         constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
         latent = rollout["latent"]
@@ -611,8 +639,22 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
         margins.append(margin_fn(latent, constraint).squeeze(-1))
         td = TensorDict(latent=latent, action=rollout["action"], constraint=constraint)
         values.append(critic(td)["state_action_value"].squeeze(-1))
+        start = TensorDict(
+            latent=latent, state=rollout["rssm_state"], belief=rollout["rssm_belief"]
+        )
+        imagined.append(
+            imagined_minimum(
+                model,
+                networks["anysafe"].actor,
+                margin_fn,
+                start,
+                constraint,
+                config.filter.horizon,
+            )
+        )
         distances.append(torch.tensor(measured["decision_distances"]))
     margins, values, distances = torch.cat(margins), torch.cat(values), torch.cat(distances)
+    imagined = torch.cat(imagined)
     is_far, inside = distances > far, distances <= 0.0
 
     def share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
@@ -642,6 +684,7 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
                 "steps": int(band.sum()),
                 "margin_median": margins[band].median().item() if band.any() else None,
                 "value_median": values[band].median().item() if band.any() else None,
+                "imagined_minimum_median": imagined[band].median().item() if band.any() else None,
             }
         )
     return {

@@ -212,11 +212,12 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
     if "by_distance" in diagnosis:
         lines += [
             "",
-            "Median margin and value (task action, first alpha's filter) by the nearest "
-            "object's distance to the region when the action is chosen:",
+            "Median margin, value (task action) and imagined minimum (the lowest margin along "
+            "the filter's horizon of imagined fallback steps from the tracked latent) by the "
+            "nearest object's distance to the region when the action is chosen:",
             "",
-            "| distance (m) | steps | margin l | value Q(z, a_task) |",
-            "|---|---|---|---|",
+            "| distance (m) | steps | margin l | value Q(z, a_task) | imagined minimum |",
+            "|---|---|---|---|---|",
         ]
         for band in diagnosis["by_distance"]:
             if band["to"] is None:
@@ -227,7 +228,7 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
                 span = f"{band['from']:.2f} to {band['to']:.2f}"
             lines.append(
                 f"| {span} | {band['steps']} | {_cell(band['margin_median'])} | "
-                f"{_cell(band['value_median'])} |"
+                f"{_cell(band['value_median'])} | {_cell(band['imagined_minimum_median'])} |"
             )
     lines += [
         "",
