@@ -1,6 +1,6 @@
+import multiprocessing
 import os
 import signal
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,17 +127,21 @@ def test_a_run_removes_what_interrupted_writes_left_and_nothing_else(tmp_path):
 
 
 def _process_and_threads(job):
-    if job == "fail":
+    together, name = job
+    if name == "fail":
         raise RuntimeError("job failed")
-    time.sleep(0.5)  # long enough that both workers take a job
+    if together is not None:
+        together.wait(timeout=60)  # both jobs at once, or the barrier breaks
     return os.getpid(), torch.get_num_threads()
 
 
 def test_jobs_run_in_separate_single_threaded_processes_and_errors_come_back():
-    results = run_in_processes(_process_and_threads, ["a", "b"], workers=2)
+    with multiprocessing.get_context("spawn").Manager() as manager:
+        together = manager.Barrier(2)
+        results = run_in_processes(_process_and_threads, [(together, "a"), (together, "b")], 2)
     assert len({pid for pid, _ in results}) == 2 and os.getpid() not in {p for p, _ in results}
     assert all(threads == 1 for _, threads in results)
-    # One worker: the jobs run here, in order.
-    assert run_in_processes(_process_and_threads, ["a"], workers=2)[0][0] == os.getpid()
+    # One job: it runs here.
+    assert run_in_processes(_process_and_threads, [(None, "a")], workers=2)[0][0] == os.getpid()
     with pytest.raises(RuntimeError, match="job failed"):
-        run_in_processes(_process_and_threads, ["a", "fail"], workers=2)
+        run_in_processes(_process_and_threads, [(None, "a"), (None, "fail")], workers=2)

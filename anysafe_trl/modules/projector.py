@@ -275,14 +275,15 @@ class OccupancyFeatures(nn.Module):
                 f"bandwidth={bandwidth}, spacing={spacing}, low={low}, high={high}."
             )
         self.bandwidth = bandwidth
-        axis = torch.arange(low, high + spacing / 2, spacing)
-        grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), dim=-1).reshape(-1, 2)
-        self.register_buffer("grid", grid, persistent=False)
+        # The grid is axis x axis, flattened with x first; both coordinates use one axis.
+        self.register_buffer(
+            "axis", torch.arange(low, high + spacing / 2, spacing), persistent=False
+        )
 
     @property
     def out_dim(self) -> int:
         """Number of grid points: the size of a map."""
-        return self.grid.shape[0]
+        return self.axis.shape[0] ** 2
 
     def forward(self, positions: torch.Tensor) -> torch.Tensor:
         """Maps ``[..., out_dim]`` of flattened positions ``[..., 2 N]``."""
@@ -291,8 +292,12 @@ class OccupancyFeatures(nn.Module):
                 "OccupancyFeatures: positions must be flattened (x, y) pairs, got size "
                 f"{positions.shape[-1]}."
             )
-        objects = positions.unflatten(-1, (-1, 2)).unsqueeze(-2)
-        squared = (objects - self.grid.to(positions.dtype)).pow(2).sum(-1)
+        objects = positions.unflatten(-1, (-1, 2))
+        axis = self.axis.to(positions.dtype)
+        # Squared distances to every grid point from per-axis terms, [..., N, R * R].
+        across = (objects[..., 0:1] - axis).pow(2).unsqueeze(-1)
+        along = (objects[..., 1:2] - axis).pow(2).unsqueeze(-2)
+        squared = (across + along).flatten(-2)
         return torch.exp(-squared / (2 * self.bandwidth**2)).sum(-2)
 
 

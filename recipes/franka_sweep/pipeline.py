@@ -369,15 +369,6 @@ def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region)
     )
 
 
-def filter_inputs(config: FrankaSweepRecipeConfig) -> list[Path]:
-    """The artefacts the filters are trained from."""
-    return [
-        config.run_dir / "world_model.pt",
-        config.run_dir / "projector.pt",
-        config.run_dir / "constraint_scenes",
-    ]
-
-
 def imagination_inputs(config: FrankaSweepRecipeConfig, *, classifier_rows: bool) -> dict:
     """What every filter's training reads, computed once for all of them.
 
@@ -467,7 +458,11 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     The filters train ``filter.workers`` at a time, each in its own process.
     """
     folder = config.run_dir / "filters"
-    inputs = filter_inputs(config)
+    inputs = [
+        config.run_dir / "world_model.pt",
+        config.run_dir / "projector.pt",
+        config.run_dir / "constraint_scenes",
+    ]
     settings = asdict(config.filter)
     paths = {name: filter_path(config, name) for name in filter_names(config)}
     todo = filters_to_train(paths, inputs, settings, redo=config.redo)
