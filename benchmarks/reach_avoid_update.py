@@ -16,6 +16,7 @@ import time
 
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.objectives import DDPGLoss, SoftUpdate
@@ -98,23 +99,31 @@ def updates_per_second(kind: str, compiled: bool, steps: int, batches: list) -> 
     return steps / (time.perf_counter() - start)
 
 
-def collection_rate(frames: int) -> float:
-    """Imagined transitions per second through ``Collector``, 256 envs, with relabelling."""
+def quick_imagination_env() -> TransformedEnv:
+    """256 imagined envs at the quick world model's sizes (untrained), under relabelling."""
     torch.manual_seed(0)
     model = RSSMWorldModel(RSSMConfig(stoch_dim=32, deter_dim=256, hidden_dim=256, channels=16))
     starts = model.initial_state(torch.Size([4096])).apply(torch.randn_like)
     bank = torch.randn(4096, model.latent_dim)
-    env = TransformedEnv(
+    return TransformedEnv(
         LatentImaginationEnv(model, starts, num_envs=256, seed=0),
         Compose(
             StepCounter(max_steps=16),
             ConstraintRelabel(bank, CosineMargin(FailureProjector(model.latent_dim)), seed=0),
         ),
     )
-    actor = make_constraint_actor(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
+
+
+def quick_actor() -> TensorDictModuleBase:
+    """The fallback policy at the quick sizes."""
+    return make_constraint_actor(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
+
+
+def collection_rate(frames: int) -> float:
+    """Imagined transitions per second through ``Collector``, 256 envs, with relabelling."""
     collector = Collector(
-        env,
-        actor,
+        quick_imagination_env(),
+        quick_actor(),
         frames_per_batch=4096,
         total_frames=frames,
         auto_register_policy_transforms=False,

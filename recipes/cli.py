@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import signal
 import sys
 from collections.abc import Callable
@@ -11,6 +12,7 @@ import tyro
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
+from recipes.provenance import ArtefactChanged
 from recipes.stages import RunFolderBusy
 
 
@@ -22,11 +24,11 @@ def run_recipe(
 ) -> None:
     """Parse ``[preset] [--options]`` (``quick`` when no preset is named) and run the recipe.
 
-    A dataset or checkpoint that does not match the configuration, an unknown preset and a run
-    folder in use by another process end the program with a one-line message instead of a
-    traceback. Ctrl-C and SIGTERM end it with a short message saying that what was saved is
-    kept and how to resume, and exit codes 130 and 143, so that a scheduler sees the run as
-    unfinished.
+    A dataset, checkpoint or artefact that is corrupt or does not match the configuration, a
+    full disk, an unknown preset and a run folder in use by another process end the program
+    with a one-line message instead of a traceback. Ctrl-C and SIGTERM end it with a short
+    message saying that what was saved is kept and how to resume, and exit codes 130 and 143,
+    so that a scheduler sees the run as unfinished.
     """
     args = sys.argv[1:] if argv is None else argv
     if args and not args[0].startswith("-") and args[0] not in presets:
@@ -40,8 +42,12 @@ def run_recipe(
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         run(config)
-    except (DatasetError, CheckpointError, RunFolderBusy) as err:
+    except (DatasetError, CheckpointError, RunFolderBusy, ArtefactChanged) as err:
         sys.exit(f"error: {err}")
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        sys.exit(f"error: the disk is full ({err}); free some space and run again to resume.")
     except KeyboardInterrupt as interrupt:
         code = 143 if isinstance(interrupt, _Terminated) else 130
         print(

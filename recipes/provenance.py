@@ -1,9 +1,11 @@
 """What each cached recipe artefact was made from, so that a stale one is remade, not reused.
 
 Beside an artefact ``name`` a stage writes ``name.inputs.json``: the SHA-256 of each input file
-(a dataset folder is represented by its ``metadata.json``) and the stage's settings. A later run
-reuses the artefact only when both match. Settings that change only when a stage saves or logs
-(:data:`BOOKKEEPING`), never what it makes, are left out at any depth.
+(a dataset folder is represented by its ``metadata.json``), the stage's settings and, for a
+finished artefact, the SHA-256 of the artefact itself. A later run reuses the artefact only
+when all three match, so an artefact changed on disk since it was made is never reused. Settings
+that change only when a stage saves or logs (:data:`BOOKKEEPING`), never what it makes, are left
+out at any depth.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ def digest(path: Path) -> str:
     return sha.hexdigest()
 
 
-BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every", "workers"})
+BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every", "workers", "exact_resume"})
 
 
 def _outcome(settings: Any) -> Any:
@@ -39,6 +41,11 @@ def _outcome(settings: Any) -> Any:
     return settings
 
 
+def normalise(settings: Any) -> Any:
+    """``settings`` as a sidecar records them: through JSON, without bookkeeping keys."""
+    return _outcome(json.loads(json.dumps(settings, default=str)))
+
+
 def _sidecar(artefact: Path) -> Path:
     return artefact.with_name(artefact.name + ".inputs.json")
 
@@ -46,19 +53,66 @@ def _sidecar(artefact: Path) -> Path:
 def _record(inputs: Sequence[Path], settings: Any) -> dict:
     return {
         "inputs": {str(path.name): digest(path) for path in inputs},
-        "settings": _outcome(json.loads(json.dumps(settings, default=str))),
+        "settings": normalise(settings),
     }
 
 
-def is_current(artefact: Path, inputs: Sequence[Path], settings: Any) -> bool:
-    """``True`` when ``artefact`` exists and was made from these inputs and settings."""
+def _recorded(artefact: Path) -> dict | None:
     sidecar = _sidecar(artefact)
-    if not artefact.exists() or not sidecar.exists():
+    return json.loads(sidecar.read_text()) if sidecar.exists() else None
+
+
+class ArtefactChanged(RuntimeError):
+    """An artefact's contents differ from the digest recorded when it was made."""
+
+
+def has_changed(artefact: Path) -> bool:
+    """``True`` when ``artefact`` exists and differs from the digest recorded with it."""
+    recorded = _recorded(artefact)
+    if not artefact.exists() or recorded is None or "artefact" not in recorded:
         return False
-    return json.loads(sidecar.read_text()) == _record(inputs, settings)
+    return digest(artefact) != recorded["artefact"]
+
+
+def check_unchanged(artefact: Path) -> None:
+    """Raise :class:`ArtefactChanged` if ``artefact`` was changed since it was made.
+
+    For readers of an artefact that do not remake it (a report reading ``metrics.json``).
+    """
+    if has_changed(artefact):
+        raise ArtefactChanged(
+            f"{artefact} has changed since it was written (its SHA-256 differs from the one "
+            f"in {_sidecar(artefact).name}); run the stage that makes it again, with --redo."
+        )
+
+
+def is_current(artefact: Path, inputs: Sequence[Path], settings: Any) -> bool:
+    """``True`` when ``artefact`` exists, unchanged, and was made from these inputs and settings."""
+    recorded = _recorded(artefact)
+    if not artefact.exists() or recorded is None or has_changed(artefact):
+        return False
+    recorded.pop("artefact", None)
+    return recorded == _record(inputs, settings)
 
 
 def record_inputs(artefact: Path, inputs: Sequence[Path], settings: Any) -> None:
-    """Write what ``artefact`` is made from (atomically)."""
+    """Write what the finished ``artefact`` was made from, and its digest (atomically).
+
+    Later changes to the artefact's contents then make it stale (:func:`has_changed`).
+
+    Raises:
+        FileNotFoundError: ``artefact`` does not exist yet.
+    """
+    record = {**_record(inputs, settings), "artefact": digest(artefact)}
+    with atomic_path(_sidecar(artefact)) as staging:
+        staging.write_text(json.dumps(record, indent=2))
+
+
+def record_resumable(artefact: Path, inputs: Sequence[Path], settings: Any) -> None:
+    """Write what a resumable ``artefact`` is made from, before its first checkpoint.
+
+    No digest is recorded: the artefact changes at every checkpoint, and its own check (a
+    checkpoint's digest) guards its contents.
+    """
     with atomic_path(_sidecar(artefact)) as staging:
         staging.write_text(json.dumps(_record(inputs, settings), indent=2))

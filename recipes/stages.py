@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fcntl
+import json
 import multiprocessing
 import os
 import shutil
@@ -21,7 +22,7 @@ from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
 from anysafe_trl.world_models import RSSMWorldModel
-from recipes.provenance import is_current
+from recipes.provenance import check_unchanged, has_changed, is_current, record_resumable
 
 # Reach-avoid training of the smoke presets: every code path, in seconds.
 SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(
@@ -35,6 +36,7 @@ SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(
     gamma_anneal_updates=10,
     checkpoint_every=10,
     log_every=5,
+    exact_resume=True,
 )
 
 
@@ -46,8 +48,24 @@ def reuse_artefact(
         print(f"[{stage}] reusing {artefact}")
         return True
     if artefact.exists() and not redo:
-        print(f"[{stage}] {artefact} was made from other inputs or settings: remaking it")
+        why = (
+            "has changed since it was written (its SHA-256 differs from the recorded one)"
+            if has_changed(artefact)
+            else "was made from other inputs or settings"
+        )
+        print(f"[{stage}] {artefact} {why}: remaking it")
     return False
+
+
+def load_metrics(run_dir: Path) -> dict:
+    """``run_dir/metrics.json``, checked against the digest the evaluate stage recorded.
+
+    Raises:
+        ArtefactChanged: the file was changed since the evaluate stage wrote it.
+    """
+    path = Path(run_dir) / "metrics.json"
+    check_unchanged(path)
+    return json.loads(path.read_text())
 
 
 def training_device(device: str | None) -> torch.device:
@@ -158,6 +176,22 @@ def encode_rows(model: RSSMWorldModel, rows: TensorDictBase, chunk: int = 2048) 
     return torch.cat(pieces)
 
 
+def discard_stale(
+    stage: str, path: Path, inputs: Sequence[Path], settings: Any, *, redo: bool
+) -> None:
+    """Make way for a resumable artefact: remove it if made from other inputs or settings.
+
+    A current one (finished or partial) is kept, so that its training resumes; otherwise what
+    the new one is made from is recorded before its first checkpoint.
+    """
+    if not redo and is_current(path, inputs, settings):
+        return
+    if path.exists():
+        print(f"[{stage}] {path} was made from other inputs or settings: retraining")
+    path.unlink(missing_ok=True)
+    record_resumable(path, inputs, settings)
+
+
 def filters_to_train(
     paths: Mapping[str, Path], inputs: Sequence[Path], settings: Any, *, redo: bool
 ) -> list[str]:
@@ -167,10 +201,7 @@ def filters_to_train(
     """
     todo = []
     for name, path in paths.items():
-        if redo or not is_current(path, inputs, settings):
-            if path.exists():
-                print(f"[filter] {path} was made from other inputs or settings: retraining")
-            path.unlink(missing_ok=True)
+        discard_stale("filter", path, inputs, settings, redo=redo)
         try:
             load_safety_networks(path)
             print(f"[filter] reusing {path}")

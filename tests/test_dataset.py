@@ -154,12 +154,47 @@ def test_missing_split_folder_raises(dataset, tmp_path):
         OfflineDataset.load(path)
 
 
+def rewrite_metadata(path, edit, *, reseal):
+    """Edit a dataset's metadata; ``reseal`` updates its digest, as a faulty writer would."""
+    from anysafe_trl.data.offline import _metadata_digest
+
+    meta = json.loads((path / "metadata.json").read_text())
+    edit(meta)
+    if reseal:
+        meta["metadata_sha256"] = _metadata_digest(meta)
+    (path / "metadata.json").write_text(json.dumps(meta))
+
+
 def test_row_count_mismatch_raises(dataset, tmp_path):
     path = copy_dataset(dataset, tmp_path)
-    meta = json.loads((path / "metadata.json").read_text())
-    meta["splits"]["val"]["rows"] += 1
-    (path / "metadata.json").write_text(json.dumps(meta))
+    rewrite_metadata(path, lambda meta: meta["splits"]["val"].update(rows=1), reseal=True)
     with pytest.raises(DatasetError, match="'val'.*rows"):
+        OfflineDataset.load(path)
+
+
+def test_edited_metadata_is_refused(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    rewrite_metadata(path, lambda meta: meta.update(seed=4), reseal=False)
+    with pytest.raises(DatasetError, match="metadata.json has changed since it was written"):
+        OfflineDataset.load(path)
+
+
+def test_a_flipped_byte_in_a_split_file_is_refused_naming_the_file(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    state = path / "test" / "state.memmap"
+    data = bytearray(state.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    state.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=r"'test'.*state\.memmap has changed since it was"):
+        OfflineDataset.load(path)
+    # Without verification only sizes are checked: the flip goes through, as documented.
+    assert not (OfflineDataset.load(path, verify=False)["test"] == dataset["test"]).all()
+
+
+def test_a_dataset_written_without_digests_is_refused(dataset, tmp_path):
+    path = copy_dataset(dataset, tmp_path)
+    rewrite_metadata(path, lambda meta: meta.update(format="anysafe_trl.offline/1"), reseal=True)
+    with pytest.raises(DatasetError, match="older version.*collect it again"):
         OfflineDataset.load(path)
 
 
@@ -196,6 +231,26 @@ def test_a_write_the_disk_cannot_hold_is_refused_before_it_starts(tmp_path, monk
             tmp_path / "d", {"train": rows}, {}, placeholders=["pixels"], fill=lambda n, s: None
         )
     assert list(tmp_path.iterdir()) == []  # no staging folder left behind
+
+
+def test_a_disk_that_fills_up_midway_gives_an_error_and_leaves_nothing(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    rows = TensorDict(
+        episode=torch.zeros(4, dtype=torch.int64), obs=torch.zeros(4, 2), batch_size=[4]
+    )
+    reserved = []
+
+    def full_after_one_file(descriptor, offset, length):
+        if reserved:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        reserved.append(length)
+
+    monkeypatch.setattr(os, "posix_fallocate", full_after_one_file)
+    with pytest.raises(DatasetError, match="disk filled up while writing the dataset .*/d"):
+        write_offline_dataset(tmp_path / "d", {"train": rows}, {})
+    assert reserved and list(tmp_path.iterdir()) == []
 
 
 def test_broadcast_entries_are_stored_and_placeholders_need_a_fill(tmp_path):

@@ -67,8 +67,7 @@ def test_training_writes_networks_that_reload_and_logs_to_a_torchrl_logger(tmp_p
     assert {"value_mean", "gamma", "loss_value"} <= logged
 
 
-def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path, monkeypatch):
-    full = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "full.pt", progress=False)
+def interrupted_at_second_checkpoint(config, path, monkeypatch):
     saves = []
     original = ResumableTraining.save
 
@@ -78,11 +77,16 @@ def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path,
         if len(saves) == 2:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(ResumableTraining, "save", save_then_stop)
-    with pytest.raises(KeyboardInterrupt):
-        train_reach_avoid(imagination_env(), CONFIG, tmp_path / "cut.pt", progress=False)
-    monkeypatch.setattr(ResumableTraining, "save", original)
-    assert saves == [10, 20]
+    with monkeypatch.context() as patch:
+        patch.setattr(ResumableTraining, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            train_reach_avoid(imagination_env(), config, path, progress=False)
+    return saves
+
+
+def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path, monkeypatch):
+    full = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "full.pt", progress=False)
+    assert interrupted_at_second_checkpoint(CONFIG, tmp_path / "cut.pt", monkeypatch) == [10, 20]
     with pytest.raises(CheckpointError, match="partial"):
         load_safety_networks(tmp_path / "cut.pt")
     resumed = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "cut.pt", progress=False)
@@ -94,6 +98,26 @@ def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path,
     other = dataclasses.replace(CONFIG, tau=0.1)
     with pytest.raises(CheckpointError, match="tau"):
         train_reach_avoid(imagination_env(), other, tmp_path / "full.pt", progress=False)
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_an_exact_resume_matches_the_uninterrupted_run_bit_for_bit(tmp_path, monkeypatch, exact):
+    config = dataclasses.replace(CONFIG, exact_resume=exact)
+    full = train_reach_avoid(imagination_env(), config, tmp_path / "full.pt", progress=False)
+    assert interrupted_at_second_checkpoint(config, tmp_path / "cut.pt", monkeypatch) == [10, 20]
+    resumed = train_reach_avoid(imagination_env(), config, tmp_path / "cut.pt", progress=False)
+    states = [
+        (a, b)
+        for one, other in ((full.actor, resumed.actor), (full.critic, resumed.critic))
+        for a, b in zip(one.state_dict().values(), other.state_dict().values(), strict=True)
+    ]
+    # Without the buffer and the collector's state a resumed run drifts: the test can fail.
+    assert all(torch.equal(a, b) for a, b in states) == exact
+
+
+def test_an_exact_resume_needs_checkpoints_between_batches():
+    with pytest.raises(ValueError, match="multiple of updates_per_batch"):
+        dataclasses.replace(CONFIG, exact_resume=True, checkpoint_every=15)
 
 
 class NaNMargin(torch.nn.Module):

@@ -148,7 +148,7 @@ def test_a_changed_input_remakes_what_depends_on_it(tmp_path, capsys):
     assert "calibration.pt was made from other inputs" in out
     assert "[filter] anysafe trained" in out
     # Saving and logging intervals change nothing that a stage makes.
-    training = dataclasses.replace(changed.filter.training, checkpoint_every=3, log_every=2)
+    training = dataclasses.replace(changed.filter.training, checkpoint_every=20, log_every=2)
     relogged = dataclasses.replace(
         changed, filter=dataclasses.replace(changed.filter, training=training)
     )
@@ -221,3 +221,53 @@ def test_failure_set_recall_counts_the_similar_grid_pairs_inside_the_set():
     # Three grid states lie within 0.5 of each constraint; only the one at it has margin <= 0.2.
     measured = failure_set_recall(distance_margin, context, 0.5)
     assert measured == {"set_recall": 1 / 3, "set_recall_pairs": 6}
+
+
+@pytest.fixture(scope="module")
+def finished_smoke_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("finished")
+    run(smoke(folder))
+    return folder
+
+
+def flip_a_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "artefact",
+    [
+        "dataset/metadata.json",
+        "dataset/train/pixels.memmap",
+        "world_model.pt",
+        "projector.pt",
+        "calibration.pt",
+        "calibration-eps0.3.pt",
+        "filters/anysafe.pt",
+        "metrics.json",
+        "ground_truth/*.pt",
+    ],
+)
+def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
+    finished_smoke_run, tmp_path, capsys, artefact
+):
+    import shutil
+
+    from anysafe_trl.checkpoints import CheckpointError
+    from recipes.provenance import ArtefactChanged
+
+    folder = tmp_path / "run"
+    shutil.copytree(finished_smoke_run, folder)
+    target = sorted(folder.glob(artefact))[0]
+    flip_a_byte(target)
+    capsys.readouterr()
+    try:
+        run(smoke(folder))
+    except (DatasetError, CheckpointError, ArtefactChanged) as refused:
+        assert str(target) in str(refused)  # a one-line refusal that names the file
+        return
+    out = capsys.readouterr().out
+    assert f"reusing {target}" not in out
+    assert f"{target} has changed since it was written" in out

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 import shutil
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +20,9 @@ from anysafe_trl._io import atomic_path
 
 __all__ = ["DatasetError", "OfflineDataset", "window_replay_buffer", "write_offline_dataset"]
 
-FORMAT = "anysafe_trl.offline/1"
+FORMAT = "anysafe_trl.offline/2"
+# Datasets of this format were written without digests of their files.
+_FORMAT_WITHOUT_DIGESTS = "anysafe_trl.offline/1"
 METADATA_FILE = "metadata.json"
 
 
@@ -108,21 +112,31 @@ class OfflineDataset:
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike, *, expect: Mapping[str, Any] | None = None
+        cls,
+        path: str | os.PathLike,
+        *,
+        expect: Mapping[str, Any] | None = None,
+        verify: bool = True,
     ) -> OfflineDataset:
-        """Open a dataset folder, checking that it is complete and consistent.
+        """Open a dataset folder, checking that it is complete, consistent and unchanged.
+
+        The metadata carries a SHA-256 of itself and of every split file, taken when the
+        dataset was written. The metadata's own digest and the file sizes are always checked;
+        ``verify`` also hashes every file (about 1 GB/s per core, on two threads).
 
         Args:
             path: the dataset folder.
             expect: metadata entries the caller relies on (for example
                 ``{"env_params": {...}}``); any difference raises :class:`DatasetError`.
+            verify: check each file's contents against its digest.
 
         Returns:
             The dataset, with each split memory-mapped.
 
         Raises:
-            DatasetError: the folder or its metadata is missing, a split is missing, truncated
-                or has a different number of rows than recorded, or ``expect`` differs.
+            DatasetError: the folder or its metadata is missing or changed, a split is
+                missing, truncated, changed (``verify``) or has a different number of rows than
+                recorded, the dataset was written without digests, or ``expect`` differs.
         """
         path = Path(path)
         meta_file = path / METADATA_FILE
@@ -133,9 +147,19 @@ class OfflineDataset:
             metadata = json.loads(meta_file.read_text())
         except json.JSONDecodeError as err:
             raise DatasetError(f"Dataset metadata {meta_file} is not valid JSON: {err}.") from err
+        if metadata.get("format") == _FORMAT_WITHOUT_DIGESTS:
+            raise DatasetError(
+                f"Dataset {path} was written by an older version of anysafe_trl, with no digests "
+                "to check its files against; collect it again (a recipe: run with --redo)."
+            )
         if metadata.get("format") != FORMAT:
             raise DatasetError(
                 f"Dataset {path} has format {metadata.get('format')!r}; expected {FORMAT!r}."
+            )
+        if metadata.get("metadata_sha256") != _metadata_digest(metadata):
+            raise DatasetError(
+                f"Dataset metadata {meta_file} has changed since it was written (its digest "
+                "does not match); collect the dataset again."
             )
         for key, wanted in (expect or {}).items():
             found = metadata.get(key)
@@ -151,6 +175,8 @@ class OfflineDataset:
                 raise DatasetError(f"Dataset {path} is missing the folder of split {name!r}.")
             # Checked before mapping: tensordict silently zero-extends a short file on load.
             _check_file_sizes(split_dir, info["files"], name)
+            if verify:
+                _check_file_digests(split_dir, info["files"], name)
             try:
                 data = TensorDict.load_memmap(split_dir)
             except Exception as err:
@@ -232,7 +258,10 @@ def write_offline_dataset(
 
     Everything is written into a temporary sibling folder that is renamed to ``path`` only
     when complete, so an interrupted write never leaves a folder that :meth:`OfflineDataset.load`
-    accepts.
+    accepts. The disk space of every file is reserved before any byte is written, so a disk
+    that fills up midway raises :class:`DatasetError` instead of killing the process (a
+    memory-mapped write to a full disk is a ``SIGBUS``). Each file's SHA-256 is stored in the
+    metadata, and the metadata's own.
 
     Args:
         path: destination folder; it must not exist yet.
@@ -248,6 +277,10 @@ def write_offline_dataset(
 
     Returns:
         The written dataset, opened with :meth:`OfflineDataset.load`.
+
+    Raises:
+        DatasetError: the disk cannot hold the dataset (checked before the write starts, and
+            again when each split's space is reserved).
     """
     path = Path(path)
     if path.exists():
@@ -268,17 +301,19 @@ def write_offline_dataset(
                     f"got batch size {tuple(data.batch_size)}."
                 )
             stored = data.memmap_like(staging / name)
+            _reserve_space(staging / name, path)
             stored.update_(data.exclude(*placeholders))
             if fill is not None:
                 fill(name, stored)
             split_info[name] = {
                 "rows": data.batch_size[0],
                 "episodes": torch.unique_consecutive(data["episode"]).tolist(),
-                "files": _file_sizes(staging / name),
+                "files": _file_records(staging / name),
             }
         full = dict(metadata, format=FORMAT, splits=split_info)
+        full["metadata_sha256"] = _metadata_digest(full)
         (staging / METADATA_FILE).write_text(json.dumps(full, indent=2))
-    return OfflineDataset.load(path)
+    return OfflineDataset.load(path, verify=False)  # the digests were just taken
 
 
 def _split_records(metadata: Mapping[str, Any], meta_file: Path) -> dict[str, dict[str, Any]]:
@@ -316,17 +351,78 @@ def _check_free_space(path: Path, splits: Mapping[str, TensorDictBase]) -> None:
 _FREE_SPACE_MARGIN = 64 * 2**20
 
 
-def _file_sizes(folder: Path) -> dict[str, int]:
-    return {item.name: item.stat().st_size for item in sorted(folder.iterdir()) if item.is_file()}
+def _reserve_space(folder: Path, path: Path) -> None:
+    """Allocate the blocks of every file in ``folder``, so that writing them cannot fail."""
+    for item in sorted(folder.iterdir()):
+        if not item.is_file():
+            continue
+        descriptor = os.open(item, os.O_RDWR)
+        try:
+            os.posix_fallocate(descriptor, 0, item.stat().st_size)
+        except OSError as err:
+            if err.errno != errno.ENOSPC:
+                raise
+            raise DatasetError(
+                f"The disk filled up while writing the dataset {path}: no room for "
+                f"{item.name} ({item.stat().st_size / 1e9:.2f} GB); nothing was kept. Free "
+                "some space or write elsewhere."
+            ) from err
+        finally:
+            os.close(descriptor)
 
 
-def _check_file_sizes(folder: Path, recorded: Mapping[str, int], split: str) -> None:
+def _metadata_digest(metadata: Mapping[str, Any]) -> str:
+    """SHA-256 of the metadata without its own digest, in a canonical form."""
+    content = {key: value for key, value in metadata.items() if key != "metadata_sha256"}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+def _file_digest(path: Path) -> str:
+    sha = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 22), b""):
+            sha.update(block)  # hashlib releases the GIL: files hash in parallel threads
+    return sha.hexdigest()
+
+
+def _split_files(folder: Path) -> list[Path]:
+    return [item for item in sorted(folder.iterdir()) if item.is_file()]
+
+
+def _digests(files: Sequence[Path]) -> list[str]:
+    with ThreadPoolExecutor(max(1, min(len(files), os.cpu_count() or 1))) as pool:
+        return list(pool.map(_file_digest, files))
+
+
+def _file_records(folder: Path) -> dict[str, dict[str, Any]]:
+    """Size and SHA-256 of each file of a split folder."""
+    files = _split_files(folder)
+    return {
+        item.name: {"bytes": item.stat().st_size, "sha256": digest}
+        for item, digest in zip(files, _digests(files), strict=True)
+    }
+
+
+def _check_file_sizes(folder: Path, recorded: Mapping[str, Mapping], split: str) -> None:
     """Raise if a file of a split is missing or has another size than when it was written."""
-    found = _file_sizes(folder)
-    for file, size in recorded.items():
+    found = {item.name: item.stat().st_size for item in _split_files(folder)}
+    for file, record in recorded.items():
+        size = record["bytes"]
         if found.get(file) != size:
             state = "missing" if file not in found else f"{found[file]} bytes instead of {size}"
             raise DatasetError(
                 f"Split {split!r} of dataset {folder.parent} is truncated or corrupt: "
                 f"{folder / file} is {state}."
+            )
+
+
+def _check_file_digests(folder: Path, recorded: Mapping[str, Mapping], split: str) -> None:
+    """Raise if a file of a split has changed since it was written."""
+    files = [folder / file for file in recorded]
+    for item, digest in zip(files, _digests(files), strict=True):
+        if digest != recorded[item.name]["sha256"]:
+            raise DatasetError(
+                f"Split {split!r} of dataset {folder.parent} is corrupt: {item} has changed "
+                "since it was written (its SHA-256 does not match the metadata's); collect "
+                "the dataset again."
             )

@@ -26,7 +26,13 @@ from anysafe_trl.objectives.reach_avoid import (
     ReachAvoidDDPGLoss,
     ReachAvoidTD3Loss,
 )
-from anysafe_trl.training import ResumableTraining, load_finished_checkpoint, state_fingerprint
+from anysafe_trl.training import (
+    ResumableTraining,
+    load_finished_checkpoint,
+    random_state,
+    set_random_state,
+    state_fingerprint,
+)
 
 __all__ = [
     "ReachAvoidTrainingConfig",
@@ -76,6 +82,12 @@ class ReachAvoidTrainingConfig:
         td3_noise_clip: TD3's clip of that noise.
         td3_policy_delay: TD3's critic updates per actor update.
         compile: ``torch.compile`` the loss computation.
+        exact_resume: checkpoints also hold the replay buffer, the collector's current
+            transition and the env's random generators, so that a resumed run continues
+            exactly as if it had never stopped. Checkpoints then fall between collected
+            batches (``checkpoint_every`` must be a multiple of ``updates_per_batch``) and
+            grow with the buffer; without it a resumed run refills the buffer and its weights
+            drift from an uninterrupted run's.
         checkpoint_every: updates between resumable checkpoints.
         log_every: updates between logged values.
         seed: seed of initialisation, noise and sampling.
@@ -110,6 +122,7 @@ class ReachAvoidTrainingConfig:
     td3_noise_clip: float = 0.5
     td3_policy_delay: int = 2
     compile: bool = False
+    exact_resume: bool = False
     checkpoint_every: int = 1000
     log_every: int = 100
     seed: int = 0
@@ -122,6 +135,12 @@ class ReachAvoidTrainingConfig:
             raise ValueError(
                 f"ReachAvoidTrainingConfig: algorithm must be one of {ALGORITHMS}, got "
                 f"{self.algorithm!r}."
+            )
+        if self.exact_resume and self.checkpoint_every % self.updates_per_batch:
+            raise ValueError(
+                "ReachAvoidTrainingConfig: exact_resume needs checkpoint_every to be a multiple "
+                f"of updates_per_batch (got {self.checkpoint_every} and "
+                f"{self.updates_per_batch}), so that checkpoints fall between batches."
             )
         if self.td3_policy_delay < 1:
             raise ValueError("ReachAvoidTrainingConfig: td3_policy_delay must be >= 1.")
@@ -258,7 +277,8 @@ def train_reach_avoid(
     Training is resumable (:class:`~anysafe_trl.training.ResumableTraining`): every
     ``checkpoint_every`` updates the networks, targets, optimisers, noise and random state
     are written atomically to ``output``; running again resumes from there (the replay buffer
-    is refilled, not restored) and returns at once for a complete run. The checkpoint is tied
+    is refilled, not restored, unless ``config.exact_resume``) and returns at once for a
+    complete run. The checkpoint is tied
     to what defines the run: the settings, the networks' structure, and the parameters and
     buffers of ``env`` and ``replay_transform`` (the margin module, the constraint bank, the
     world model, the start latents). A changed one is refused, never silently reused.
@@ -365,6 +385,7 @@ def train_reach_avoid(
         safe=True,
         device=device,
     )
+    collection = _CollectionState(env, exact=config.exact_resume)
     checkpoint = run.resume(
         loss=loss,
         actor_optimizer=actor_optimizer,
@@ -372,6 +393,7 @@ def train_reach_avoid(
         noise=noise,
         actor=actor,
         critic=_TrainedCritic(loss),
+        collection=collection,
     )
     networks = SafetyNetworks(
         actor, loss.trained_critic(), checkpoint.get("metadata", run.static["metadata"])
@@ -395,6 +417,7 @@ def train_reach_avoid(
         init_random_frames=config.random_frames if run.step == 0 else 0,
         auto_register_policy_transforms=False,
     )
+    collection.attach(buffer, collector)
     check = partial(
         check_reach_avoid_batch,
         margin_key=margin_key,
@@ -488,6 +511,55 @@ def load_safety_networks(
     return SafetyNetworks(
         actor.to(device).eval(), critic.to(device).eval(), dict(checkpoint["metadata"])
     )
+
+
+class _CollectionState:
+    """The replay buffer, the collector's current transition and the env's generators.
+
+    A checkpoint entry: empty unless ``exact`` (a resumed run then refills its buffer). A
+    state loaded before the buffer and collector exist is applied when they are attached,
+    with torch's random state of the checkpoint: building the collector draws from it (the
+    policy runs once to find its outputs).
+    """
+
+    def __init__(self, env: EnvBase, *, exact: bool) -> None:
+        self.env = env
+        self.exact = exact
+        self.buffer: ReplayBuffer | None = None
+        self.collector: Collector | None = None
+        self._loaded: dict[str, Any] = {}
+
+    def _generators(self) -> list[torch.Generator]:
+        """The private generators of the env and its transforms, in module order."""
+        return [
+            value
+            for module in self.env.modules()
+            for value in vars(module).values()
+            if isinstance(value, torch.Generator)
+        ]
+
+    def attach(self, buffer: ReplayBuffer, collector: Collector) -> None:
+        self.buffer, self.collector = buffer, collector
+        if not self._loaded:
+            return
+        buffer.load_state_dict(self._loaded["buffer"])
+        collector._carrier.load_state_dict(self._loaded["carrier"], strict=False)
+        for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
+            generator.set_state(state)
+        set_random_state(self._loaded["random_state"])
+
+    def state_dict(self) -> dict[str, Any]:
+        if not self.exact or self.buffer is None or self.collector is None:
+            return {}
+        return {
+            "buffer": self.buffer.state_dict(),
+            "carrier": self.collector._carrier.state_dict(),
+            "generators": [generator.get_state() for generator in self._generators()],
+            "random_state": random_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._loaded = dict(state)
 
 
 class _TrainedCritic:
@@ -604,7 +676,7 @@ def _log_values(
 
 
 # Settings that do not change the weights a run produces up to a given update.
-_BOOKKEEPING = {"updates", "checkpoint_every", "log_every", "compile"}
+_BOOKKEEPING = {"updates", "checkpoint_every", "log_every", "compile", "exact_resume"}
 
 
 def _run_settings(config: ReachAvoidTrainingConfig) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -233,6 +233,7 @@ class DubinsRecipeConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
         if self.ground_truth.eps not in self.calibration.eps_values:
             raise ValueError(
                 f"calibration.eps_values {self.calibration.eps_values} must include the ground "

@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -38,7 +39,12 @@ from anysafe_trl.modules import (
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.recording import RerunLogger
-from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
+from anysafe_trl.world_models import (
+    RSSMConfig,
+    RSSMWorldModel,
+    load_world_model,
+    train_world_model,
+)
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.evaluate import (
     EvaluationContext,
@@ -70,8 +76,10 @@ from recipes.dubins.report import (
 from recipes.provenance import is_current, record_inputs
 from recipes.stages import (
     collect_dataset,
+    discard_stale,
     encode_rows,
     filters_to_train,
+    load_metrics,
     reuse_artefact,
     run_stages,
     training_device,
@@ -119,15 +127,21 @@ def load_truth(config: DubinsRecipeConfig, eps: float) -> EulerAvoidSet:
     return EulerAvoidSet(eps, speed=env.speed, dt=env.dt, max_turn_rate=env.max_turn_rate)
 
 
+def ground_truth_settings(config: DubinsRecipeConfig) -> dict[float, dict]:
+    """The continuous-time avoid problems by radius: what each cached solve is keyed on."""
+    problem = {
+        "speed": config.env.speed,
+        "max_turn_rate": config.env.max_turn_rate,
+        "grid": config.ground_truth.grid,
+    }
+    return {eps: problem for eps in truth_radii(config)}
+
+
 def continuous_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
     """The cached continuous-time avoid set of radius ``eps`` (solved if missing)."""
+    problem = ground_truth_settings(config)[eps]
     return DubinsAvoidSet.cached(
-        config.run_dir / "ground_truth",
-        eps,
-        speed=config.env.speed,
-        max_turn_rate=config.env.max_turn_rate,
-        grid=config.ground_truth.grid,
-        progress=config.progress,
+        config.run_dir / "ground_truth", eps, **problem, progress=config.progress
     )
 
 
@@ -155,17 +169,29 @@ def ground_truth(config: DubinsRecipeConfig) -> Path:
     return folder
 
 
+def world_model_config(config: DubinsRecipeConfig) -> RSSMConfig:
+    """The world model's sizes, at the env's image size."""
+    return dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
+
+
+def world_model_settings(config: DubinsRecipeConfig) -> dict:
+    """What the world model is made from, beside the dataset."""
+    return {
+        "model": asdict(world_model_config(config)),
+        "training": asdict(config.world_model.training),
+    }
+
+
 def world_model(config: DubinsRecipeConfig) -> Path:
     """Train the world model into ``run_dir/world_model.pt``, resuming a partial run."""
     path = config.run_dir / "world_model.pt"
-    if config.redo:
-        path.unlink(missing_ok=True)
+    inputs = [config.run_dir / "dataset"]
+    discard_stale("world_model", path, inputs, world_model_settings(config), redo=config.redo)
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
-    model_config = dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
     start = time.perf_counter()
     train_world_model(
         dataset,
-        model_config,
+        world_model_config(config),
         config.world_model.training,
         path,
         logger=RerunLogger("world_model", config.run_dir, application_id="anysafe_trl_world_model"),
@@ -183,18 +209,23 @@ def _latent_rows(config: DubinsRecipeConfig, *splits: str) -> list:
     return [labelled_latents(model, dataset[split], label_key="state") for split in splits]
 
 
+def projector_settings(config: DubinsRecipeConfig) -> dict:
+    """What the projector is made from, beside the world model and the dataset."""
+    return asdict(config.projector)
+
+
 def projector(config: DubinsRecipeConfig) -> Path:
     """Train the failure projector into ``run_dir/projector.pt`` on train-split latents."""
     path = config.run_dir / "projector.pt"
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
-    if reuse_artefact("projector", path, inputs, asdict(config.projector), redo=config.redo):
+    if reuse_artefact("projector", path, inputs, projector_settings(config), redo=config.redo):
         return path
     path.unlink(missing_ok=True)
     train_rows, test_rows = _latent_rows(config, "train", "test")
     trained = train_projector(
         train_rows, config.projector, path, **LABELS, progress=config.progress
     )
-    record_inputs(path, inputs, asdict(config.projector))
+    record_inputs(path, inputs, projector_settings(config))
     single = test_rows["single_image"]
     print(
         f"[projector] wrote {path}: correlation with the label on test pairs "
@@ -204,6 +235,19 @@ def projector(config: DubinsRecipeConfig) -> Path:
     return path
 
 
+def calibrate_settings(config: DubinsRecipeConfig) -> dict:
+    """What the thresholds are made from, beside the projector and the world model.
+
+    The constraint box picks which images may be a pair's constraint; the ground truth's eps
+    picks which radius is the main threshold, ``calibration.pt``.
+    """
+    return {
+        **asdict(config.calibration),
+        "constraint_box": config.filter.constraint_half_width,
+        "main_eps": config.ground_truth.eps,
+    }
+
+
 def calibrate(config: DubinsRecipeConfig) -> Path:
     """Calibrate ``delta`` on similar calibration-split pairs, one file per radius."""
     path = config.run_dir / "calibration.pt"
@@ -211,13 +255,7 @@ def calibrate(config: DubinsRecipeConfig) -> Path:
         eps: config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values
     }
     inputs = [config.run_dir / "projector.pt", config.run_dir / "world_model.pt"]
-    # The constraint box picks which images may be a pair's constraint; the ground truth's eps
-    # picks which radius is the main threshold, calibration.pt.
-    settings = {
-        **asdict(config.calibration),
-        "constraint_box": config.filter.constraint_half_width,
-        "main_eps": config.ground_truth.eps,
-    }
+    settings = calibrate_settings(config)
     complete = all(target.exists() for target in paths.values())
     if complete and reuse_artefact("calibrate", path, inputs, settings, redo=config.redo):
         return path
@@ -287,18 +325,23 @@ def filter_parts(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset) -> 
     }
 
 
+def classifier_settings(config: DubinsRecipeConfig) -> float:
+    """What Latent-Fix's classifier is made from, beside the world model and the dataset."""
+    return config.ground_truth.eps
+
+
 def fixed_classifier(config: DubinsRecipeConfig, model: RSSMWorldModel, dataset) -> nn.Module:
     """Latent-Fix's failure classifier for the fixed centre disk, trained once and cached."""
     path = config.run_dir / "filters" / "latent_fix_classifier.pt"
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
-    if is_current(path, inputs, config.ground_truth.eps):
+    if is_current(path, inputs, classifier_settings(config)):
         return load_failure_classifier(path)
     path.unlink(missing_ok=True)
     rows = labelled_latents(model, dataset["train"], label_key="state")
     centre = torch.tensor(FIXED_CENTRE)
     rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
     classifier = train_failure_classifier(rows, path, progress=config.progress)
-    record_inputs(path, inputs, config.ground_truth.eps)
+    record_inputs(path, inputs, classifier_settings(config))
     return classifier
 
 
@@ -318,18 +361,27 @@ def build_variant(config: DubinsRecipeConfig, variant: str, shared: dict) -> Var
     )
 
 
+def filter_settings(config: DubinsRecipeConfig) -> dict:
+    """What each filter is made from, beside the world model and the projector.
+
+    The privileged margins and Latent-Fix's classifier are drawn at the ground truth's eps,
+    and the privileged variants imagine with the env's dynamics. Which variants are trained
+    is left out: each one has its own checkpoint.
+    """
+    return {
+        **asdict(dataclasses.replace(config.filter, variants=())),
+        "eps": config.ground_truth.eps,
+        "env": asdict(config.env),
+    }
+
+
 def train_filters(config: DubinsRecipeConfig) -> Path:
     """Train each configured filter variant into ``run_dir/filters/<variant>.pt``."""
     folder = config.run_dir / "filters"
     # The threshold is applied after training, so the filters do not depend on calibration.
     inputs = [config.run_dir / "world_model.pt", config.run_dir / "projector.pt"]
-    # The privileged margins and Latent-Fix's classifier are drawn at the ground truth's eps.
-    settings = {
-        **asdict(dataclasses.replace(config.filter, variants=())),
-        "eps": config.ground_truth.eps,
-    }
     paths = {variant: filter_path(config, variant) for variant in config.filter.selected()}
-    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
+    todo = filters_to_train(paths, inputs, filter_settings(config), redo=config.redo)
     if not todo:
         return folder
     model = load_world_model(config.run_dir / "world_model.pt")
@@ -364,7 +416,6 @@ def train_filters(config: DubinsRecipeConfig) -> Path:
             seed=config.filter.training.seed,
         )
         start = time.perf_counter()
-        record_inputs(filter_path(config, variant), inputs, settings)
         train_reach_avoid(
             env,
             config.filter.training,
@@ -398,6 +449,15 @@ def evaluation_context(
     )
 
 
+def evaluate_settings(config: DubinsRecipeConfig) -> dict:
+    """What the metrics are made from, beside the thresholds and the filters."""
+    return {
+        "evaluation": asdict(config.evaluation),
+        "variants": config.filter.selected(),
+        "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
+    }
+
+
 def evaluate(config: DubinsRecipeConfig) -> Path:
     """Evaluate every trained filter into ``run_dir/metrics.json``, figures and a recording."""
     path = config.run_dir / "metrics.json"
@@ -405,11 +465,7 @@ def evaluate(config: DubinsRecipeConfig) -> Path:
         *(config.run_dir / calibration_name(config, eps) for eps in config.calibration.eps_values),
         *(filter_path(config, variant) for variant in config.filter.selected()),
     ]
-    settings = {
-        "evaluation": asdict(config.evaluation),
-        "variants": config.filter.selected(),
-        "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
-    }
+    settings = evaluate_settings(config)
     if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
         return path
     start = time.perf_counter()
@@ -545,7 +601,7 @@ def _figures(config, parts, networks, context) -> list[str]:
 
 def report(config: DubinsRecipeConfig) -> Path:
     """Write ``run_dir/report.md`` and ``run_dir/config.json`` from ``metrics.json``."""
-    metrics = json.loads((config.run_dir / "metrics.json").read_text())
+    metrics = load_metrics(config.run_dir)
     config_text = json.dumps(asdict(config), indent=2, default=str)
     (config.run_dir / "config.json").write_text(config_text)
     path = config.run_dir / "report.md"
@@ -563,6 +619,19 @@ STAGES: dict[str, Callable[[DubinsRecipeConfig], Path]] = {
     "filter": train_filters,
     "evaluate": evaluate,
     "report": report,
+}
+
+
+# What each cached artefact records it is made from (its settings; input files aside).
+STAGE_SETTINGS: dict[str, Callable[[DubinsRecipeConfig], Any]] = {
+    "collect": dataset_expectations,
+    "ground_truth": ground_truth_settings,
+    "world_model": world_model_settings,
+    "projector": projector_settings,
+    "calibrate": calibrate_settings,
+    "latent_fix_classifier": classifier_settings,
+    "filter": filter_settings,
+    "evaluate": evaluate_settings,
 }
 
 

@@ -301,6 +301,9 @@ class FrankaSweepRecipeConfig:
     device: str | None = None
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
+
 
 PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
     "smoke": (

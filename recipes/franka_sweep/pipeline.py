@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,7 +40,7 @@ from anysafe_trl.modules import (
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.transforms import ConstraintRelabel
-from anysafe_trl.world_models import load_world_model, train_world_model
+from anysafe_trl.world_models import RSSMConfig, load_world_model, train_world_model
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
 from recipes.franka_sweep.evaluate import (
     ReplayActions,
@@ -58,8 +59,10 @@ from recipes.franka_sweep.report import (
 from recipes.provenance import record_inputs
 from recipes.stages import (
     collect_dataset,
+    discard_stale,
     encode_rows,
     filters_to_train,
+    load_metrics,
     reuse_artefact,
     run_in_processes,
     run_stages,
@@ -139,14 +142,13 @@ def load_constraint_scenes(config: FrankaSweepRecipeConfig) -> OfflineDataset:
     )
 
 
-def world_model_config(config: FrankaSweepRecipeConfig, dataset: OfflineDataset):
+def world_model_config(config: FrankaSweepRecipeConfig, auxiliary_dim: int) -> RSSMConfig:
     """The RSSM sizes with the env's image, proprioception and action sizes.
 
-    With an auxiliary target (the objects' pixel centroids in the presets), the model gets a
-    head of the size of one row of that dataset entry.
+    Args:
+        config: the recipe configuration.
+        auxiliary_dim: size of the auxiliary head (see :func:`auxiliary_dim`).
     """
-    key = config.world_model.training.auxiliary_key
-    auxiliary_dim = dataset["train"][key][0].numel() if key is not None else 0
     return dataclasses.replace(
         config.world_model.model,
         image_size=config.env.image_size,
@@ -156,16 +158,33 @@ def world_model_config(config: FrankaSweepRecipeConfig, dataset: OfflineDataset)
     )
 
 
+def auxiliary_dim(config: FrankaSweepRecipeConfig, dataset: OfflineDataset) -> int:
+    """Size of the auxiliary head: one row of its target, or 0 without one.
+
+    The presets' target is the objects' pixel centroids.
+    """
+    key = config.world_model.training.auxiliary_key
+    return dataset["train"][key][0].numel() if key is not None else 0
+
+
+def world_model_settings(config: FrankaSweepRecipeConfig) -> dict:
+    """What the world model is made from, beside the dataset (which sets the other sizes)."""
+    return {  # the auxiliary head's size comes from the dataset, an input
+        "model": asdict(world_model_config(config, auxiliary_dim=0)),
+        "training": asdict(config.world_model.training),
+    }
+
+
 def world_model(config: FrankaSweepRecipeConfig) -> Path:
     """Train the world model into ``run_dir/world_model.pt``, resuming a partial run."""
     path = config.run_dir / "world_model.pt"
-    if config.redo:
-        path.unlink(missing_ok=True)
+    inputs = [config.run_dir / "dataset"]
+    discard_stale("world_model", path, inputs, world_model_settings(config), redo=config.redo)
     dataset = OfflineDataset.load(config.run_dir / "dataset", expect=dataset_expectations(config))
     start = time.perf_counter()
     train_world_model(
         dataset,
-        world_model_config(config, dataset),
+        world_model_config(config, auxiliary_dim(config, dataset)),
         config.world_model.training,
         path,
         logger=RerunLogger("world_model", config.run_dir, application_id="anysafe_trl_world_model"),
@@ -213,6 +232,15 @@ def scene_rows(config: FrankaSweepRecipeConfig, split: str, model=None) -> Tenso
     return rows
 
 
+def projector_settings(config: FrankaSweepRecipeConfig) -> dict:
+    """What the projector is made from, beside the world model, dataset and scenes."""
+    return {
+        "projector": asdict(config.projector),
+        "labels": asdict(config.labels),
+        "scene_share": config.constraints.projector_share,
+    }
+
+
 def projector(config: FrankaSweepRecipeConfig) -> Path:
     """Train the failure projector into ``run_dir/projector.pt``.
 
@@ -227,11 +255,7 @@ def projector(config: FrankaSweepRecipeConfig) -> Path:
         config.run_dir / "constraint_scenes",
     ]
     share = config.constraints.projector_share
-    settings = {
-        "projector": asdict(config.projector),
-        "labels": asdict(config.labels),
-        "scene_share": share,
-    }
+    settings = projector_settings(config)
     if reuse_artefact("projector", path, inputs, settings, redo=config.redo):
         return path
     path.unlink(missing_ok=True)
@@ -287,6 +311,11 @@ def calibration_path(config: FrankaSweepRecipeConfig, alpha: float) -> Path:
     return config.run_dir / f"calibration-alpha{alpha}.pt"
 
 
+def calibrate_settings(config: FrankaSweepRecipeConfig) -> dict:
+    """What the thresholds are made from, beside the projector, world model and scenes."""
+    return asdict(config.calibration)
+
+
 def calibrate(config: FrankaSweepRecipeConfig) -> Path:
     """Calibrate one ``delta`` per ``alpha`` on failure states of held-out constraint scenes."""
     settings = config.calibration
@@ -297,7 +326,7 @@ def calibrate(config: FrankaSweepRecipeConfig) -> Path:
         config.run_dir / "constraint_scenes",
     ]
     if all(
-        reuse_artefact("calibrate", path, inputs, asdict(settings), redo=config.redo)
+        reuse_artefact("calibrate", path, inputs, calibrate_settings(config), redo=config.redo)
         for path in paths
     ):
         return paths[0]
@@ -322,7 +351,7 @@ def calibrate(config: FrankaSweepRecipeConfig) -> Path:
             projector=str(projector_path),
         )
         result.save(path)
-        record_inputs(path, inputs, asdict(settings))
+        record_inputs(path, inputs, calibrate_settings(config))
         print(
             f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {alpha}, "
             f"{result.num_scores} failure pairs)"
@@ -452,6 +481,11 @@ def train_filter(config: FrankaSweepRecipeConfig, shared_path: Path, name: str) 
     print(f"[filter] {name} trained in {time.perf_counter() - start:.1f} s", flush=True)
 
 
+def filter_settings(config: FrankaSweepRecipeConfig) -> dict:
+    """What each filter is made from, beside the world model, projector and scenes."""
+    return asdict(config.filter)
+
+
 def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     """Train AnySafe (and the fixed filters) in imagination into ``run_dir/filters``.
 
@@ -463,9 +497,8 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
         config.run_dir / "projector.pt",
         config.run_dir / "constraint_scenes",
     ]
-    settings = asdict(config.filter)
     paths = {name: filter_path(config, name) for name in filter_names(config)}
-    todo = filters_to_train(paths, inputs, settings, redo=config.redo)
+    todo = filters_to_train(paths, inputs, filter_settings(config), redo=config.redo)
     if not todo:
         return folder
     folder.mkdir(parents=True, exist_ok=True)
@@ -475,8 +508,6 @@ def train_filters(config: FrankaSweepRecipeConfig) -> Path:
     os.close(handle)
     try:
         torch.save(shared, shared_path)
-        for name in todo:
-            record_inputs(filter_path(config, name), inputs, settings)
         train = functools.partial(train_filter, config, Path(shared_path))
         run_in_processes(train, todo, config.filter.workers)
     finally:
@@ -693,6 +724,11 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
     }
 
 
+def evaluate_settings(config: FrankaSweepRecipeConfig) -> dict:
+    """What the metrics are made from, beside the projector, thresholds and filters."""
+    return asdict(config.evaluation)
+
+
 def evaluate(config: FrankaSweepRecipeConfig) -> Path:
     """Replay the positive and negative sweeps through every filter into ``metrics.json``."""
     path = config.run_dir / "metrics.json"
@@ -702,7 +738,7 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
         *(calibration_path(config, alpha) for alpha in config.calibration.alphas),
         *(filter_path(config, name) for name in names),
     ]
-    settings = asdict(config.evaluation)
+    settings = evaluate_settings(config)
     if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
         return path
     start = time.perf_counter()
@@ -769,7 +805,7 @@ def evaluate(config: FrankaSweepRecipeConfig) -> Path:
 
 def report(config: FrankaSweepRecipeConfig) -> Path:
     """Figures, ``report.md`` and ``config.json`` from ``run_dir/metrics.json``."""
-    metrics = json.loads((config.run_dir / "metrics.json").read_text())
+    metrics = load_metrics(config.run_dir)
     distances_figure(metrics, config.run_dir / "distances.png")
     between_regions_figure(metrics["between_regions"], config.run_dir / "between_regions.png")
     config_text = json.dumps(asdict(config), indent=2, default=str)
@@ -789,6 +825,18 @@ STAGES: dict[str, Callable[[FrankaSweepRecipeConfig], Path]] = {
     "filter": train_filters,
     "evaluate": evaluate,
     "report": report,
+}
+
+
+# What each cached artefact records it is made from (its settings; input files aside).
+STAGE_SETTINGS: dict[str, Callable[[FrankaSweepRecipeConfig], Any]] = {
+    "collect": dataset_expectations,
+    "constraints": constraint_expectations,
+    "world_model": world_model_settings,
+    "projector": projector_settings,
+    "calibrate": calibrate_settings,
+    "filter": filter_settings,
+    "evaluate": evaluate_settings,
 }
 
 
