@@ -286,3 +286,20 @@ def test_bad_split_sizes_raise(tmp_path):
         OfflineDataset.load(
             collect_dubins_dataset(tmp_path / "y", {"train": 1}, PARAMS, progress=False).path
         )["unknown"]
+
+
+def test_nested_entries_are_digested_and_checked_too(tmp_path):
+    rows = TensorDict(
+        episode=torch.zeros(4, dtype=torch.int64),
+        next=TensorDict(obs=torch.arange(4.0), batch_size=[4]),
+        batch_size=[4],
+    )
+    dataset = write_offline_dataset(tmp_path / "d", {"train": rows}, {})
+    files = dataset.metadata["splits"]["train"]["files"]
+    nested = [name for name in files if name.startswith("next/")]
+    assert nested and all(len(files[name]["sha256"]) == 64 for name in nested)
+    data = bytearray((tmp_path / "d" / "train" / "next" / "obs.memmap").read_bytes())
+    data[0] ^= 0x01
+    (tmp_path / "d" / "train" / "next" / "obs.memmap").write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=r"next/obs\.memmap has changed"):
+        OfflineDataset.load(tmp_path / "d")

@@ -352,10 +352,8 @@ _FREE_SPACE_MARGIN = 64 * 2**20
 
 
 def _reserve_space(folder: Path, path: Path) -> None:
-    """Allocate the blocks of every file in ``folder``, so that writing them cannot fail."""
-    for item in sorted(folder.iterdir()):
-        if not item.is_file():
-            continue
+    """Allocate the blocks of every file under ``folder``, so that writing them cannot fail."""
+    for item in _split_files(folder):
         descriptor = os.open(item, os.O_RDWR)
         try:
             os.posix_fallocate(descriptor, 0, item.stat().st_size)
@@ -386,7 +384,12 @@ def _file_digest(path: Path) -> str:
 
 
 def _split_files(folder: Path) -> list[Path]:
-    return [item for item in sorted(folder.iterdir()) if item.is_file()]
+    """Every file under a split folder (nested entries are stored in subfolders)."""
+    return [item for item in sorted(folder.rglob("*")) if item.is_file()]
+
+
+def _relative(item: Path, folder: Path) -> str:
+    return item.relative_to(folder).as_posix()
 
 
 def _digests(files: Sequence[Path]) -> list[str]:
@@ -398,14 +401,14 @@ def _file_records(folder: Path) -> dict[str, dict[str, Any]]:
     """Size and SHA-256 of each file of a split folder."""
     files = _split_files(folder)
     return {
-        item.name: {"bytes": item.stat().st_size, "sha256": digest}
+        _relative(item, folder): {"bytes": item.stat().st_size, "sha256": digest}
         for item, digest in zip(files, _digests(files), strict=True)
     }
 
 
 def _check_file_sizes(folder: Path, recorded: Mapping[str, Mapping], split: str) -> None:
     """Raise if a file of a split is missing or has another size than when it was written."""
-    found = {item.name: item.stat().st_size for item in _split_files(folder)}
+    found = {_relative(item, folder): item.stat().st_size for item in _split_files(folder)}
     for file, record in recorded.items():
         size = record["bytes"]
         if found.get(file) != size:
@@ -419,10 +422,10 @@ def _check_file_sizes(folder: Path, recorded: Mapping[str, Mapping], split: str)
 def _check_file_digests(folder: Path, recorded: Mapping[str, Mapping], split: str) -> None:
     """Raise if a file of a split has changed since it was written."""
     files = [folder / file for file in recorded]
-    for item, digest in zip(files, _digests(files), strict=True):
-        if digest != recorded[item.name]["sha256"]:
+    for (file, record), digest in zip(recorded.items(), _digests(files), strict=True):
+        if digest != record["sha256"]:
             raise DatasetError(
-                f"Split {split!r} of dataset {folder.parent} is corrupt: {item} has changed "
-                "since it was written (its SHA-256 does not match the metadata's); collect "
-                "the dataset again."
+                f"Split {split!r} of dataset {folder.parent} is corrupt: {folder / file} has "
+                "changed since it was written (its SHA-256 does not match the metadata's); "
+                "collect the dataset again."
             )
