@@ -24,6 +24,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 from anysafe_trl.checkpoints import load_checkpoint, save_checkpoint
 from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
 from anysafe_trl.objectives import ReachAvoidDDPGLoss, ReachAvoidTrainingConfig
+from anysafe_trl.objectives.training import _CollectionState
 from benchmarks.reach_avoid_update import LATENT, quick_actor, quick_imagination_env
 
 
@@ -45,9 +46,10 @@ def networks_state(latent: int, config: ReachAvoidTrainingConfig) -> dict:
 
 
 def full_buffer_state(config: ReachAvoidTrainingConfig) -> dict:
-    """The buffer and carrier of an exact checkpoint with a full buffer."""
+    """The checkpoint entry of an exact resume (the trainer's own) with a full buffer."""
+    env = quick_imagination_env()
     collector = Collector(
-        quick_imagination_env(),
+        env,
         quick_actor(),
         frames_per_batch=config.frames_per_batch * 4,
         total_frames=config.frames_per_batch * 4,
@@ -59,7 +61,9 @@ def full_buffer_state(config: ReachAvoidTrainingConfig) -> dict:
     )
     while len(buffer) < config.buffer_size:
         buffer.extend(batch[: config.buffer_size - len(buffer)])
-    state = {"buffer": buffer.state_dict(), "carrier": collector._carrier.state_dict()}
+    collection = _CollectionState(env, exact=True)
+    collection.attach(buffer, collector)
+    state = collection.state_dict()
     collector.shutdown()
     return state
 

@@ -100,9 +100,12 @@ def test_an_interrupted_run_resumes_and_a_finished_one_returns_at_once(tmp_path,
         train_reach_avoid(imagination_env(), other, tmp_path / "full.pt", progress=False)
 
 
-@pytest.mark.parametrize("exact", [True, False])
-def test_an_exact_resume_matches_the_uninterrupted_run_bit_for_bit(tmp_path, monkeypatch, exact):
-    config = dataclasses.replace(CONFIG, exact_resume=exact)
+@pytest.mark.parametrize(("exact", "buffer_size"), [(True, 1000), (True, 40), (False, 1000)])
+def test_an_exact_resume_matches_the_uninterrupted_run_bit_for_bit(
+    tmp_path, monkeypatch, exact, buffer_size
+):
+    # A 40-transition buffer has wrapped round by the interruption (32 are collected per batch).
+    config = dataclasses.replace(CONFIG, exact_resume=exact, buffer_size=buffer_size)
     full = train_reach_avoid(imagination_env(), config, tmp_path / "full.pt", progress=False)
     assert interrupted_at_second_checkpoint(config, tmp_path / "cut.pt", monkeypatch) == [10, 20]
     resumed = train_reach_avoid(imagination_env(), config, tmp_path / "cut.pt", progress=False)

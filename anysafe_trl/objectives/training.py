@@ -9,7 +9,7 @@ from functools import partial
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
@@ -542,7 +542,10 @@ class _CollectionState:
         self.buffer, self.collector = buffer, collector
         if not self._loaded:
             return
-        buffer.load_state_dict(self._loaded["buffer"])
+        transitions = self._loaded["transitions"]
+        if transitions["rows"]:
+            buffer.extend(TensorDict(transitions["data"], batch_size=[transitions["rows"]]))
+        buffer._writer.load_state_dict(self._loaded["writer"])  # where the next write goes
         collector._carrier.load_state_dict(self._loaded["carrier"], strict=False)
         for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
             generator.set_state(state)
@@ -552,7 +555,12 @@ class _CollectionState:
         if not self.exact or self.buffer is None or self.collector is None:
             return {}
         return {
-            "buffer": self.buffer.state_dict(),
+            # The filled rows only: the storage is allocated at its full capacity.
+            "transitions": {
+                "rows": len(self.buffer),
+                "data": self.buffer.storage[: len(self.buffer)].to_dict() if self.buffer else {},
+            },
+            "writer": self.buffer._writer.state_dict(),
             "carrier": self.collector._carrier.state_dict(),
             "generators": [generator.get_state() for generator in self._generators()],
             "random_state": random_state(),
