@@ -29,6 +29,7 @@ nav:
       - anysafe_trl.transforms: api/transforms.md
       - anysafe_trl.objectives: api/objectives.md
       - Checkpoints and recordings: api/utilities.md
+      - anysafe_trl.tasks.dubins: api/tasks_dubins.md
 
 markdown_extensions:
   - admonition

@@ -132,7 +132,7 @@ def similar_pair_scores(
     ``constraint_mask`` allows if it has any (:func:`one_row_per_group`). The drawn rows are
     visited in a random order; each one not used yet that ``constraint_mask`` allows becomes
     a constraint ``z_c`` and is paired with a row drawn uniformly among the unused rows that
-    ``similar`` accepts (for Dubins, :func:`~anysafe_trl.modules.dubins_positions_within`);
+    ``similar`` accepts (for Dubins, :func:`~anysafe_trl.tasks.dubins.dubins_positions_within`);
     its score is ``l(z; z_c)``. A row without an unused similar row is skipped. So no image,
     and no group, enters two pairs.
 
@@ -174,7 +174,8 @@ def similar_pair_scores(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from anysafe_trl.modules import CosineMargin, dubins_positions_within
+        >>> from anysafe_trl.modules import CosineMargin
+        >>> from anysafe_trl.tasks.dubins import dubins_positions_within
         >>> state = torch.rand(400, 3)
         >>> rows = TensorDict(latent=state[:, :2] + 1.0, label=state, batch_size=[400])
         >>> margin = CosineMargin(torch.nn.Identity())

@@ -21,12 +21,8 @@ from scipy.stats import beta
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.modules import (
-    CosineMargin,
-    dubins_positions_within,
-    labelled_latents,
-    load_projector,
-)
+from anysafe_trl.modules import CosineMargin, labelled_latents, load_projector
+from anysafe_trl.tasks.dubins import dubins_positions_within
 from anysafe_trl.world_models import load_world_model
 
 

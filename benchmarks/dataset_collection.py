@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from anysafe_trl.data import collect_dubins_dataset
+from anysafe_trl.tasks.dubins import collect_dubins_dataset
 from recipes.dubins import PRESETS
 
 

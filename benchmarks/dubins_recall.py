@@ -27,8 +27,9 @@ from pathlib import Path
 import torch
 
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.evaluation import EulerAvoidSet, SafetyConfusion
+from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.objectives import load_safety_networks
+from anysafe_trl.tasks.dubins import EulerAvoidSet
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import pipeline
 from recipes.dubins.config import PRESETS

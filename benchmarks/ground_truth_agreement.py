@@ -14,7 +14,7 @@ import time
 import numpy as np
 import torch
 
-from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet
+from anysafe_trl.tasks.dubins import AvoidGrid, DubinsAvoidSet
 from benchmarks.hj_reference import hj_dubins_avoid_value
 
 

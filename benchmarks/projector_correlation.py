@@ -18,11 +18,11 @@ import torch
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import (
     ProjectorTrainingConfig,
-    dubins_position_similarity,
     labelled_latents,
     pair_correlation,
     train_projector,
 )
+from anysafe_trl.tasks.dubins import dubins_position_similarity
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import DubinsRecipeConfig
 

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
-from anysafe_trl.envs import DubinsCarSprite, render_dubins  # noqa: E402
+from anysafe_trl.tasks.dubins import DubinsCarSprite, render_dubins
 
 
 class MatplotlibDubins:

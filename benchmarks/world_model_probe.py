@@ -12,6 +12,7 @@ from pathlib import Path
 
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import probe_world_model
+from anysafe_trl.tasks.dubins import dubins_probe_targets
 from anysafe_trl.world_models import load_world_model
 
 
@@ -24,7 +25,7 @@ def main() -> None:
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
     start = time.perf_counter()
-    reports = probe_world_model(model, dataset, windows=args.windows)
+    reports = probe_world_model(model, dataset, targets=dubins_probe_targets, windows=args.windows)
     print(f"probe of {args.run_dir / 'world_model.pt'} ({time.perf_counter() - start:.0f} s)")
     print(f"{'latent':<17} {'R^2':>7} {'position RMSE (m)':>18} {'count':>7}")
     for name, report in reports.items():

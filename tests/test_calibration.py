@@ -91,7 +91,8 @@ def _episode_rows(num_episodes: int, frames: int, seed: int = 1):
 
 def test_similar_pairs_are_similar_disjoint_and_use_one_image_per_episode():
     from anysafe_trl.calibration import similar_pair_scores
-    from anysafe_trl.modules import CosineMargin, dubins_positions_within
+    from anysafe_trl.modules import CosineMargin
+    from anysafe_trl.tasks.dubins import dubins_positions_within
 
     rows = _episode_rows(num_episodes=600, frames=5)
     recorded = []
@@ -128,7 +129,7 @@ def test_similar_pairs_are_similar_disjoint_and_use_one_image_per_episode():
 
 def test_similar_pairs_take_their_constraints_from_the_allowed_rows():
     from anysafe_trl.calibration import similar_pair_scores
-    from anysafe_trl.modules import dubins_positions_within
+    from anysafe_trl.tasks.dubins import dubins_positions_within
 
     rows = _episode_rows(num_episodes=800, frames=5)
     allowed = rows["state"][:, 0] < 0.3

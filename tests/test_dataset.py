@@ -5,13 +5,13 @@ import torch
 from tensordict import TensorDict
 
 import anysafe_trl
-from anysafe_trl.data import (
-    DatasetError,
-    OfflineDataset,
+from anysafe_trl.data import DatasetError, OfflineDataset, write_offline_dataset
+from anysafe_trl.tasks.dubins import (
+    DubinsCarParams,
     collect_dubins_dataset,
-    write_offline_dataset,
+    dubins_step,
+    render_dubins,
 )
-from anysafe_trl.envs import DubinsCarParams, dubins_step, render_dubins
 
 PARAMS = DubinsCarParams(image_size=16)
 EPISODES = {"train": 12, "val": 3, "calibration": 4, "test": 3}

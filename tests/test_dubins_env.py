@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, dubins_step, render_dubins
+from anysafe_trl.tasks.dubins import DubinsCarEnv, DubinsCarParams, dubins_step, render_dubins
 
 
 def reset_at(env, states):

@@ -4,14 +4,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from anysafe_trl.envs import DubinsCarEnv
 from anysafe_trl.evaluation import (
     SafetyConfusion,
-    check_rollouts,
     intervention_selectivity,
     kept_displacement,
     rollout_metrics,
 )
+from anysafe_trl.tasks.dubins import DubinsCarEnv, check_rollouts
 
 
 def test_hand_computed_confusion_matrix():
@@ -222,7 +221,7 @@ def test_rescue_rate_and_left_arena_share_on_hand_made_rollouts():
 
 
 def test_constant_turn_policies_are_the_protocols_free_references():
-    from anysafe_trl.evaluation import ConstantTurnPolicy
+    from anysafe_trl.tasks.dubins import ConstantTurnPolicy
 
     env = DubinsCarEnv(num_envs=2, from_pixels=False)
     starts = torch.tensor([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from anysafe_trl.checkpoints import CheckpointError
-from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet
+from anysafe_trl.tasks.dubins import AvoidGrid, DubinsAvoidSet
 
 EPS = 0.5
 TURNING_RADIUS = 1.0 / 1.25
@@ -156,8 +156,7 @@ def constant_turn(action, batch):
 
 
 def test_labels_hold_in_the_real_discrete_time_env(truth):
-    from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, dubins_step
-    from anysafe_trl.evaluation import check_rollouts
+    from anysafe_trl.tasks.dubins import DubinsCarEnv, DubinsCarParams, check_rollouts, dubins_step
 
     generator = torch.Generator().manual_seed(0)
     states = (torch.rand(3000, 3, generator=generator) * 2 - 1) * torch.tensor([1.1, 1.1, math.pi])

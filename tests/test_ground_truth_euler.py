@@ -3,8 +3,13 @@ import math
 import pytest
 import torch
 
-from anysafe_trl.envs import DubinsCarParams, dubins_step
-from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet, EulerAvoidSet
+from anysafe_trl.tasks.dubins import (
+    AvoidGrid,
+    DubinsAvoidSet,
+    DubinsCarParams,
+    EulerAvoidSet,
+    dubins_step,
+)
 
 
 def _head_on_escape_distance(truth: EulerAvoidSet) -> float:

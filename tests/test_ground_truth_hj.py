@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("hj_reachability")
 
-from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet  # noqa: E402
+from anysafe_trl.tasks.dubins import AvoidGrid, DubinsAvoidSet
 from benchmarks.ground_truth_agreement import agreement  # noqa: E402
 from benchmarks.hj_reference import hj_dubins_avoid_value  # noqa: E402
 

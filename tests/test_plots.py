@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from anysafe_trl.evaluation import (
+from anysafe_trl.tasks.dubins import (
     AvoidGrid,
     DubinsAvoidSet,
     heading_slice_states,

@@ -12,13 +12,13 @@ from anysafe_trl.modules import (
     FailureProjector,
     OccupancyFeatures,
     ProjectorTrainingConfig,
-    dubins_position_similarity,
     load_projector,
     object_occupancy_similarity,
     pair_correlation,
     similarity_margin,
     train_projector,
 )
+from anysafe_trl.tasks.dubins import dubins_position_similarity
 
 
 def synthetic_rows(count=2000, seed=0):

@@ -156,7 +156,7 @@ def test_the_constraint_size_is_checked_by_the_networks():
 
 
 def test_actions_outside_the_actors_range_are_refused(tmp_path):
-    from anysafe_trl.envs import DubinsCarEnv
+    from anysafe_trl.tasks.dubins import DubinsCarEnv
 
     class WideActions(DubinsCarEnv):
         def __init__(self):

@@ -10,9 +10,8 @@ from torchrl.envs import TransformedEnv
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
-from anysafe_trl.envs import DubinsCarEnv
-from anysafe_trl.evaluation import DubinsAvoidSet
 from anysafe_trl.modules import latent_safety_filter
+from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
 from recipes.dubins.__main__ import main

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from anysafe_trl.envs import DubinsCarSprite, render_dubins
+from anysafe_trl.tasks.dubins import DubinsCarSprite, render_dubins
 
 
 @pytest.mark.parametrize("size", [64, 128])
@@ -73,7 +73,7 @@ def test_patch_renderer_matches_shading_every_pixel(size):
 
 
 def test_large_batches_are_rendered_in_chunks_identically(monkeypatch):
-    from anysafe_trl.envs import rendering
+    from anysafe_trl.tasks.dubins import rendering
 
     states = torch.rand(40, 3) * 2 - 1
     together = render_dubins(states, 64)

@@ -5,9 +5,14 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from anysafe_trl.envs import DubinsCarEnv
-from anysafe_trl.evaluation import AvoidGrid, DubinsAvoidSet, PursuitPolicy, sample_safe_starts
 from anysafe_trl.modules import LeastRestrictiveFilter
+from anysafe_trl.tasks.dubins import (
+    AvoidGrid,
+    DubinsAvoidSet,
+    DubinsCarEnv,
+    PursuitPolicy,
+    sample_safe_starts,
+)
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 
@@ -183,7 +188,7 @@ def test_latent_tracker_restarts_only_the_episodes_that_reset(model):
 
 
 def test_pursuit_policy_drives_into_its_disk_and_safe_starts_are_safe():
-    from anysafe_trl.evaluation import check_rollouts
+    from anysafe_trl.tasks.dubins import check_rollouts
 
     truth = DubinsAvoidSet.solve(0.5, grid=AvoidGrid(extent=3.2, num_xy=65, num_theta=32))
     centres = torch.rand(16, 2, generator=torch.Generator().manual_seed(1)) - 0.5

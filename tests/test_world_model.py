@@ -7,10 +7,9 @@ from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
-from anysafe_trl.data import collect_dubins_dataset
-from anysafe_trl.envs import DubinsCarParams, LatentImaginationEnv
-from anysafe_trl.evaluation import dubins_probe_targets
+from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.recording import RerunLogger
+from anysafe_trl.tasks.dubins import DubinsCarParams, collect_dubins_dataset, dubins_probe_targets
 from anysafe_trl.world_models import (
     RSSMConfig,
     RSSMWorldModel,
@@ -410,7 +409,7 @@ class StateAsLatent:
         return TensorDict(state=window["state"], latent=latent, batch_size=window.batch_size)
 
     def imagine(self, td, sample=False):
-        from anysafe_trl.envs import dubins_step
+        from anysafe_trl.tasks.dubins import dubins_step
 
         following = dubins_step(td["state"], td["action"], DubinsCarParams())
         latent = dubins_probe_targets(following)
@@ -424,9 +423,16 @@ class StateAsLatent:
 
 def test_probe_scores_each_kind_of_latent_against_the_right_rows(dataset):
     from anysafe_trl.evaluation import probe_world_model
+    from anysafe_trl.tasks.dubins import dubins_probe_targets
 
     reports = probe_world_model(
-        StateAsLatent(), dataset, prior_steps=(1, 3), observed=4, windows=64, probe_steps=600
+        StateAsLatent(),
+        dataset,
+        targets=dubins_probe_targets,
+        prior_steps=(1, 3),
+        observed=4,
+        windows=64,
+        probe_steps=600,
     )
     assert set(reports) == {"posterior", "prior_1", "prior_3", "single", "single_own_probe"}
     assert reports["posterior"].count == 64 * 4 and reports["prior_3"].count == 64
@@ -435,4 +441,4 @@ def test_probe_scores_each_kind_of_latent_against_the_right_rows(dataset):
     assert reports["single"].r2 < 0.1  # a latent that holds nothing
     assert reports["single_own_probe"].r2 < 0.1
     with pytest.raises(ValueError, match="prior_steps"):
-        probe_world_model(StateAsLatent(), dataset, prior_steps=(0,))
+        probe_world_model(StateAsLatent(), dataset, targets=dubins_probe_targets, prior_steps=(0,))

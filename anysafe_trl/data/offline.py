@@ -37,7 +37,7 @@ class OfflineDataset:
     observation; rows of an episode are contiguous and share an ``"episode"`` id. Nothing
     is read into memory until it is indexed. Use :meth:`load` to open a folder written by
     :func:`write_offline_dataset` (for example by
-    :func:`~anysafe_trl.data.collect_dubins_dataset`).
+    :func:`~anysafe_trl.tasks.dubins.collect_dubins_dataset`).
 
     Args:
         path: the dataset folder.

@@ -1,23 +1,21 @@
-"""Environments: the Dubins car, the Franka sweep task (gymnasium) and imagination in a world model.
+"""Environments: imagination in a world model, and the Franka sweep task (gymnasium).
 
 :class:`~anysafe_trl.envs.franka_sweep.FrankaSweepEnv` lives in :mod:`anysafe_trl.envs.franka_sweep`
 (it imports MuJoCo); importing this package registers it with gymnasium as
 ``anysafe_trl/FrankaSweep-v0``.
 """
 
-from anysafe_trl.envs.dubins import DubinsCarEnv, DubinsCarParams, dubins_step
+from anysafe_trl._moved import moved_to
 from anysafe_trl.envs.imagination import LatentImaginationEnv
 from anysafe_trl.envs.registration import FRANKA_SWEEP_ID, register_envs
-from anysafe_trl.envs.rendering import DubinsCarSprite, render_dubins
 
 register_envs()
 
-__all__ = [
-    "DubinsCarEnv",
-    "DubinsCarParams",
-    "DubinsCarSprite",
-    "FRANKA_SWEEP_ID",
-    "LatentImaginationEnv",
-    "dubins_step",
-    "render_dubins",
-]
+__all__ = ["FRANKA_SWEEP_ID", "LatentImaginationEnv"]
+
+# The Dubins car now lives in anysafe_trl.tasks.dubins.
+__getattr__ = moved_to(
+    __name__,
+    "anysafe_trl.tasks.dubins",
+    ["DubinsCarEnv", "DubinsCarParams", "DubinsCarSprite", "dubins_step", "render_dubins"],
+)

@@ -13,24 +13,7 @@ from torchrl.modules import MLP
 from anysafe_trl.data import OfflineDataset, window_replay_buffer
 from anysafe_trl.world_models import RSSMWorldModel
 
-__all__ = ["LatentProbeReport", "dubins_probe_targets", "probe_world_model"]
-
-
-def dubins_probe_targets(state: torch.Tensor) -> torch.Tensor:
-    """``(x, y, cos theta, sin theta)`` of Dubins states.
-
-    Args:
-        state: ``(x, y, theta)`` of shape ``[..., 3]``.
-
-    Returns:
-        Targets of shape ``[..., 4]``.
-
-    Examples:
-        >>> import torch
-        >>> dubins_probe_targets(torch.tensor([[1.0, 2.0, 0.0]]))
-        tensor([[1., 2., 1., 0.]])
-    """
-    return torch.stack((state[..., 0], state[..., 1], state[..., 2].cos(), state[..., 2].sin()), -1)
+__all__ = ["LatentProbeReport", "probe_world_model"]
 
 
 @dataclass(frozen=True)
@@ -79,7 +62,7 @@ def probe_world_model(
     *,
     train_split: str = "train",
     test_split: str = "test",
-    targets: Callable[[torch.Tensor], torch.Tensor] = dubins_probe_targets,
+    targets: Callable[[torch.Tensor], torch.Tensor],
     target_key: str = "state",
     prior_steps: Sequence[int] = (1, 5, 16),
     observed: int = 16,

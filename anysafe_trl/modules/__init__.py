@@ -1,5 +1,6 @@
 """Modules that carry the constraint: projector, margin, prototypes, networks and the filter."""
 
+from anysafe_trl._moved import moved_to
 from anysafe_trl.modules.classifier import (
     FailureClassifier,
     load_failure_classifier,
@@ -14,8 +15,6 @@ from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
     OccupancyFeatures,
-    dubins_position_similarity,
-    dubins_positions_within,
     nearest_object_distance,
     object_occupancy_similarity,
     similarity_margin,
@@ -39,8 +38,6 @@ __all__ = [
     "NearestPrototype",
     "OccupancyFeatures",
     "ProjectorTrainingConfig",
-    "dubins_position_similarity",
-    "dubins_positions_within",
     "nearest_object_distance",
     "object_occupancy_similarity",
     "kmeans_prototypes",
@@ -55,3 +52,8 @@ __all__ = [
     "train_failure_classifier",
     "train_projector",
 ]
+
+# The Dubins labels now live in anysafe_trl.tasks.dubins.
+__getattr__ = moved_to(
+    __name__, "anysafe_trl.tasks.dubins", ["dubins_position_similarity", "dubins_positions_within"]
+)

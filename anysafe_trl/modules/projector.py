@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -13,8 +13,6 @@ __all__ = [
     "CosineMargin",
     "FailureProjector",
     "OccupancyFeatures",
-    "dubins_position_similarity",
-    "dubins_positions_within",
     "nearest_object_distance",
     "object_occupancy_similarity",
     "similarity_margin",
@@ -132,49 +130,6 @@ def similarity_margin(
     return TensorDictModule(
         CosineMargin(projector), in_keys=[latent_key, constraint_key], out_keys=[out_key]
     )
-
-
-def dubins_position_similarity(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-    """Ground-truth similarity ``clip(1 - |xy - xy'| / sqrt(2), -1, 1)`` of Dubins states.
-
-    Args:
-        state: ``(x, y, theta)`` of shape ``[..., 3]``.
-        other: states broadcast against ``state``.
-
-    Returns:
-        Similarities of the broadcast batch shape.
-
-    Examples:
-        >>> import torch
-        >>> dubins_position_similarity(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, 3.0]))
-        tensor(0.)
-    """
-    distance = (state[..., :2] - other[..., :2]).norm(dim=-1)
-    return (1 - distance / 2**0.5).clamp(-1.0, 1.0)
-
-
-def dubins_positions_within(eps: float) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
-    """The similar-pair rule of Dubins' calibration: true positions closer than ``eps``.
-
-    Args:
-        eps: the similarity radius.
-
-    Returns:
-        ``similar(state, other) -> bool`` on ``(x, y, theta)`` states (headings ignored).
-
-    Examples:
-        >>> import torch
-        >>> similar = dubins_positions_within(0.5)
-        >>> similar(torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[0.3, 0.0, 3.0]]))
-        tensor([True])
-    """
-    if not eps > 0:
-        raise ValueError(f"dubins_positions_within: eps must be positive, got {eps}.")
-
-    def similar(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-        return (state[..., :2] - other[..., :2]).norm(dim=-1) < eps
-
-    return similar
 
 
 def _pairwise_kernel(first: torch.Tensor, second: torch.Tensor, bandwidth: float) -> torch.Tensor:

@@ -124,7 +124,7 @@ def pair_correlation(
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from anysafe_trl.modules import dubins_position_similarity
+        >>> from anysafe_trl.tasks.dubins import dubins_position_similarity
         >>> state = torch.rand(500, 3)
         >>> rows = TensorDict(latent=torch.cat((state[:, :2], torch.ones(500, 1)), -1), label=state,
         ...                   batch_size=[500])
@@ -237,7 +237,7 @@ def train_projector(
         config: architecture and optimisation.
         output: optional checkpoint file.
         similarity: ground-truth similarity of two labels, for example
-            :func:`~anysafe_trl.modules.dubins_position_similarity`.
+            :func:`~anysafe_trl.tasks.dubins.dubins_position_similarity`.
         label_key: key of the labels ``similarity`` compares.
         row_weights: optional ``[len(train_rows)]`` non-negative sampling weights, for
             example to draw rare rows (constraint images of the runtime kind) more often.

@@ -197,7 +197,7 @@ def latent_safety_filter(
         >>> import torch
         >>> from torchrl.envs import TransformedEnv
         >>> from anysafe_trl.calibration import CalibrationResult
-        >>> from anysafe_trl.envs import DubinsCarEnv
+        >>> from anysafe_trl.tasks.dubins import DubinsCarEnv
         >>> from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
         >>> from anysafe_trl.objectives import SafetyNetworks
         >>> from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel

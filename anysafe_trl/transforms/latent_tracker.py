@@ -32,7 +32,7 @@ class LatentTracker(Transform):
     Examples:
         >>> import torch
         >>> from torchrl.envs import TransformedEnv
-        >>> from anysafe_trl.envs import DubinsCarEnv
+        >>> from anysafe_trl.tasks.dubins import DubinsCarEnv
         >>> from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
         >>> model = RSSMWorldModel(RSSMConfig(stoch_dim=4, deter_dim=8, hidden_dim=16, channels=4))
         >>> env = TransformedEnv(DubinsCarEnv(num_envs=2, seed=0), LatentTracker(model))

@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import Literal, get_args
 
 from anysafe_trl._checks import require_counts, require_level, require_positive
-from anysafe_trl.envs import DubinsCarParams
-from anysafe_trl.evaluation import AvoidGrid
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.tasks.dubins import AvoidGrid, DubinsCarParams
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
 from recipes.stages import SMOKE_REACH_AVOID

@@ -12,18 +12,17 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose
 
 from anysafe_trl.calibration import CalibrationResult
-from anysafe_trl.envs import DubinsCarEnv
-from anysafe_trl.evaluation import (
-    EulerAvoidSet,
-    PursuitPolicy,
-    SafetyConfusion,
-    check_rollouts,
-    heading_slice_states,
-    rollout_metrics,
-    sample_safe_starts,
-)
+from anysafe_trl.evaluation import SafetyConfusion, rollout_metrics
 from anysafe_trl.modules import LeastRestrictiveFilter
 from anysafe_trl.objectives import SafetyNetworks
+from anysafe_trl.tasks.dubins import (
+    DubinsCarEnv,
+    EulerAvoidSet,
+    PursuitPolicy,
+    check_rollouts,
+    heading_slice_states,
+    sample_safe_starts,
+)
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel
 from recipes.dubins.config import DubinsRecipeConfig

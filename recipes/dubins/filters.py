@@ -16,8 +16,9 @@ from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, StepCounter, UnaryTransform
 
-from anysafe_trl.envs import DubinsCarEnv, DubinsCarParams, LatentImaginationEnv
+from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.modules import CosineMargin, NearestPrototype, kmeans_prototypes
+from anysafe_trl.tasks.dubins import DubinsCarEnv, DubinsCarParams
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMWorldModel
 

@@ -17,19 +17,10 @@ from tqdm.auto import tqdm
 
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.data import OfflineDataset, collect_dubins_dataset
-from anysafe_trl.envs import render_dubins
-from anysafe_trl.evaluation import (
-    ConstantTurnPolicy,
-    DubinsAvoidSet,
-    EulerAvoidSet,
-    plot_heading_slices,
-    rescue_rate,
-)
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.evaluation import rescue_rate
 from anysafe_trl.modules import (
     CosineMargin,
-    dubins_position_similarity,
-    dubins_positions_within,
     labelled_latents,
     load_failure_classifier,
     load_projector,
@@ -39,6 +30,16 @@ from anysafe_trl.modules import (
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.recording import RerunLogger
+from anysafe_trl.tasks.dubins import (
+    ConstantTurnPolicy,
+    DubinsAvoidSet,
+    EulerAvoidSet,
+    collect_dubins_dataset,
+    dubins_position_similarity,
+    dubins_positions_within,
+    plot_heading_slices,
+    render_dubins,
+)
 from anysafe_trl.world_models import (
     RSSMConfig,
     RSSMWorldModel,
@@ -148,7 +149,7 @@ def continuous_truth(config: DubinsRecipeConfig, eps: float) -> DubinsAvoidSet:
 def ground_truth(config: DubinsRecipeConfig) -> Path:
     """Solve the continuous-time avoid sets into ``run_dir/ground_truth``, or reuse them.
 
-    The evaluation labels with :class:`~anysafe_trl.evaluation.EulerAvoidSet`, the env's own
+    The evaluation labels with :class:`~anysafe_trl.tasks.dubins.EulerAvoidSet`, the env's own
     dynamics; the continuous-time solve is its cross-check, and the share of evaluation-grid
     states the two label differently is printed.
     """

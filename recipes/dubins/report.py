@@ -9,8 +9,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from tensordict import TensorDictBase
 
-from anysafe_trl.evaluation import EulerAvoidSet, heading_slice_states
 from anysafe_trl.recording import RerunLogger
+from anysafe_trl.tasks.dubins import EulerAvoidSet, heading_slice_states
 
 # The paper's Tables I-III (FPR, recall, precision, F1, balanced accuracy, safe rate[, min dist]).
 PAPER = {

@@ -10,7 +10,7 @@ import torch
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from anysafe_trl.evaluation.ground_truth import AvoidSet
+from anysafe_trl.tasks.dubins.ground_truth import AvoidSet
 
 __all__ = ["plot_heading_slices", "heading_slice_states"]
 

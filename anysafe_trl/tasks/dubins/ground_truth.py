@@ -371,7 +371,7 @@ class DubinsAvoidSet(AvoidSet):
 
 
 class EulerAvoidSet(AvoidSet):
-    """Avoid set of a disk for the Euler-stepped car of :class:`~anysafe_trl.envs.DubinsCarEnv`.
+    """Avoid set of a disk for the Euler-stepped car of :class:`DubinsCarEnv`.
 
     :class:`DubinsAvoidSet` solves the continuous-time car; the env moves by Euler steps of
     ``dt`` that use the heading before the step, which needs a little more room to turn away

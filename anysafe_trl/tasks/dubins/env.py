@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from anysafe_trl.envs.rendering import render_dubins
+from anysafe_trl.tasks.dubins.rendering import render_dubins
 
 __all__ = ["DubinsCarEnv", "DubinsCarParams", "dubins_step"]
 
@@ -109,7 +109,7 @@ class DubinsCarEnv(EnvBase):
 
     Observations:
 
-    - ``"pixels"``: ``uint8 [3, H, W]`` image from :func:`~anysafe_trl.envs.render_dubins`
+    - ``"pixels"``: ``uint8 [3, H, W]`` image from :func:`~anysafe_trl.tasks.dubins.render_dubins`
       (only when ``from_pixels=True``);
     - ``"proprio"``: ``(cos theta, sin theta)``;
     - ``"state"``: the privileged ``(x, y, theta)``, for labels and evaluation only;

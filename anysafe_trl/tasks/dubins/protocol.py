@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from anysafe_trl.evaluation.ground_truth import AvoidSet
+from anysafe_trl.tasks.dubins.ground_truth import AvoidSet
 
 __all__ = ["ConstantTurnPolicy", "PursuitPolicy", "sample_safe_starts"]
 
@@ -121,7 +121,7 @@ def sample_safe_starts(
 
     Examples:
         >>> import torch
-        >>> from anysafe_trl.evaluation import EulerAvoidSet
+        >>> from anysafe_trl.tasks.dubins import EulerAvoidSet
         >>> truth = EulerAvoidSet(0.5, speed=1.0, dt=0.05, max_turn_rate=1.25)
         >>> starts = sample_safe_starts(truth, torch.zeros(8, 2), generator=torch.Generator())
         >>> bool(truth.is_safe(starts, torch.zeros(8, 2)).all())

@@ -12,8 +12,8 @@ from tqdm.auto import tqdm
 
 import anysafe_trl
 from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
-from anysafe_trl.envs.dubins import DubinsCarEnv, DubinsCarParams
-from anysafe_trl.envs.rendering import render_dubins
+from anysafe_trl.tasks.dubins.env import DubinsCarEnv, DubinsCarParams
+from anysafe_trl.tasks.dubins.rendering import render_dubins
 
 __all__ = ["collect_dubins_dataset", "simulate_dubins_episodes"]
 
@@ -125,7 +125,8 @@ def collect_dubins_dataset(
     Args:
         path: destination folder (must not exist); written atomically.
         episodes: number of episodes per split, e.g. ``{"train": 1000, "val": 100}``.
-        params: benchmark parameters; defaults to :class:`~anysafe_trl.envs.DubinsCarParams`.
+        params: benchmark parameters; defaults to
+            :class:`~anysafe_trl.tasks.dubins.DubinsCarParams`.
         seed: seed of the whole collection.
         num_envs: cars simulated at once (the episodes depend on it: each batch of cars gets
             one seed; it is recorded in the metadata).

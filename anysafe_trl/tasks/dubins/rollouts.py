@@ -7,7 +7,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from anysafe_trl.envs import DubinsCarEnv
+from anysafe_trl.tasks.dubins.env import DubinsCarEnv
 
 __all__ = ["check_rollouts"]
 
