@@ -30,6 +30,7 @@ nav:
       - anysafe_trl.objectives: api/objectives.md
       - Checkpoints and recordings: api/utilities.md
       - anysafe_trl.tasks.dubins: api/tasks_dubins.md
+      - anysafe_trl.tasks.franka_sweep: api/tasks_franka_sweep.md
 
 markdown_extensions:
   - admonition

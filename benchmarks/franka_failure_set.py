@@ -27,8 +27,8 @@ from tensordict import TensorDict
 
 from anysafe_trl.calibration import conformal_threshold, failure_pair_scores
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.envs.franka_sweep import FrankaSweepEnv
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
+from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.evaluate import plan_sweeps
 from recipes.franka_sweep.pipeline import (

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from anysafe_trl.envs.franka_sweep import FrankaSweepEnv
+from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 
 
 def run_steps(env: FrankaSweepEnv, steps: int) -> tuple[float, np.ndarray, np.ndarray]:

@@ -8,8 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from anysafe_trl.envs.franka_sweep import FrankaSweepEnv, TableRegion  # noqa: E402
 from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv, plot_heading_slices
+from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv, TableRegion  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
 

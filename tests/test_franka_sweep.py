@@ -7,10 +7,14 @@ from tensordict import TensorDict
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import check_env_specs
 
-from anysafe_trl.data.franka_sweep import render_constraint_scenes
 from anysafe_trl.envs import FRANKA_SWEEP_ID
-from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
-from anysafe_trl.envs.sweeping import SweepTowardPolicy
+from anysafe_trl.tasks.franka_sweep import (
+    FrankaSweepConfig,
+    FrankaSweepEnv,
+    SweepTowardPolicy,
+    TableRegion,
+    render_constraint_scenes,
+)
 
 RED = np.array([0.85, 0.15, 0.15]) * 255
 

@@ -60,14 +60,32 @@ def test_importing_the_generic_packages_loads_no_task():
         ("anysafe_trl.evaluation", "check_rollouts"),
         ("anysafe_trl.evaluation", "dubins_probe_targets"),
         ("anysafe_trl.modules", "dubins_position_similarity"),
+        ("anysafe_trl.envs.franka_sweep", "FrankaSweepEnv"),
+        ("anysafe_trl.envs.franka_sweep", "TableRegion"),
+        ("anysafe_trl.envs.sweeping", "sweep_toward"),
+        ("anysafe_trl.data.franka_sweep", "collect_franka_sweep_dataset"),
     ],
 )
 def test_moved_names_still_import_from_their_documented_paths(old, name):
     import importlib
 
     import anysafe_trl.tasks.dubins as dubins
+    import anysafe_trl.tasks.franka_sweep as franka_sweep
 
-    assert getattr(importlib.import_module(old), name) is getattr(dubins, name)
+    task = franka_sweep if "franka" in old or "sweeping" in old else dubins
+    assert getattr(importlib.import_module(old), name) is getattr(task, name)
+
+
+def test_the_franka_sweep_env_is_registered_without_importing_the_task():
+    code = (
+        "import sys, gymnasium, anysafe_trl.envs\n"
+        "spec = gymnasium.spec('anysafe_trl/FrankaSweep-v0')\n"
+        "print(spec.entry_point, any(m.startswith('anysafe_trl.tasks') for m in sys.modules))"
+    )
+    printed = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert printed == ["anysafe_trl.tasks.franka_sweep.env:FrankaSweepEnv", "False"]
 
 
 def test_an_unknown_name_is_still_an_attribute_error():

@@ -10,8 +10,8 @@ from PIL import Image
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
-from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.modules import load_projector
+from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.world_models import load_world_model
 from recipes.franka_sweep import PRESETS, run
 from recipes.franka_sweep.evaluate import clear_start

@@ -1,8 +1,8 @@
-"""Environments: imagination in a world model, and the Franka sweep task (gymnasium).
+"""Environments: imagination in a world model, and the library's gymnasium registrations.
 
-:class:`~anysafe_trl.envs.franka_sweep.FrankaSweepEnv` lives in :mod:`anysafe_trl.envs.franka_sweep`
-(it imports MuJoCo); importing this package registers it with gymnasium as
-``anysafe_trl/FrankaSweep-v0``.
+Importing this package registers the Franka sweep task
+(:class:`~anysafe_trl.tasks.franka_sweep.FrankaSweepEnv`) with gymnasium as
+``anysafe_trl/FrankaSweep-v0``, without importing MuJoCo.
 """
 
 from anysafe_trl._moved import moved_to

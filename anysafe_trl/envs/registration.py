@@ -25,6 +25,6 @@ def register_envs() -> None:
     if FRANKA_SWEEP_ID not in gymnasium.registry:
         gymnasium.register(
             id=FRANKA_SWEEP_ID,
-            entry_point="anysafe_trl.envs.franka_sweep:FrankaSweepEnv",
+            entry_point="anysafe_trl.tasks.franka_sweep.env:FrankaSweepEnv",
             max_episode_steps=100,
         )

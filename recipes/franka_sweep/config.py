@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Literal, get_args
 
 from anysafe_trl._checks import require_counts, require_level
-from anysafe_trl.envs.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 from recipes.stages import SMOKE_REACH_AVOID
 
@@ -68,7 +68,7 @@ class SweepConstraintConfig:
     """Constraint images of the runtime kind, rendered apart from the world-model data.
 
     Each scene packs every object into a random square region
-    (:func:`~anysafe_trl.data.franka_sweep.render_constraint_scenes`), as the evaluation's
+    (:func:`~anysafe_trl.tasks.franka_sweep.render_constraint_scenes`), as the evaluation's
     constraint images do; the world-model data hardly ever shows such an arrangement.
 
     Args:

@@ -21,11 +21,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
 
-from anysafe_trl.data.franka_sweep import SWEEP_GOAL_AREA, random_region
 from anysafe_trl.envs import FRANKA_SWEEP_ID
-from anysafe_trl.envs.franka_sweep import FrankaSweepEnv, TableRegion
-from anysafe_trl.envs.sweeping import sweep_toward
 from anysafe_trl.evaluation import intervention_selectivity
+from anysafe_trl.tasks.franka_sweep import (
+    SWEEP_GOAL_AREA,
+    FrankaSweepEnv,
+    TableRegion,
+    random_region,
+    sweep_toward,
+)
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel
 from recipes.franka_sweep.config import FrankaSweepRecipeConfig

@@ -22,9 +22,7 @@ from tqdm.auto import tqdm
 from anysafe_trl._io import atomic_path
 from anysafe_trl.calibration import CalibrationResult, failure_pair_scores
 from anysafe_trl.data import OfflineDataset, write_offline_dataset
-from anysafe_trl.data.franka_sweep import collect_franka_sweep_dataset, render_constraint_scenes
 from anysafe_trl.envs import LatentImaginationEnv
-from anysafe_trl.envs.franka_sweep import TableRegion
 from anysafe_trl.evaluation import kept_displacement
 from anysafe_trl.modules import (
     CosineMargin,
@@ -39,6 +37,11 @@ from anysafe_trl.modules import (
 )
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.recording import RerunLogger
+from anysafe_trl.tasks.franka_sweep import (
+    TableRegion,
+    collect_franka_sweep_dataset,
+    render_constraint_scenes,
+)
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMConfig, load_world_model, train_world_model
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
