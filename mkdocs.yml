@@ -12,6 +12,7 @@ theme:
 nav:
   - Home: index.md
   - Concepts: concepts.md
+  - Architecture: architecture.md
   - Guides:
       - World models and imagination: world_models.md
       - Safety filters: filters.md
