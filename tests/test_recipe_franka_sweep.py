@@ -22,7 +22,9 @@ def smoke(tmp_path, **changes):
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 
-def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys):
+def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
+    tmp_path, capsys, smoke_metrics_match
+):
     config = smoke(tmp_path)
     paths = run(config)
     dataset = OfflineDataset.load(paths["collect"])
@@ -53,6 +55,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(tmp_path, capsys
         "fixed2.pt",
     ]
     metrics = json.loads(paths["evaluate"].read_text())
+    assert smoke_metrics_match(metrics, "franka_sweep")  # the numbers of the recorded smoke run
     assert metrics["sweeps"] == 2
     assert set(metrics["filters"]) == {"unfiltered", "anysafe_alpha0.1", "fixed_nearest_region"}
     # Every kept sweep brings an object into its region when nothing filters it.
