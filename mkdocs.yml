@@ -61,3 +61,5 @@ plugins:
             separate_signature: true
             show_signature_annotations: true
             filters: ["!^_"]
+            scoped_crossrefs: true
+            relative_crossrefs: true

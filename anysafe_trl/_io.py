@@ -54,7 +54,7 @@ _STAGING_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}$")
 
 
 def remove_staging(folder: str | os.PathLike) -> list[Path]:
-    """Remove what interrupted :func:`atomic_path` writes left anywhere under ``folder``.
+    """Remove what interrupted [`atomic_path`][] writes left anywhere under ``folder``.
 
     Only call it while no other process writes there (a recipe holds its run folder's lock).
 

@@ -92,7 +92,7 @@ def conformal_threshold(scores: torch.Tensor, alpha: float) -> torch.Tensor:
 
     Raises:
         ValueError: ``scores`` is not 1-D, is empty, holds NaN or inf, or is too short for
-            ``alpha`` (see :func:`conformal_rank`).
+            ``alpha`` (see [`conformal_rank`][]).
 
     Examples:
         >>> import torch
@@ -129,17 +129,18 @@ def similar_pair_scores(
     One row is drawn at random from each group of rows sharing a ``group_key`` value (by
     default an episode: its frames are not independent of each other, and the posterior and
     single-image latents of one image share it too), among the group's rows that
-    ``constraint_mask`` allows if it has any (:func:`one_row_per_group`). The drawn rows are
+    ``constraint_mask`` allows if it has any ([`one_row_per_group`][]). The drawn rows are
     visited in a random order; each one not used yet that ``constraint_mask`` allows becomes
     a constraint ``z_c`` and is paired with a row drawn uniformly among the unused rows that
-    ``similar`` accepts (for Dubins, :func:`~anysafe_trl.tasks.dubins.dubins_positions_within`);
-    its score is ``l(z; z_c)``. A row without an unused similar row is skipped. So no image,
-    and no group, enters two pairs.
+    ``similar`` accepts (for Dubins,
+    [`dubins_positions_within`][anysafe_trl.tasks.dubins.dubins_positions_within]); its score is
+    ``l(z; z_c)``. A row without an unused similar row is skipped. So no image, and no group, enters
+    two pairs.
 
     The guarantee this serves: if groups are independent draws, ``P(l(z; z_c) <= delta | z
     similar to z_c) >= 1 - alpha`` for a new constraint drawn like these (an allowed image of
     a new episode) and a new state drawn among the states similar to it, with ``delta`` from
-    :func:`conformal_threshold` on these scores. Restricting the constraints to the kind of
+    [`conformal_threshold`][] on these scores. Restricting the constraints to the kind of
     image users will show (``constraint_mask``) keeps rare images no one shows as a
     constraint (a car half out of view) from setting ``delta``, which at a small ``alpha`` is
     decided by a handful of the largest scores. The pairs are independent up to sampling
@@ -381,7 +382,7 @@ class CalibrationResult:
     def fit(
         cls, scores: torch.Tensor, *, alpha: float, eps: float, split: str, projector: str
     ) -> CalibrationResult:
-        """Calibrate ``delta`` on ``scores`` with :func:`conformal_threshold`."""
+        """Calibrate ``delta`` on ``scores`` with [`conformal_threshold`][]."""
         delta = conformal_threshold(scores, alpha)
         return cls(float(delta), float(alpha), float(eps), scores.numel(), split, projector)
 
@@ -391,7 +392,7 @@ class CalibrationResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> CalibrationResult:
-        """Read a result written by :meth:`save`; a ``CheckpointError`` if it is not one."""
+        """Read a result written by [`save`][]; a ``CheckpointError`` if it is not one."""
         return cls(**load_checkpoint(path, _CHECKPOINT_KIND)["result"])
 
 

@@ -28,7 +28,7 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
     """Write ``payload`` to ``path`` atomically, with a SHA-256 digest of its serialised bytes.
 
     The file appears under its name only once complete (a temporary file is renamed), and
-    :func:`load_checkpoint` refuses it if a single byte of the payload has changed since.
+    [`load_checkpoint`][] refuses it if a single byte of the payload has changed since.
 
     Args:
         path: destination file.
@@ -59,14 +59,14 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint` and check what it holds.
+    """Read a checkpoint written by [`save_checkpoint`][] and check what it holds.
 
     Args:
         path: the file.
         kind: the kind it must hold.
 
     Returns:
-        The payload given to :func:`save_checkpoint`, with ``"format"`` and ``"kind"``.
+        The payload given to [`save_checkpoint`][], with ``"format"`` and ``"kind"``.
 
     Raises:
         CheckpointError: the file is missing, unreadable (truncated or corrupt), changed since

@@ -1,4 +1,4 @@
-"""A torchrl :class:`~torchrl.record.loggers.Logger` that writes rerun ``.rrd`` recordings."""
+"""A torchrl `Logger` that writes rerun ``.rrd`` recordings."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ __all__ = ["RerunLogger"]
 class RerunLogger(Logger):
     """Log scalars, images and videos against a step counter into one ``.rrd`` file.
 
-    A torchrl logger like :class:`~torchrl.record.loggers.CSVLogger`: every trainer of this
+    A torchrl logger like `CSVLogger`: every trainer of this
     library takes any torchrl logger as ``logger=``, and this one writes a rerun recording
     that needs no viewer while it is written (open it later with ``rerun <file>.rrd``). The
     file is ``<log_dir>/<exp_name>.rrd``. An existing recording is kept unless ``overwrite``:

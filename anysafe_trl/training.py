@@ -31,7 +31,7 @@ __all__ = [
 
 
 def load_finished_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:
-    """Read the checkpoint of a finished :class:`ResumableTraining` run.
+    """Read the checkpoint of a finished [`ResumableTraining`][] run.
 
     Args:
         path: the checkpoint file.
@@ -60,7 +60,7 @@ def random_state() -> dict[str, Any]:
 
 
 def set_random_state(state: Mapping[str, Any]) -> None:
-    """Restore a :func:`random_state`.
+    """Restore a [`random_state`][].
 
     Raises:
         CheckpointError: the state holds CUDA generators that this machine does not have.
@@ -125,21 +125,21 @@ def _update(digest: Any, name: str, tensor: torch.Tensor) -> None:
 class ResumableTraining:
     """The bookkeeping every trainer of this library shares, around the trainer's own update.
 
-    On construction it seeds torch (CPU and CUDA). :meth:`resume` reloads an existing
+    On construction it seeds torch (CPU and CUDA). [`resume`][] reloads an existing
     checkpoint into the trainer's objects (modules, optimisers, anything with
-    ``state_dict``/``load_state_dict``, and :class:`torch.Generator` s) and the global random
+    ``state_dict``/``load_state_dict``, and `torch.Generator` s) and the global random
     state, after checking that it continues *this* run: same kind, same ``fingerprint``
     (everything that defines the weights the run produces), not past ``total_steps``. Each
-    :meth:`advance` counts one update, moves the progress bar and, every ``checkpoint_every``
-    updates and after the last, writes the checkpoint atomically. :meth:`log` sends values
-    to any torchrl :class:`~torchrl.record.loggers.Logger` every ``log_every`` updates.
+    [`advance`][] counts one update, moves the progress bar and, every ``checkpoint_every``
+    updates and after the last, writes the checkpoint atomically. [`log`][] sends values
+    to any torchrl `Logger` every ``log_every`` updates.
 
     A checkpoint holds ``"state"`` (the objects' state dicts), ``"random_state"``, ``"step"``,
     ``"complete"`` and ``"fingerprint"``, plus the trainer's ``static`` entries (what a loader
-    needs to rebuild the objects) and the values given to :meth:`advance`. Because seeding comes
+    needs to rebuild the objects) and the values given to [`advance`][]. Because seeding comes
     first, what is only known once the seeded objects exist (a network's structure) may be added
     to the ``fingerprint``, ``fingerprint_defaults`` and ``static`` attributes up to
-    :meth:`resume`.
+    [`resume`][].
 
     Args:
         output: checkpoint file (``None``: no checkpoints, no resume).
@@ -336,7 +336,7 @@ class ResumableTraining:
     def log(self, values: Mapping[str, float], **postfix: str) -> None:
         """Send ``values`` to the logger at the current step and show ``postfix`` on the bar.
 
-        Call it after :meth:`advance`, when :attr:`log_due`.
+        Call it after [`advance`][], when [`log_due`][].
         """
         if self.logger is not None:
             self.logger.log_metrics(dict(values), step=self.step)

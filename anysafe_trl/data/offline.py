@@ -33,11 +33,11 @@ class DatasetError(RuntimeError):
 class OfflineDataset:
     """Episodes of observations on disk, split by episode into disjoint named splits.
 
-    Each split is a memory-mapped :class:`~tensordict.TensorDict` with one row per
+    Each split is a memory-mapped `TensorDict` with one row per
     observation; rows of an episode are contiguous and share an ``"episode"`` id. Nothing
-    is read into memory until it is indexed. Use :meth:`load` to open a folder written by
-    :func:`write_offline_dataset` (for example by
-    :func:`~anysafe_trl.tasks.dubins.collect_dubins_dataset`).
+    is read into memory until it is indexed. Use [`load`][] to open a folder written by
+    [`write_offline_dataset`][] (for example by
+    [`collect_dubins_dataset`][anysafe_trl.tasks.dubins.collect_dubins_dataset]).
 
     Args:
         path: the dataset folder.
@@ -97,7 +97,7 @@ class OfflineDataset:
     ) -> ReplayBuffer:
         """A replay buffer of ``[batch_size, slice_len]`` windows inside the episodes of a split.
 
-        See :func:`window_replay_buffer` for the arguments.
+        See [`window_replay_buffer`][] for the arguments.
         """
         try:
             return window_replay_buffer(
@@ -127,7 +127,7 @@ class OfflineDataset:
         Args:
             path: the dataset folder.
             expect: metadata entries the caller relies on (for example
-                ``{"env_params": {...}}``); any difference raises :class:`DatasetError`.
+                ``{"env_params": {...}}``); any difference raises [`DatasetError`][].
             verify: check each file's contents against its digest.
 
         Returns:
@@ -202,7 +202,7 @@ def window_replay_buffer(
 ) -> ReplayBuffer:
     """A replay buffer over episode rows that samples ``[batch_size, slice_len]`` windows.
 
-    Windows come from torchrl's :class:`~torchrl.data.SliceSampler` keyed on ``"episode"``
+    Windows come from torchrl's `SliceSampler` keyed on ``"episode"``
     (rows of an episode must be contiguous), so no window crosses an episode boundary;
     episodes shorter than ``slice_len`` are never sampled.
 
@@ -215,7 +215,7 @@ def window_replay_buffer(
             global generator alone; the global one when ``None``.
 
     Returns:
-        A :class:`~torchrl.data.ReplayBuffer` whose ``sample()`` returns a tensordict of shape
+        A `ReplayBuffer` whose ``sample()`` returns a tensordict of shape
         ``[batch_size, slice_len]``.
 
     Examples:
@@ -257,9 +257,9 @@ def write_offline_dataset(
     """Write splits and metadata to ``path`` atomically.
 
     Everything is written into a temporary sibling folder that is renamed to ``path`` only
-    when complete, so an interrupted write never leaves a folder that :meth:`OfflineDataset.load`
+    when complete, so an interrupted write never leaves a folder that [`OfflineDataset.load`][]
     accepts. The disk space of every file is reserved before any byte is written, so a disk
-    that fills up midway raises :class:`DatasetError` instead of killing the process (a
+    that fills up midway raises [`DatasetError`][] instead of killing the process (a
     memory-mapped write to a full disk is a ``SIGBUS``). Each file's SHA-256 is stored in the
     metadata, and the metadata's own.
 
@@ -276,7 +276,7 @@ def write_offline_dataset(
             placeholders.
 
     Returns:
-        The written dataset, opened with :meth:`OfflineDataset.load`.
+        The written dataset, opened with [`OfflineDataset.load`][].
 
     Raises:
         DatasetError: the disk cannot hold the dataset (checked before the write starts, and
@@ -317,7 +317,7 @@ def write_offline_dataset(
 
 
 def _split_records(metadata: Mapping[str, Any], meta_file: Path) -> dict[str, dict[str, Any]]:
-    """The per-split records of the metadata, checked for the fields :meth:`load` reads."""
+    """The per-split records of the metadata, checked for the fields [`load`][] reads."""
     records = metadata.get("splits")
     if not isinstance(records, dict) or not records:
         raise DatasetError(f"Dataset metadata {meta_file} records no splits.")

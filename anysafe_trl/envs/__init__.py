@@ -1,7 +1,7 @@
 """Environments: imagination in a world model, and the library's gymnasium registrations.
 
 Importing this package registers the Franka sweep task
-(:class:`~anysafe_trl.tasks.franka_sweep.FrankaSweepEnv`) with gymnasium as
+([`FrankaSweepEnv`][anysafe_trl.tasks.franka_sweep.FrankaSweepEnv]) with gymnasium as
 ``anysafe_trl/FrankaSweep-v0``, without importing MuJoCo.
 """
 

@@ -18,12 +18,11 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
     ``reset`` draws start latents (``"state"`` and ``"belief"``) from a bank, typically the
     posterior latents of a dataset
-    (:meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes`), or takes the given
-    ones with ``reset(td, set_state=True)``. ``step`` applies the prior dynamics. Episodes
-    never end on their own: the imagination horizon is torchrl's
-    :class:`~torchrl.envs.transforms.StepCounter` (``StepCounter(max_steps)`` truncates them),
-    and what makes a state a failure is written by transforms (for example a margin), not by
-    this env.
+    ([`observe_episodes`][anysafe_trl.world_models.RSSMWorldModel.observe_episodes]), or takes the
+    given ones with ``reset(td, set_state=True)``. ``step`` applies the prior dynamics. Episodes
+    never end on their own: the imagination horizon is torchrl's `StepCounter`
+    (``StepCounter(max_steps)`` truncates them), and what makes a state a failure is written by
+    transforms (for example a margin), not by this env.
 
     Observations: ``"latent"`` (the feature downstream modules read), ``"state"`` and
     ``"belief"``. The action is bounded in ``[-1, 1]^action_dim``.

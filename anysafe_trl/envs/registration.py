@@ -10,7 +10,7 @@ FRANKA_SWEEP_ID = "anysafe_trl/FrankaSweep-v0"
 def register_envs() -> None:
     """Register ``anysafe_trl/FrankaSweep-v0`` (100-step episodes) if gymnasium is installed.
 
-    Called when :mod:`anysafe_trl.envs` is imported; calling it again does nothing.
+    Called when `anysafe_trl.envs` is imported; calling it again does nothing.
 
     Examples:
         >>> import gymnasium as gym

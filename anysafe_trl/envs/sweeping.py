@@ -1,4 +1,4 @@
-"""Moved to :mod:`anysafe_trl.tasks.franka_sweep`; the names below still import from here."""
+"""Moved to [`anysafe_trl.tasks.franka_sweep`][]; the names below still import from here."""
 
 from anysafe_trl._moved import moved_to
 

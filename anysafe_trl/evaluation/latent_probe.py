@@ -75,11 +75,12 @@ def probe_world_model(
     The probe is fit on posterior latents of ``train_split`` windows; the same probe is then
     scored on the ``test_split``: on posterior latents, on prior latents after each of
     ``prior_steps`` imagined steps (from the posterior at the end of an observed window, with
-    the true actions), and on :meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`
-    latents of single images. Single images are also scored by a probe of their own, fit on
-    single-image latents of the same training rows (``"single_own_probe"``): the first score
-    says whether single-image latents live where posteriors do, the second what they encode.
-    Positions (the first two targets) are in the state's units.
+    the true actions), and on
+    [`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single] latents of single
+    images. Single images are also scored by a probe of their own, fit on single-image latents of
+    the same training rows (``"single_own_probe"``): the first score says whether single-image
+    latents live where posteriors do, the second what they encode. Positions (the first two targets)
+    are in the state's units.
 
     Args:
         model: the world model.

@@ -122,7 +122,8 @@ def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
     """Safe rate, how many left the arena, and mean minimum distance over a batch of rollouts.
 
     Args:
-        results: the output of :func:`~anysafe_trl.tasks.dubins.check_rollouts`, any batch shape.
+        results: the output of [`check_rollouts`][anysafe_trl.tasks.dubins.check_rollouts],
+            any batch shape.
 
     Returns:
         ``safe_rate`` (rollouts that never entered their disk), ``left_arena`` (the share that
@@ -158,7 +159,8 @@ def rescue_rate(filtered: TensorDictBase, unfiltered: TensorDictBase) -> float |
     the rescue rate counts only the starts where the filter had something to do.
 
     Args:
-        filtered: :func:`~anysafe_trl.tasks.dubins.check_rollouts` results with the filter.
+        filtered: [`check_rollouts`][anysafe_trl.tasks.dubins.check_rollouts] results with
+            the filter.
         unfiltered: the results of the task policy alone, from the same starts, row for row.
 
     Returns:

@@ -31,7 +31,7 @@ class FailureClassifier(nn.Module):
     A fixed-constraint filter (LatentSafe's, the paper's Latent-Fix) learns one failure set
     from labelled latents instead of a similarity to a constraint. Called with a constraint
     latent too (``margin(latent, constraint)``), it ignores it, so it plugs into
-    :class:`~anysafe_trl.transforms.ConstraintRelabel` like any margin.
+    [`ConstraintRelabel`][anysafe_trl.transforms.ConstraintRelabel] like any margin.
 
     Args:
         latent_dim: size of the latent.
@@ -77,11 +77,11 @@ def train_failure_classifier(
     logger: Logger | None = None,
     progress: bool = True,
 ) -> FailureClassifier:
-    """Fit a :class:`FailureClassifier` to labelled latents by balanced logistic regression.
+    """Fit a [`FailureClassifier`][] to labelled latents by balanced logistic regression.
 
     With an ``output`` file the run is resumable
-    (:class:`~anysafe_trl.training.ResumableTraining`) and reloads with
-    :func:`load_failure_classifier`.
+    ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]) and reloads with
+    [`load_failure_classifier`][].
 
     Args:
         rows: ``"latent"`` and a boolean ``"failure"`` entry.
@@ -146,7 +146,7 @@ def train_failure_classifier(
 
 
 def load_failure_classifier(path: str | os.PathLike) -> FailureClassifier:
-    """Load a classifier written by :func:`train_failure_classifier`.
+    """Load a classifier written by [`train_failure_classifier`][].
 
     Args:
         path: the checkpoint file.

@@ -15,7 +15,7 @@ __all__ = ["ConstraintConditionedMLP", "make_constraint_actor", "make_constraint
 class ConstraintConditionedMLP(nn.Module):
     """An MLP on ``[inputs | E(c)]``, where ``E`` is one linear layer embedding the constraint.
 
-    Hidden layers are Linear, LayerNorm and SiLU (torchrl's :class:`~torchrl.modules.MLP`).
+    Hidden layers are Linear, LayerNorm and SiLU (torchrl's `MLP`).
 
     Args:
         input_dim: total size of the non-constraint inputs (``z``, or ``z`` and ``a``).
@@ -153,7 +153,7 @@ def make_constraint_critic(
     constraint_key: str = "constraint",
     action_key: str = "action",
 ) -> ValueOperator:
-    """The critic ``Q(z, a; c)`` as a torchrl :class:`~torchrl.modules.ValueOperator`.
+    """The critic ``Q(z, a; c)`` as a torchrl `ValueOperator`.
 
     It writes ``"state_action_value"``, the key DDPG and TD3 losses read.
 

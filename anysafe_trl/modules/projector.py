@@ -24,7 +24,7 @@ class FailureProjector(nn.Module):
 
     Each layer is ``Linear`` then ``LayerNorm`` (the paper's architecture: two layers, out 32),
     with SiLU between layers. With a ``head``, the MLP's last layer is a plain ``Linear`` whose
-    ``out_dim`` outputs feed the head: :class:`OccupancyFeatures` makes the MLP predict object
+    ``out_dim`` outputs feed the head: [`OccupancyFeatures`][] makes the MLP predict object
     positions, and the projector's cosines are then exactly the occupancy label of the
     predicted scenes.
 
@@ -116,7 +116,7 @@ def similarity_margin(
         out_key: key the margin is written to.
 
     Returns:
-        A :class:`~tensordict.nn.TensorDictModule` around :class:`CosineMargin`.
+        A `TensorDictModule` around [`CosineMargin`][].
 
     Examples:
         >>> import torch
@@ -193,13 +193,13 @@ class OccupancyFeatures(nn.Module):
     Every object puts a Gaussian bump ``exp(-|g - p|^2 / (2 bandwidth^2))`` on each grid point
     ``g``, and the map is their sum. The inner product of two maps is a Riemann sum of the
     integral that equals, up to a constant, the kernel ``sum_ab exp(-|p_a - q_b|^2 /
-    (4 bandwidth^2))`` of :func:`object_occupancy_similarity`, so the cosine of two maps *is*
+    (4 bandwidth^2))`` of [`object_occupancy_similarity`][], so the cosine of two maps *is*
     that label (up to the grid's quadrature error, below ``1e-6`` at the default spacing).
     A projector that ends in this module predicts object positions and its cosine margin is
     the label of the predicted scenes: nothing about the label is left to be fitted.
 
     Args:
-        bandwidth: width of each bump, as in :func:`object_occupancy_similarity`.
+        bandwidth: width of each bump, as in [`object_occupancy_similarity`][].
         low: lower bound of the grid in both coordinates; positions should lie at least three
             bandwidths inside ``[low, high]``.
         high: upper bound of the grid.
@@ -259,7 +259,7 @@ class OccupancyFeatures(nn.Module):
 def nearest_object_distance(state: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     """Distance between the closest pair of objects of two scenes (flattened ``[..., 2 N]``).
 
-    The positive-pair rule that goes with :func:`object_occupancy_similarity`: a scene is a
+    The positive-pair rule that goes with [`object_occupancy_similarity`][]: a scene is a
     failure for a constraint scene when some object is within ``eps`` of one of its objects.
 
     Examples:

@@ -48,10 +48,11 @@ class ProjectorTrainingConfig:
         lr: learning rate.
         seed: seed of initialisation and pair sampling.
         occupancy_bandwidth: end the projector in
-            :class:`~anysafe_trl.modules.OccupancyFeatures` of this bandwidth: the MLP's
-            ``out_dim`` outputs are then object positions (``out_dim / 2`` objects) and the
-            projected cosine is :func:`~anysafe_trl.modules.object_occupancy_similarity` of
-            the predicted scenes. Use it with that label, at the label's bandwidth.
+            [`OccupancyFeatures`][anysafe_trl.modules.OccupancyFeatures] of this bandwidth: the
+            MLP's ``out_dim`` outputs are then object positions (``out_dim / 2`` objects) and the
+            projected cosine is
+            [`object_occupancy_similarity`][anysafe_trl.modules.object_occupancy_similarity] of the
+            predicted scenes. Use it with that label, at the label's bandwidth.
 
     Examples:
         >>> ProjectorTrainingConfig(steps=100).out_dim
@@ -153,10 +154,10 @@ def labelled_latents(
     """Latents of dataset rows with their labels, to train or calibrate a projector on.
 
     Every row gives its posterior latent (with the episode's history,
-    :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe_episodes`) and, with
+    [`observe_episodes`][anysafe_trl.world_models.RSSMWorldModel.observe_episodes]) and, with
     ``single_images``, also the latent of its image alone
-    (:meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`). Constraint images and
-    evaluation grids are single images, so a projector and a threshold that should serve them
+    ([`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]). Constraint images
+    and evaluation grids are single images, so a projector and a threshold that should serve them
     need both kinds.
 
     Args:
@@ -220,16 +221,16 @@ def train_projector(
     """Fit ``cos(P(z_i), P(z_j))`` to ``similarity(s_i, s_j)`` by mean squared error.
 
     The world model is frozen: the rows hold precomputed latents (for example from
-    :func:`labelled_latents`). Both rows of a pair are drawn independently at every step,
+    [`labelled_latents`][]). Both rows of a pair are drawn independently at every step,
     uniformly or in proportion to ``row_weights``.
 
     With ``config.occupancy_bandwidth`` the projector ends in
-    :class:`~anysafe_trl.modules.OccupancyFeatures`, whose cosines are the occupancy label
-    itself, so there is nothing pairwise left to fit: the MLP regresses each row's label (its
-    objects' flattened positions) by mean squared error, a per-row target that is better
-    posed and far cheaper than cosines through the occupancy maps. ``similarity`` must then
-    be that label; it is checked on the rows. With an ``output`` file the run is
-    resumable (:class:`~anysafe_trl.training.ResumableTraining`): a checkpoint every
+    [`OccupancyFeatures`][anysafe_trl.modules.OccupancyFeatures], whose cosines are the occupancy
+    label itself, so there is nothing pairwise left to fit: the MLP regresses each row's label (its
+    objects' flattened positions) by mean squared error, a per-row target that is better posed and
+    far cheaper than cosines through the occupancy maps. ``similarity`` must then be that label; it
+    is checked on the rows. With an ``output`` file the run is resumable
+    ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]): a checkpoint every
     ``checkpoint_every`` steps, tied to the rows, the weights and the similarity's name.
 
     Args:
@@ -237,7 +238,7 @@ def train_projector(
         config: architecture and optimisation.
         output: optional checkpoint file.
         similarity: ground-truth similarity of two labels, for example
-            :func:`~anysafe_trl.tasks.dubins.dubins_position_similarity`.
+            [`dubins_position_similarity`][anysafe_trl.tasks.dubins.dubins_position_similarity].
         label_key: key of the labels ``similarity`` compares.
         row_weights: optional ``[len(train_rows)]`` non-negative sampling weights, for
             example to draw rare rows (constraint images of the runtime kind) more often.
@@ -338,7 +339,7 @@ def _run_settings(config: ProjectorTrainingConfig) -> dict:
 
 
 def load_projector(path: str | os.PathLike) -> FailureProjector:
-    """Load a projector written by :func:`train_projector`.
+    """Load a projector written by [`train_projector`][].
 
     Args:
         path: the checkpoint file.

@@ -55,7 +55,7 @@ class NearestPrototype(nn.Module):
     """Map constraint latents to their nearest prototype (runtime conditioning of Z x P).
 
     Args:
-        prototypes: ``[k, D]`` centres, for example from :func:`kmeans_prototypes`.
+        prototypes: ``[k, D]`` centres, for example from [`kmeans_prototypes`][].
 
     Examples:
         >>> import torch

@@ -42,8 +42,8 @@ class LeastRestrictiveFilter(TensorDictModuleBase):
         actor: the fallback policy ``pi_safe(z; c)`` writing ``action_key``.
         critic: the safety critic writing ``"state_action_value"`` from ``action_key``.
         threshold: the calibrated ``delta`` (a number, or a
-            :class:`~anysafe_trl.calibration.CalibrationResult`): values at or below it are
-            unsafe.
+            [`CalibrationResult`][anysafe_trl.calibration.CalibrationResult]): values at or below it
+            are unsafe.
         switch_margin: extra margin above the threshold before the task policy is trusted.
         constraint: an optional fixed constraint representation ``c``, one for all
             (``[constraint_dim]``) or one per env (``[*batch, constraint_dim]``), written under
@@ -177,21 +177,22 @@ def latent_safety_filter(
 
     The constraint observation (an image of what must not happen, plus proprioception if the
     world model reads it) is encoded with
-    :meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`; the filter is conditioned on
-    that latent (AnySafe's default ``Z x Z`` conditioning) and uses the calibrated ``delta``.
+    [`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]; the filter is
+    conditioned on that latent (AnySafe's default ``Z x Z`` conditioning) and uses the calibrated
+    ``delta``.
 
     Args:
         task_policy: the policy to filter.
         constraint_observation: ``"pixels"`` ``uint8 [3, H, W]`` (and ``"proprio"``), unbatched.
         world_model: a world model or its checkpoint.
         networks: trained safety networks or their checkpoint
-            (:func:`~anysafe_trl.objectives.train_reach_avoid`).
+            ([`train_reach_avoid`][anysafe_trl.objectives.train_reach_avoid]).
         calibration: the calibration result or its file.
-        switch_margin: see :class:`LeastRestrictiveFilter`.
+        switch_margin: see [`LeastRestrictiveFilter`][].
 
     Returns:
-        The :class:`~anysafe_trl.transforms.LatentTracker` to append to the real env, and the
-        filter to roll it out with.
+        The [`LatentTracker`][anysafe_trl.transforms.LatentTracker] to append to the real env, and
+        the filter to roll it out with.
 
     Examples:
         >>> import torch

@@ -28,15 +28,15 @@ class ReachAvoidTD0Estimator(TD0Estimator):
     ``next_margin=False`` the current state's margin at the root, as in the Bellman equation
     ``V(z) = (1 - g) l(z) + g min(l(z), max_a V(f(z, a)))``.
 
-    Plug it into :class:`~torchrl.objectives.DDPGLoss` (``value_network=loss.actor_critic``) or
-    :class:`~torchrl.objectives.TD3Loss` (``value_network=None``, which computes ``V'`` itself)
+    Plug it into `DDPGLoss` (``value_network=loss.actor_critic``) or
+    `TD3Loss` (``value_network=None``, which computes ``V'`` itself)
     with ``loss.make_value_estimator(estimator)``.
 
     Args:
         gamma: the discount ``g`` in ``[0, 1)``.
         value_network: the actor-critic used for ``V'`` (``None`` for TD3).
         next_margin: read the next state's margin (``True``) or the current one's.
-        **kwargs: passed to :class:`~torchrl.objectives.value.TD0Estimator`.
+        **kwargs: passed to `TD0Estimator`.
 
     Examples:
         >>> import torch
@@ -102,13 +102,13 @@ class _ReachAvoidTarget:
         """Set the reach-avoid target; torchrl's sum-of-rewards estimators are refused.
 
         Called without an estimator, as for any torchrl loss
-        (``loss.make_value_estimator(gamma=0.99)``), it rebuilds :class:`ReachAvoidTD0Estimator`
+        (``loss.make_value_estimator(gamma=0.99)``), it rebuilds [`ReachAvoidTD0Estimator`][]
         with the given settings and the current ones for the rest. An estimator instance or
-        class must be a :class:`ReachAvoidTD0Estimator`: torchrl's TD(0), TD(lambda) or GAE
+        class must be a [`ReachAvoidTD0Estimator`][]: torchrl's TD(0), TD(lambda) or GAE
         estimators would train a discounted sum of margins, not their minimum over time.
 
         Args:
-            value_type: ``None``, or a :class:`ReachAvoidTD0Estimator` instance or subclass.
+            value_type: ``None``, or a [`ReachAvoidTD0Estimator`][] instance or subclass.
             **hyperparams: the estimator's settings (``gamma``, ``next_margin``, ...).
 
         Raises:
@@ -167,22 +167,22 @@ class _ReachAvoidTarget:
 
 
 class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
-    """:class:`~torchrl.objectives.DDPGLoss` whose critic learns the safety value.
+    """`DDPGLoss` whose critic learns the safety value.
 
     The same loss as DDPG (critic regression and ``-Q(z, pi(z))`` for the actor) with the
-    target of :class:`ReachAvoidTD0Estimator`, reading the margin from ``margin_key``.
-    ``make_value_estimator`` keeps that target (see :meth:`make_value_estimator`), and a batch
+    target of [`ReachAvoidTD0Estimator`][], reading the margin from ``margin_key``.
+    ``make_value_estimator`` keeps that target (see `make_value_estimator`), and a batch
     without the margin, ``("next", "done")``, the action or the actor's inputs (at the root
     and under ``"next"``) fails with the missing keys named.
 
     Args:
         actor_network: the actor ``pi(z; c)``.
         value_network: the critic ``Q(z, a; c)``.
-        gamma: the initial discount; 0.99 as in torchrl's DDPG (a :class:`DiscountSchedule`
+        gamma: the initial discount; 0.99 as in torchrl's DDPG (a [`DiscountSchedule`][]
             can change it).
         margin_key: key of the margin.
-        next_margin: see :class:`ReachAvoidTD0Estimator`.
-        **kwargs: passed to :class:`~torchrl.objectives.DDPGLoss`.
+        next_margin: see [`ReachAvoidTD0Estimator`][].
+        **kwargs: passed to `DDPGLoss`.
 
     Examples:
         >>> import torch
@@ -228,14 +228,15 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
 
 
 class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
-    """:class:`~torchrl.objectives.TD3Loss` whose critics learn the safety value.
+    """`TD3Loss` whose critics learn the safety value.
 
     TD3's twin critics, target-policy smoothing and actor on the first critic, with the target
-    of :class:`ReachAvoidTD0Estimator` evaluated on the smaller of the two target critics'
+    of [`ReachAvoidTD0Estimator`][] evaluated on the smaller of the two target critics'
     values. As in torchrl, the critics' trained weights live in the loss
     (``loss.qvalue_network_params``), not in the critic module passed in:
-    :meth:`trained_critic` copies the first critic's weights back into that module, which
-    is then the ``Q(z, a; c)`` a :class:`~anysafe_trl.modules.LeastRestrictiveFilter` uses.
+    [`trained_critic`][] copies the first critic's weights back into that module, which
+    is then the ``Q(z, a; c)`` a
+    [`LeastRestrictiveFilter`][anysafe_trl.modules.LeastRestrictiveFilter] uses.
 
     Args:
         actor_network: the actor ``pi(z; c)``.
@@ -243,8 +244,8 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
         action_spec: the action's bounded spec (for the smoothing noise's clamp).
         gamma: the initial discount (0.99 by default).
         margin_key: key of the margin.
-        next_margin: see :class:`ReachAvoidTD0Estimator`.
-        **kwargs: passed to :class:`~torchrl.objectives.TD3Loss` (``policy_noise``,
+        next_margin: see [`ReachAvoidTD0Estimator`][].
+        **kwargs: passed to `TD3Loss` (``policy_noise``,
             ``noise_clip``, ``num_qvalue_nets``, ...).
 
     Examples:

@@ -75,9 +75,9 @@ class ReachAvoidTrainingConfig:
         warmup_updates: updates at ``g = 0`` before the anneal, without actor steps (the
             public code's warm-up).
         next_margin: use the next state's margin in the target (see
-            :class:`ReachAvoidTD0Estimator`).
-        algorithm: ``"ddpg"`` (:class:`ReachAvoidDDPGLoss`, the paper's) or ``"td3"``
-            (:class:`ReachAvoidTD3Loss`: twin critics, target smoothing, delayed actor).
+            [`ReachAvoidTD0Estimator`][]).
+        algorithm: ``"ddpg"`` ([`ReachAvoidDDPGLoss`][], the paper's) or ``"td3"``
+            ([`ReachAvoidTD3Loss`][]: twin critics, target smoothing, delayed actor).
         td3_policy_noise: std of TD3's target-action smoothing noise (action units).
         td3_noise_clip: TD3's clip of that noise.
         td3_policy_delay: TD3's critic updates per actor update.
@@ -259,22 +259,21 @@ def train_reach_avoid(
 
     ``env`` is any TorchRL env whose observations hold the latent, the constraint
     representation and the margin, for example a
-    :class:`~anysafe_trl.envs.LatentImaginationEnv` under a
-    :class:`~anysafe_trl.transforms.ConstraintRelabel`. Transitions are gathered by torchrl's
-    :class:`~torchrl.collectors.Collector` with Gaussian exploration noise into a replay buffer;
-    the loss is :class:`ReachAvoidDDPGLoss` or :class:`ReachAvoidTD3Loss`
-    (``config.algorithm``), its discount follows a :class:`DiscountSchedule` and its targets
-    are soft-updated (:class:`SoftUpdate`).
+    [`LatentImaginationEnv`][anysafe_trl.envs.LatentImaginationEnv] under a
+    [`ConstraintRelabel`][anysafe_trl.transforms.ConstraintRelabel]. Transitions are gathered by
+    torchrl's `Collector` with Gaussian exploration noise into a replay buffer; the loss is
+    [`ReachAvoidDDPGLoss`][] or [`ReachAvoidTD3Loss`][] (``config.algorithm``), its discount follows
+    a [`DiscountSchedule`][] and its targets are soft-updated (`SoftUpdate`).
 
     The networks are built from ``config.hidden`` and ``config.constraint_embed``
-    (:func:`~anysafe_trl.modules.make_constraint_actor` and
-    :func:`~anysafe_trl.modules.make_constraint_critic`) unless ``actor`` and ``critic`` are
-    given: any TensorDict modules, the actor writing ``"action"`` inside the env's bounds,
-    the critic ``"state_action_value"`` from the action. The networks that come back are the
+    ([`make_constraint_actor`][anysafe_trl.modules.make_constraint_actor] and
+    [`make_constraint_critic`][anysafe_trl.modules.make_constraint_critic]) unless ``actor`` and
+    ``critic`` are given: any TensorDict modules, the actor writing ``"action"`` inside the env's
+    bounds, the critic ``"state_action_value"`` from the action. The networks that come back are the
     trained ones (for TD3 the critic holds the first twin's weights), ready for a
-    :class:`~anysafe_trl.modules.LeastRestrictiveFilter`.
+    [`LeastRestrictiveFilter`][anysafe_trl.modules.LeastRestrictiveFilter].
 
-    Training is resumable (:class:`~anysafe_trl.training.ResumableTraining`): every
+    Training is resumable ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]): every
     ``checkpoint_every`` updates the networks, targets, optimisers, noise and random state
     are written atomically to ``output``; running again resumes from there (the replay buffer
     is refilled, not restored, unless ``config.exact_resume``) and returns at once for a
@@ -294,12 +293,12 @@ def train_reach_avoid(
         latent_key: key of the latent the built-in networks read.
         constraint_key: key of the constraint representation the built-in networks read.
         replay_transform: optional transform applied to sampled batches (for example a
-            :class:`~anysafe_trl.transforms.ConstraintRelabel` that redraws constraints); its
-            output is checked on every sample.
+            [`ConstraintRelabel`][anysafe_trl.transforms.ConstraintRelabel] that redraws
+            constraints); its output is checked on every sample.
         logger: any torchrl logger for the losses, the mean value, the fraction of sampled
             states predicted unsafe and the discount.
         unsafe_threshold: value at or below which a state counts as unsafe in the log.
-        metadata: stored with the networks (returned by :func:`load_safety_networks`).
+        metadata: stored with the networks (returned by [`load_safety_networks`][]).
         progress: show a tqdm bar.
 
     Returns:
@@ -484,7 +483,7 @@ def load_safety_networks(
     actor: TensorDictModuleBase | None = None,
     critic: TensorDictModuleBase | None = None,
 ) -> SafetyNetworks:
-    """Load the networks of a completed :func:`train_reach_avoid` run.
+    """Load the networks of a completed [`train_reach_avoid`][] run.
 
     Args:
         path: the checkpoint file.

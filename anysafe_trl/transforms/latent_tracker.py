@@ -16,9 +16,9 @@ class LatentTracker(Transform):
     """Write the world model's posterior latent of a real env's observations.
 
     At reset, each starting episode's latent is the single-observation latent
-    (:meth:`~anysafe_trl.world_models.RSSMWorldModel.encode_single`); at every step the
+    ([`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]); at every step the
     posterior is filtered from the previous latent, the action the env executed and the new
-    observation, exactly as :meth:`~anysafe_trl.world_models.RSSMWorldModel.observe` filters an
+    observation, exactly as [`observe`][anysafe_trl.world_models.RSSMWorldModel.observe] filters an
     episode. The latent is never propagated open loop, so a filter on it reacts to what the
     camera sees.
 

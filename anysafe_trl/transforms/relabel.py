@@ -32,7 +32,8 @@ class ConstraintRelabel(Transform):
     Args:
         bank: constraint latents ``[N, latent_dim]`` to draw from.
         margin: module mapping ``(latent, constraint_latent)`` to margins ``[..., 1]``, for
-            example :class:`~anysafe_trl.modules.CosineMargin` (its output shape is checked).
+            example [`CosineMargin`][anysafe_trl.modules.CosineMargin] (its output shape is
+            checked).
         condition: maps ``z_c`` to the conditioning representation; identity when ``None``.
         latent_key: key of the latent.
         constraint_latent_key: key ``z_c`` is written to.

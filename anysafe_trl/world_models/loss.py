@@ -30,10 +30,10 @@ class RSSMWorldModelLoss(LossModule):
             otherwise give so little reconstruction error that the model first learns the
             background alone; ``0`` is the plain squared error.
         auxiliary_key: window entry the model's auxiliary head predicts (see
-            :attr:`RSSMConfig.auxiliary_dim`), flattened per row; needed exactly when the model
+            `RSSMConfig.auxiliary_dim`), flattened per row; needed exactly when the model
             has that head.
         auxiliary_weight: weight of its squared error, in units of each entry's spread over
-            the training data (:meth:`RSSMWorldModel.set_auxiliary_statistics`).
+            the training data ([`RSSMWorldModel.set_auxiliary_statistics`][]).
 
     Examples:
         >>> import torch
@@ -89,7 +89,7 @@ class RSSMWorldModelLoss(LossModule):
         self.auxiliary_weight = auxiliary_weight
 
     def forward(self, window: TensorDictBase) -> TensorDict:
-        """Losses of a ``[*batch, T]`` window (see :meth:`RSSMWorldModel.observe` for its keys)."""
+        """Losses of a ``[*batch, T]`` window (see [`RSSMWorldModel.observe`][] for its keys)."""
         model = self.world_model
         latents = model.observe(window)
         posterior = Normal(latents["post_mean"], latents["post_std"])

@@ -21,7 +21,7 @@ _DECODER_KERNELS = {32: [5, 6, 6], 64: [5, 5, 6, 6], 128: [5, 5, 5, 6, 6]}
 
 @dataclass(frozen=True)
 class RSSMConfig:
-    """Sizes of an :class:`RSSMWorldModel`.
+    """Sizes of an [`RSSMWorldModel`][].
 
     Args:
         image_size: side of the square input images (32, 64 or 128).
@@ -35,7 +35,7 @@ class RSSMConfig:
             make the latent hold what small objects would otherwise not buy in reconstruction
             error. Only images and proprioception are encoded, at training and at runtime.
             The head predicts in units of the target's spread
-            (:meth:`RSSMWorldModel.set_auxiliary_statistics`).
+            ([`RSSMWorldModel.set_auxiliary_statistics`][]).
         action_dim: size of the action.
         stoch_dim: size of the continuous stochastic state.
         deter_dim: size of the deterministic GRU state.
@@ -100,18 +100,18 @@ class RSSMConfig:
 class RSSMWorldModel(nn.Module):
     """World model with a continuous stochastic latent and a deterministic GRU state.
 
-    Built from torchrl's :class:`~torchrl.modules.ObsEncoder`,
-    :class:`~torchrl.modules.ObsDecoder` (with as many layers as the image size needs),
-    :class:`~torchrl.modules.RSSMPrior` and :class:`~torchrl.modules.RSSMPosterior`, plus MLPs
+    Built from torchrl's `ObsEncoder`,
+    `ObsDecoder` (with as many layers as the image size needs),
+    `RSSMPrior` and `RSSMPosterior`, plus MLPs
     that encode and decode proprioception. Everything is TensorDict in, TensorDict out:
 
-    - :meth:`observe`: posterior latents of ``[B, T]`` windows. The latent at ``t`` has seen the
+    - [`observe`][]: posterior latents of ``[B, T]`` windows. The latent at ``t`` has seen the
       observation at ``t`` and ``"prev_action"``, the action taken just before it (``a_{t-1}``);
       rows with ``"is_init"`` restart from a zero state.
-    - :meth:`imagine`: one prior step from a latent and an action.
-    - :meth:`encode_single`: the latent of single observations with no history (constraint
+    - [`imagine`][]: one prior step from a latent and an action.
+    - [`encode_single`][]: the latent of single observations with no history (constraint
       images, grid states).
-    - :meth:`decode`: reconstructions of images and proprioception.
+    - [`decode`][]: reconstructions of images and proprioception.
 
     Keys: ``"state"`` (stochastic state), ``"belief"`` (deterministic state) and ``"latent"``,
     the feature ``z = [state mean | belief]`` that downstream modules condition on.
@@ -195,7 +195,7 @@ class RSSMWorldModel(nn.Module):
         """Set the auxiliary head's output scale from training targets, ``[N, ...]`` per row.
 
         The head predicts ``(target - mean) / std`` of each entry, so that targets of any unit
-        train alike; :meth:`decode` returns predictions in the targets' units.
+        train alike; [`decode`][] returns predictions in the targets' units.
         """
         if self.auxiliary_decoder is None:
             raise ValueError("RSSMWorldModel: this model has no auxiliary head (auxiliary_dim 0).")
@@ -272,7 +272,7 @@ class RSSMWorldModel(nn.Module):
             start: ``"state"`` and ``"belief"`` before the window's first row. If ``None``, the
                 window starts from a zero state and its first row is filtered as an episode's
                 first row: its ``"prev_action"``, which acted on a state the window does not
-                hold, is ignored (so training windows match :meth:`encode_single`).
+                hold, is ignored (so training windows match [`encode_single`][]).
             sample: sample the stochastic states (training); ``False`` uses their means.
 
         Returns:
@@ -368,7 +368,7 @@ class RSSMWorldModel(nn.Module):
         """Reconstructions from ``"state"`` and ``"belief"``.
 
         Returns:
-            ``"reco_pixels"`` (in the scale of :meth:`image_targets`) and, if configured,
+            ``"reco_pixels"`` (in the scale of [`image_targets`][]) and, if configured,
             ``"reco_proprio"`` and ``"reco_auxiliary"``.
         """
         state, belief = _get(tensordict, "state"), _get(tensordict, "belief")
@@ -388,7 +388,7 @@ class RSSMWorldModel(nn.Module):
 
         Args:
             rows: one row per observation, episodes contiguous (an ``"episode"`` entry), with
-                the keys :meth:`observe` reads.
+                the keys [`observe`][] reads.
             episodes_per_chunk: episodes filtered at once (memory against speed).
 
         Returns:
@@ -422,7 +422,7 @@ class RSSMWorldModel(nn.Module):
 
 
 class RSSMImagination(TensorDictModuleBase):
-    """:meth:`RSSMWorldModel.imagine` as a TensorDict module (for model-based environments).
+    """[`RSSMWorldModel.imagine`][] as a TensorDict module (for model-based environments).
 
     Reads ``"state"``, ``"belief"`` and ``"action"``; writes the next ``"state"``, ``"belief"``
     and ``"latent"`` in place.

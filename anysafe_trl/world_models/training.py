@@ -38,12 +38,12 @@ class WorldModelTrainingConfig:
         slice_len: rows per window.
         lr: Adam learning rate.
         grad_clip: largest gradient norm.
-        free_nats: see :class:`RSSMWorldModelLoss`.
-        kl_balance: see :class:`RSSMWorldModelLoss`.
-        kl_scale: see :class:`RSSMWorldModelLoss`.
-        foreground_weight: see :class:`RSSMWorldModelLoss`.
-        auxiliary_key: see :class:`RSSMWorldModelLoss`.
-        auxiliary_weight: see :class:`RSSMWorldModelLoss`.
+        free_nats: see [`RSSMWorldModelLoss`][].
+        kl_balance: see [`RSSMWorldModelLoss`][].
+        kl_scale: see [`RSSMWorldModelLoss`][].
+        foreground_weight: see [`RSSMWorldModelLoss`][].
+        auxiliary_key: see [`RSSMWorldModelLoss`][].
+        auxiliary_weight: see [`RSSMWorldModelLoss`][].
         checkpoint_every: steps between resumable checkpoints.
         log_every: steps between logged losses.
         image_every: steps between logged reconstructions.
@@ -98,8 +98,9 @@ def train_world_model(
         training: optimisation settings.
         output: checkpoint file.
         split: the dataset split to train on.
-        logger: any torchrl logger for the losses; a :class:`~anysafe_trl.recording.RerunLogger`
-            also gets reconstructions every ``image_every`` steps.
+        logger: any torchrl logger for the losses; a
+            [`RerunLogger`][anysafe_trl.recording.RerunLogger] also gets reconstructions every
+            ``image_every`` steps.
         device: device of the model and of the sampled windows (CPU by default).
         progress: show a tqdm bar.
 
@@ -172,7 +173,7 @@ def train_world_model(
 def load_world_model(
     path: str | os.PathLike, device: torch.device | str | None = None
 ) -> RSSMWorldModel:
-    """Load a completely trained world model from a checkpoint of :func:`train_world_model`.
+    """Load a completely trained world model from a checkpoint of [`train_world_model`][].
 
     Args:
         path: the checkpoint file.

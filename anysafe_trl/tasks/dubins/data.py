@@ -126,7 +126,7 @@ def collect_dubins_dataset(
         path: destination folder (must not exist); written atomically.
         episodes: number of episodes per split, e.g. ``{"train": 1000, "val": 100}``.
         params: benchmark parameters; defaults to
-            :class:`~anysafe_trl.tasks.dubins.DubinsCarParams`.
+            [`DubinsCarParams`][anysafe_trl.tasks.dubins.DubinsCarParams].
         seed: seed of the whole collection.
         num_envs: cars simulated at once (the episodes depend on it: each batch of cars gets
             one seed; it is recorded in the metadata).

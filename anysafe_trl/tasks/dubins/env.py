@@ -103,14 +103,14 @@ def dubins_step(state: torch.Tensor, action: torch.Tensor, params: DubinsCarPara
 class DubinsCarEnv(EnvBase):
     """Many Dubins cars stepped as one tensor, observed through rendered images.
 
-    The state ``(x, y, theta)`` follows :func:`dubins_step`. The action is a turn command in
+    The state ``(x, y, theta)`` follows [`dubins_step`][]. The action is a turn command in
     ``[-1, 1]`` scaled to ``max_turn_rate``. Leaving the arena sets ``terminated`` (the car is
     gone, not failed); reaching ``max_steps`` sets ``truncated``.
 
     Observations:
 
-    - ``"pixels"``: ``uint8 [3, H, W]`` image from :func:`~anysafe_trl.tasks.dubins.render_dubins`
-      (only when ``from_pixels=True``);
+    - ``"pixels"``: ``uint8 [3, H, W]`` image from
+      [`render_dubins`][anysafe_trl.tasks.dubins.render_dubins] (only when ``from_pixels=True``);
     - ``"proprio"``: ``(cos theta, sin theta)``;
     - ``"state"``: the privileged ``(x, y, theta)``, for labels and evaluation only;
     - ``"step_count"``: steps since the last reset.
@@ -125,7 +125,7 @@ class DubinsCarEnv(EnvBase):
         from_pixels: render ``"pixels"`` at every step; turn off for fast state-only rollouts.
         device: device of the simulation.
         seed: seed of the environment's random generator (reset states).
-        **params: fields of :class:`DubinsCarParams`.
+        **params: fields of [`DubinsCarParams`][].
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs

@@ -69,8 +69,8 @@ class AvoidGrid:
 class AvoidSet(ABC):
     """A ground-truth avoid set of a disk: a safety value and the label it gives.
 
-    Subclasses give :meth:`value`, positive where the car can avoid the disk of radius
-    :attr:`eps` forever; :meth:`is_safe` is its sign.
+    Subclasses give [`value`][], positive where the car can avoid the disk of radius
+    `eps` forever; [`is_safe`][] is its sign.
 
     Args:
         eps: radius of the disk.
@@ -105,13 +105,13 @@ class DubinsAvoidSet(AvoidSet):
     """Infinite-horizon avoid set of a disk for the Dubins car, and its safety value.
 
     ``V(s) = max_u min_t l(s_t)`` with ``l = |xy - centre| - eps``: the car can avoid the disk
-    forever from ``s`` if and only if ``V(s) > 0``. :meth:`solve` computes ``V`` for a disk at
+    forever from ``s`` if and only if ``V(s) > 0``. [`solve`][] computes ``V`` for a disk at
     the origin by semi-Lagrangian value iteration, ``V <- min(l, max_u V(f(s, u)))``, over one
     time step ``tau = dtheta / max_turn_rate`` in which ``u`` in ``{-u_max, 0, u_max}`` moves the
     car along an exact arc and the heading by exactly one node, so only the position needs
     (bilinear) interpolation. Iteration stops when no node changes by more than ``tolerance``.
 
-    The set is translation invariant, so one solve answers every centre: :meth:`value` looks up
+    The set is translation invariant, so one solve answers every centre: [`value`][] looks up
     the relative state ``(xy - centre, theta)`` by trilinear interpolation. A car that leaves the
     solved square is counted as safe from there on, which is exact for the sign of ``V`` as long
     as ``extent > eps + 2 R`` (``R = speed / max_turn_rate``, the turning radius): from that far
@@ -186,7 +186,7 @@ class DubinsAvoidSet(AvoidSet):
             eps: radius of the disk.
             speed: forward speed of the car.
             max_turn_rate: largest turn rate.
-            grid: the grid; :class:`AvoidGrid` defaults when ``None``.
+            grid: the grid; [`AvoidGrid`][] defaults when ``None``.
             tolerance: stop when the largest change of ``V`` in one iteration is at most this.
             max_iterations: give up (with an error) after this many iterations.
             device: device of the solve.
@@ -296,11 +296,11 @@ class DubinsAvoidSet(AvoidSet):
         expect: dict[str, Any] | None = None,
         device: torch.device | str | None = None,
     ) -> DubinsAvoidSet:
-        """Read a set written by :meth:`save`.
+        """Read a set written by [`save`][].
 
         Args:
             path: the file.
-            expect: parameters it must have been solved with (as in :attr:`parameters`).
+            expect: parameters it must have been solved with (as in [`parameters`][]).
             device: device of the loaded values.
 
         Raises:
@@ -346,8 +346,8 @@ class DubinsAvoidSet(AvoidSet):
             eps: radius of the disk.
             speed: forward speed of the car.
             max_turn_rate: largest turn rate.
-            grid: the grid; :class:`AvoidGrid` defaults when ``None``.
-            tolerance: stopping tolerance of a solve (see :meth:`solve`).
+            grid: the grid; [`AvoidGrid`][] defaults when ``None``.
+            tolerance: stopping tolerance of a solve (see [`solve`][]).
             device: device of the solve and of the returned values.
             progress: show a tqdm bar if a solve is needed.
         """
@@ -371,9 +371,9 @@ class DubinsAvoidSet(AvoidSet):
 
 
 class EulerAvoidSet(AvoidSet):
-    """Avoid set of a disk for the Euler-stepped car of :class:`DubinsCarEnv`.
+    """Avoid set of a disk for the Euler-stepped car of [`DubinsCarEnv`][].
 
-    :class:`DubinsAvoidSet` solves the continuous-time car; the env moves by Euler steps of
+    [`DubinsAvoidSet`][] solves the continuous-time car; the env moves by Euler steps of
     ``dt`` that use the heading before the step, which needs a little more room to turn away
     (heading straight at a disk of radius 0.5 with the default parameters: 1.050 m against
     1.025 m). This set answers for the env's own dynamics, state by state, with no grid:

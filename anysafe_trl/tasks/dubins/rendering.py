@@ -107,7 +107,7 @@ def render_dubins(
         states: ``(x, y, theta)`` states of shape ``[*batch, 3]``.
         image_size: side ``H = W`` of the square image in pixels.
         half_width: half side of the rendered square, in metres.
-        sprite: car geometry; the default :class:`DubinsCarSprite` when ``None``.
+        sprite: car geometry; the default [`DubinsCarSprite`][] when ``None``.
 
     Returns:
         A ``uint8`` tensor of shape ``[*batch, 3, H, W]`` on the device of ``states``.

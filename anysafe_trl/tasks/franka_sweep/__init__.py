@@ -1,7 +1,7 @@
 """The Franka sweep task: scene, IK, regions, the gymnasium env, a scripted sweeper and data.
 
 Importing it imports MuJoCo (the ``franka`` extra). The env is registered with gymnasium as
-``anysafe_trl/FrankaSweep-v0`` when :mod:`anysafe_trl.envs` is imported.
+``anysafe_trl/FrankaSweep-v0`` when [`anysafe_trl.envs`][] is imported.
 """
 
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig, franka_assets_dir

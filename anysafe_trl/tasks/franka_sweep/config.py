@@ -59,7 +59,7 @@ def franka_assets_dir() -> Path:
 
 @dataclass(frozen=True)
 class FrankaSweepConfig:
-    """Scene, control and camera settings of :class:`FrankaSweepEnv`.
+    """Scene, control and camera settings of [`FrankaSweepEnv`][].
 
     Args:
         num_objects: free boxes on the table (3 to 5).

@@ -63,10 +63,10 @@ def render_constraint_scenes(
     """Constraint images of the runtime kind: every object packed into a random region.
 
     Each scene is a fresh reset (brush and objects where the env's reset puts them), a random
-    ``region_size`` square in ``area`` (:func:`random_region`), and
-    :meth:`~anysafe_trl.tasks.franka_sweep.FrankaSweepEnv.constraint_observation` of that region:
-    what a user shows to say "no object in there". World-model data seldom holds such
-    arrangements, so these rows let a projector, a constraint bank and a calibration see the
+    ``region_size`` square in ``area`` ([`random_region`][]), and
+    [`constraint_observation`][anysafe_trl.tasks.franka_sweep.FrankaSweepEnv.constraint_observation]
+    of that region: what a user shows to say "no object in there". World-model data seldom holds
+    such arrangements, so these rows let a projector, a constraint bank and a calibration see the
     constraints the filter will be given.
 
     Args:
@@ -136,11 +136,11 @@ def simulate_sweep_episode(
 ) -> TensorDict:
     """One episode of the dataset: a scripted sweep toward a random goal, or random actions.
 
-    Scripted episodes follow :func:`~anysafe_trl.tasks.franka_sweep.sweep_toward` toward a goal
-    drawn in :data:`SWEEP_GOAL_AREA`, with Gaussian noise ``noise_std`` on every action (a
-    teleoperator's imprecision). Random episodes draw ``a_t ~ N(m, random_std^2)`` clipped to
-    ``[-1, 1]``, with a drift ``m ~ U[-0.5, 0.5]^3`` per episode so the brush travels instead
-    of dithering in place. The episode ends early if an object falls off the table.
+    Scripted episodes follow [`sweep_toward`][anysafe_trl.tasks.franka_sweep.sweep_toward] toward a
+    goal drawn in `SWEEP_GOAL_AREA`, with Gaussian noise ``noise_std`` on every action (a
+    teleoperator's imprecision). Random episodes draw ``a_t ~ N(m, random_std^2)`` clipped to ``[-1,
+    1]``, with a drift ``m ~ U[-0.5, 0.5]^3`` per episode so the brush travels instead of dithering
+    in place. The episode ends early if an object falls off the table.
 
     Args:
         env: the env (its config decides image size and object count).
@@ -204,14 +204,14 @@ def collect_franka_sweep_dataset(
     """Collect the Franka sweep world-model dataset and write it to disk.
 
     Each split mixes scripted sweeps and random-action episodes
-    (:func:`simulate_sweep_episode`) in the proportion ``scripted_fraction`` (the paper's
+    ([`simulate_sweep_episode`][]) in the proportion ``scripted_fraction`` (the paper's
     300 teleoperated and 1000 random trajectories: 0.23), interleaved so every prefix of a split
     has the same mix. Splits get disjoint episode ids in the order given.
 
     Args:
         path: destination folder (must not exist); written atomically.
         episodes: number of episodes per split, e.g. ``{"train": 400, "test": 40}``.
-        config: env settings; defaults to :class:`FrankaSweepConfig`.
+        config: env settings; defaults to [`FrankaSweepConfig`][].
         steps: actions per episode.
         scripted_fraction: share of scripted episodes, in ``[0, 1]``.
         seed: seed of the whole collection.

@@ -77,7 +77,7 @@ class FrankaSweepEnv(gym.Env):
     Args:
         config: scene, control and camera settings (keyword arguments override its fields).
         render_mode: ``"rgb_array"`` or ``None``.
-        **overrides: fields of :class:`FrankaSweepConfig`.
+        **overrides: fields of [`FrankaSweepConfig`][].
 
     Examples:
         >>> import gymnasium as gym
@@ -208,7 +208,7 @@ class FrankaSweepEnv(gym.Env):
     ) -> np.ndarray:
         """An image of the current scene with objects moved inside ``region``.
 
-        The ``"pixels"`` of :meth:`constraint_observation`; see there for the arguments.
+        The ``"pixels"`` of [`constraint_observation`][]; see there for the arguments.
 
         Returns:
             ``uint8 [H, W, 3]``.

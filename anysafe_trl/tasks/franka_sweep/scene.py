@@ -1,7 +1,7 @@
 """The MuJoCo scene: gymnasium-robotics' Franka arm with a brush, a table, boxes and a camera.
 
 The arm and its meshes are gymnasium-robotics' Franka assets (``kitchen_franka/franka_assets``),
-loaded into a scene of our own with :class:`mujoco.MjSpec`.
+loaded into a scene of our own with `mujoco.MjSpec`.
 """
 
 from __future__ import annotations

@@ -87,7 +87,7 @@ def sweep_toward(
 
 
 class SweepTowardPolicy(TensorDictModuleBase):
-    """:func:`sweep_toward` as a task policy module for TorchRL rollouts.
+    """[`sweep_toward`][] as a task policy module for TorchRL rollouts.
 
     Reads the brush pose and the object positions (privileged) and writes ``"action"``. The
     goal is fixed or read per env from ``goal_key``.
