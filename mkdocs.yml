@@ -11,6 +11,7 @@ theme:
 
 nav:
   - Home: index.md
+  - Installation: install.md
   - Concepts: concepts.md
   - Architecture: architecture.md
   - Guides:
