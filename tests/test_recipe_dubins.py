@@ -271,3 +271,19 @@ def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
     out = capsys.readouterr().out
     assert f"reusing {target}" not in out
     assert f"{target} has changed since it was written" in out
+
+
+def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run):
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
+    [snippet] = [
+        block
+        for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
+        if "latent_safety_filter(" in block
+    ]
+    namespace = {}
+    exec(snippet.replace("runs/dubins-quick", str(finished_smoke_run)), namespace)
+    rollout = namespace["rollout"]
+    assert rollout["filtered"].dtype == torch.bool and rollout.batch_size[0] == 4
