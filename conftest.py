@@ -24,6 +24,6 @@ def smoke_metrics_match():
     def match(metrics: dict, recipe: str) -> bool:
         recorded = Path(__file__).parent / "tests" / "data" / f"{recipe}_smoke_metrics.json"
         measured = {k: v for k, v in metrics.items() if k not in ("seconds", "run_dir")}
-        return json.loads(json.dumps(measured)) == json.loads(recorded.read_text())
+        return measured == json.loads(recorded.read_text())
 
     return match

@@ -89,9 +89,11 @@ def check_unchanged(artefact: Path) -> None:
 def is_current(artefact: Path, inputs: Sequence[Path], settings: Any) -> bool:
     """``True`` when ``artefact`` exists, unchanged, and was made from these inputs and settings."""
     recorded = _recorded(artefact)
-    if not artefact.exists() or recorded is None or has_changed(artefact):
+    if not artefact.exists() or recorded is None:
         return False
-    recorded.pop("artefact", None)
+    own = recorded.pop("artefact", None)
+    if own is not None and digest(artefact) != own:
+        return False
     return recorded == _record(inputs, settings)
 
 

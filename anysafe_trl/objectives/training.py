@@ -544,7 +544,7 @@ class _CollectionState:
         transitions = self._loaded["transitions"]
         if transitions["rows"]:
             buffer.extend(TensorDict(transitions["data"], batch_size=[transitions["rows"]]))
-        buffer._writer.load_state_dict(self._loaded["writer"])  # where the next write goes
+        buffer.writer.load_state_dict(self._loaded["writer"])  # where the next write goes
         collector._carrier.load_state_dict(self._loaded["carrier"], strict=False)
         for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
             generator.set_state(state)
@@ -559,7 +559,7 @@ class _CollectionState:
                 "rows": len(self.buffer),
                 "data": self.buffer.storage[: len(self.buffer)].to_dict() if self.buffer else {},
             },
-            "writer": self.buffer._writer.state_dict(),
+            "writer": self.buffer.writer.state_dict(),
             "carrier": self.collector._carrier.state_dict(),
             "generators": [generator.get_state() for generator in self._generators()],
             "random_state": random_state(),
