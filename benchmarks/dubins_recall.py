@@ -31,9 +31,9 @@ from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.tasks.dubins import EulerAvoidSet
 from anysafe_trl.world_models import load_world_model
-from recipes.dubins import pipeline
 from recipes.dubins.config import PRESETS
-from recipes.dubins.evaluate import closed_loop, rollout_assignment
+from recipes.dubins.evaluate import closed_loop, evaluation_context, rollout_assignment
+from recipes.dubins.filters import VARIANTS, build_variant, filter_parts
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
 
@@ -57,9 +57,9 @@ def main() -> None:
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
     model = load_world_model(args.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(args.run_dir / "dataset")
-    shared = pipeline.filter_parts(config, model, dataset)
-    context = pipeline.evaluation_context(config, model, dataset, shared["fixed_latent"])
-    parts = pipeline.build_variant(config, "anysafe", shared)
+    shared = filter_parts(config, model, dataset)
+    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
+    parts = build_variant(config, VARIANTS["anysafe"], shared)
     networks = load_safety_networks(args.run_dir / "filters" / "anysafe.pt")
     eps, env = config.ground_truth.eps, config.env
     delta = context.thresholds[eps]
@@ -115,8 +115,8 @@ def main() -> None:
         config,
         evaluation=dataclasses.replace(config.evaluation, facing=config.evaluation.hard_facing),
     )
-    _, results = closed_loop(hard, "anysafe", parts, networks, context, eps)
-    centres, _, starts = rollout_assignment(hard, "anysafe", context, eps)
+    _, results = closed_loop(hard, VARIANTS["anysafe"], parts, networks, context, eps)
+    centres, _, starts = rollout_assignment(hard, VARIANTS["anysafe"], context, eps)
     start_value = context.truths[eps].value(starts, centres)
     lost = results["failed"].reshape(-1)
     for name, chosen in (("lost", lost), ("kept", ~lost)):

@@ -29,8 +29,8 @@ from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
 from anysafe_trl.tasks.franka_sweep import render_constraint_scenes
 from anysafe_trl.world_models import load_world_model
+from recipes.common.runs import encode_rows
 from recipes.franka_sweep.config import PRESETS
-from recipes.stages import encode_rows
 
 
 def nearest(queries: torch.Tensor, references: torch.Tensor) -> torch.Tensor:

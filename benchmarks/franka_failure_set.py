@@ -31,8 +31,8 @@ from anysafe_trl.modules import load_projector, object_occupancy_similarity
 from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.evaluate import plan_sweeps
-from recipes.franka_sweep.pipeline import (
-    dataset_expectations,
+from recipes.franka_sweep.task import (
+    TASK,
     latent_rows,
     load_constraint_scenes,
     near_region,
@@ -59,7 +59,7 @@ def label_thresholds(config, margin: LabelMargin) -> dict[float, float]:
     """``delta`` of the label margin at each alpha, calibrated like the recipe's."""
     size = config.env.image_size
     calibration = OfflineDataset.load(
-        config.run_dir / "dataset", expect=dataset_expectations(config)
+        config.run_dir / "dataset", expect=TASK.dataset_expectations(config)
     )["calibration"]
     rows = TensorDict(
         latent=calibration["object_pixels"][:].flatten(-2).double() / size,

@@ -3,8 +3,8 @@
 Run from the repository root: ``python -m benchmarks.ground_truth_discretisation``. On the
 evaluation grid (41 x 41 positions of ``[-1.1, 1.1]^2`` at 6 headings) around 50 random disk
 centres in ``[-0.5, 0.5]^2``, it prints the share of states that
-:class:`~anysafe_trl.tasks.dubins.EulerAvoidSet` (the env's dynamics) and the continuous-time
-:class:`~anysafe_trl.tasks.dubins.DubinsAvoidSet` label differently, the same for the Euler set
+`EulerAvoidSet` (the env's dynamics) and the continuous-time
+`DubinsAvoidSet` label differently, the same for the Euler set
 at a 50 times smaller step (its continuous-time limit), the head-on escape distances, and how
 many of the states the Euler set calls unsafe near its boundary a random search of
 piecewise-constant action sequences can save (it should be none).

@@ -1,1 +1,1 @@
-"""Runnable pipelines built only from the public API of :mod:`anysafe_trl`."""
+"""Runnable pipelines built only from the public API of `anysafe_trl`."""

@@ -53,3 +53,23 @@ def test_raw_tex_outside_math_and_prose_in_a_returns_name_are_reported():
         "<td>x</td></tr></tbody></table>"
     )
     assert problems(returns) == ["Returns table with the name 'A'"]
+
+
+def test_math_is_served_with_the_site_and_a_cdn_script_is_reported(site):
+    page = site / "concepts" / "index.html"
+    html = page.read_text()
+    assert 'class="arithmatex"' in html
+    assert (site / "assets" / "mathjax" / "tex-chtml.js").is_file()
+    assert (site / "assets" / "mathjax" / "output" / "chtml" / "fonts" / "woff-v2").is_dir()
+    cdn = '<script src="https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js"></script>'
+    assert problems(html.replace("</head>", cdn + "</head>", 1)) == [
+        "loads https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js from another site"
+    ]
+    mathjax = site / "assets" / "mathjax" / "tex-chtml.js"
+    mathjax.rename(mathjax.with_suffix(".moved"))
+    try:
+        assert check_site(site)["concepts/index.html"] == [
+            "has math but its MathJax script is missing from the site"
+        ]
+    finally:
+        mathjax.with_suffix(".moved").rename(mathjax)

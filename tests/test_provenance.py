@@ -1,4 +1,4 @@
-from recipes.provenance import is_current, record_inputs, record_resumable
+from recipes.common.provenance import is_current, record_inputs, record_resumable
 
 
 def test_saving_and_logging_intervals_do_not_make_an_artefact_stale(tmp_path):
@@ -19,7 +19,7 @@ def test_saving_and_logging_intervals_do_not_make_an_artefact_stale(tmp_path):
 def test_an_artefact_changed_on_disk_is_not_current_and_its_readers_refuse_it(tmp_path):
     import pytest
 
-    from recipes.provenance import ArtefactChanged, check_unchanged, has_changed
+    from recipes.common.provenance import ArtefactChanged, check_unchanged, has_changed
 
     artefact, source = tmp_path / "metrics.json", tmp_path / "filter.pt"
     artefact.write_text('{"success": 0.9}')

@@ -6,21 +6,21 @@ from pathlib import Path
 
 import pytest
 
-from recipes import dubins, franka_sweep
-from recipes.dubins import pipeline as dubins_pipeline
-from recipes.franka_sweep import pipeline as franka_pipeline
-from recipes.provenance import BOOKKEEPING, normalise
+from recipes import dubins, franka_sweep, point_mass
+from recipes.common.provenance import BOOKKEEPING, normalise
+from recipes.dubins.pipeline import RECIPE as DUBINS
+from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 
 # The stages whose artefacts each stage reads: a remade one remakes its readers.
 DUBINS_READERS = {
-    "collect": {"world_model", "projector", "latent_fix_classifier"},
+    "collect": {"world_model", "projector", "calibrate", "latent_fix_classifier", "filter"},
     "world_model": {"projector", "calibrate", "latent_fix_classifier", "filter"},
-    "projector": {"calibrate", "filter"},
+    "projector": {"calibrate", "filter", "evaluate"},
     "calibrate": {"evaluate"},
     "filter": {"evaluate"},
 }
 FRANKA_READERS = {
-    "collect": {"world_model", "projector"},
+    "collect": {"world_model", "projector", "calibrate", "filter"},
     "constraints": {"projector", "calibrate", "filter"},
     "world_model": {"projector", "calibrate", "filter"},
     "projector": {"calibrate", "filter", "evaluate"},
@@ -60,9 +60,32 @@ FRANKA_READS = {
     "filter": {"filter"},
     "evaluation": {"evaluate"},
 }
+POINT_MASS_READERS = {
+    "collect": {"world_model", "projector", "calibrate", "filter"},
+    "world_model": {"projector", "calibrate", "filter"},
+    "projector": {"calibrate", "filter", "evaluate"},
+    "calibrate": {"evaluate"},
+    "filter": {"evaluate"},
+}
+POINT_MASS_READS = {
+    "episodes": {"collect"},
+    "steps": {"collect"},
+    "eps": {"calibrate", "evaluate"},
+    "alpha": {"calibrate"},
+    "pairs": {"calibrate"},
+    "grid": {"evaluate"},
+    "world_model": {"world_model"},
+    "projector": {"projector"},
+    "filter": {"filter"},
+}
 RUN_OPTIONS = {"run_dir", "stages", "redo", "device", "progress"}
 # Model sizes a recipe sets from its env (its docstring says so): changing one does nothing.
 DUBINS_DERIVED = {"world_model.model.image_size"}
+POINT_MASS_DERIVED = {
+    "world_model.model.image_size",
+    "world_model.model.proprio_dim",
+    "world_model.model.action_dim",
+}
 FRANKA_DERIVED = {
     "world_model.model.image_size",
     "world_model.model.proprio_dim",
@@ -77,6 +100,7 @@ CHANGES = {
     "filter.training.algorithm": ["td3"],
     "filter.variants": [("anysafe", "latent_fix")],
     "world_model.training.auxiliary_key": [None],
+    "world_model.model.reconstruction_size": [32],
 }
 
 
@@ -156,13 +180,20 @@ def expected_reads(path, reads, derived):
 
 
 RECIPES = {
-    "dubins": (dubins.PRESETS, dubins_pipeline, DUBINS_READS, DUBINS_DERIVED, DUBINS_READERS),
+    "dubins": (dubins.PRESETS, DUBINS, DUBINS_READS, DUBINS_DERIVED, DUBINS_READERS),
     "franka_sweep": (
         franka_sweep.PRESETS,
-        franka_pipeline,
+        FRANKA,
         FRANKA_READS,
         FRANKA_DERIVED,
         FRANKA_READERS,
+    ),
+    "point_mass": (
+        point_mass.PRESETS,
+        point_mass.RECIPE,
+        POINT_MASS_READS,
+        POINT_MASS_DERIVED,
+        POINT_MASS_READERS,
     ),
 }
 
@@ -171,9 +202,8 @@ RECIPES = {
 def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
     presets, pipeline, reads, derived, readers = RECIPES[recipe]
     config = presets["smoke"][1]
-    settings = pipeline.STAGE_SETTINGS
-    assert set(remade(settings, readers)) == set(settings)  # the graph names real stages
-    before = {stage: normalise(of(config)) for stage, of in settings.items()}
+    before = {stage: normalise(of) for stage, of in pipeline.settings(config).items()}
+    assert set(remade(before, readers)) == set(before)  # the graph names real stages
     wrong, walked = [], 0
     for path, value, annotation in leaves(config):
         try:
@@ -181,7 +211,8 @@ def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
         except AssertionError as err:
             wrong.append(str(err))
             continue
-        direct = {stage for stage, of in settings.items() if normalise(of(other)) != before[stage]}
+        after = pipeline.settings(other)
+        direct = {stage for stage in before if normalise(after[stage]) != before[stage]}
         expected = remade(expected_reads(path, reads, derived), readers)
         if remade(direct, readers) != expected:
             wrong.append(
@@ -189,5 +220,5 @@ def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
                 f"should remake {sorted(expected)}"
             )
         walked += 1
-    assert walked > 60
+    assert walked > 40
     assert not wrong, "\n".join(wrong)

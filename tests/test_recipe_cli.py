@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from recipes.cli import run_recipe
-from recipes.stages import RunFolderBusy, run_folder_lock, run_in_processes, run_stages
+from recipes.common.cli import run_recipe
+from recipes.common.runs import RunFolderBusy, run_folder_lock, run_in_processes, run_stages
 
 
 @dataclass(frozen=True)

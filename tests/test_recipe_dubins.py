@@ -256,7 +256,7 @@ def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
     import shutil
 
     from anysafe_trl.checkpoints import CheckpointError
-    from recipes.provenance import ArtefactChanged
+    from recipes.common.provenance import ArtefactChanged
 
     folder = tmp_path / "run"
     shutil.copytree(finished_smoke_run, folder)

@@ -15,7 +15,7 @@ from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, Ta
 from anysafe_trl.world_models import load_world_model
 from recipes.franka_sweep import PRESETS, run
 from recipes.franka_sweep.evaluate import clear_start
-from recipes.franka_sweep.pipeline import latent_rows
+from recipes.franka_sweep.task import latent_rows
 
 
 def smoke(tmp_path, **changes):

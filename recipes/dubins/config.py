@@ -11,8 +11,9 @@ from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.tasks.dubins import AvoidGrid, DubinsCarParams
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
+from recipes.common.config import RunOptions
+from recipes.common.runs import SMOKE_REACH_AVOID
 from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
-from recipes.stages import SMOKE_REACH_AVOID
 
 SPLITS = ("train", "val", "calibration", "test")
 
@@ -173,6 +174,9 @@ class FilterStageConfig:
         constraint_bank: constraint images drawn from the training split.
         single_image_starts: start latents encoded from single images, added to the posterior
             latents of the training episodes (states the filter is queried at from one image).
+        workers: variants trained at once, each in its own process with one torch thread
+            (`run_in_processes`); a bookkeeping setting, so changing
+            it retrains nothing.
     """
 
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=24_000)
@@ -183,9 +187,10 @@ class FilterStageConfig:
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
     single_image_starts: int = 16_384
+    workers: int = 1
 
     def __post_init__(self) -> None:
-        require_counts(self, "imagined_envs", "horizon", "constraint_bank")
+        require_counts(self, "imagined_envs", "horizon", "constraint_bank", "workers")
         require_positive(self, "constraint_half_width")
 
     def selected(self) -> tuple[Variant, ...]:
@@ -196,12 +201,13 @@ class FilterStageConfig:
 
 
 @dataclass(frozen=True)
-class DubinsRecipeConfig:
+class DubinsRecipeConfig(RunOptions):
     """The whole Dubins recipe.
 
+    The run options (``run_dir``, ``redo``, ``device``, ``progress``) come from `RunOptions`.
+
     Args:
-        run_dir: folder holding every stage's artefact; a stage whose artefact exists is
-            skipped unless ``redo`` is set.
+        run_dir: folder holding every stage's artefact (the preset's own default).
         env: the benchmark's parameters.
         collect: the dataset stage.
         ground_truth: the ground-truth stage.
@@ -211,10 +217,6 @@ class DubinsRecipeConfig:
         filter: the safety filters' training.
         evaluation: the evaluation protocol.
         stages: stages to run, in pipeline order.
-        redo: recompute the selected stages even when their artefacts exist.
-        device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
-            available.
-        progress: show progress bars.
     """
 
     run_dir: Path = Path("runs/dubins-quick")
@@ -227,9 +229,6 @@ class DubinsRecipeConfig:
     filter: FilterStageConfig = FilterStageConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
     stages: tuple[Stage, ...] = get_args(Stage)
-    redo: bool = False
-    device: str | None = None
-    progress: bool = True
 
     def __post_init__(self) -> None:
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -10,32 +11,43 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose
+from tqdm.auto import tqdm
 
 from anysafe_trl.calibration import CalibrationResult
-from anysafe_trl.evaluation import SafetyConfusion, rollout_metrics
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.evaluation import SafetyConfusion, rescue_rate, rollout_metrics
 from anysafe_trl.modules import LeastRestrictiveFilter
-from anysafe_trl.objectives import SafetyNetworks
+from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
 from anysafe_trl.tasks.dubins import (
+    ConstantTurnPolicy,
     DubinsCarEnv,
     EulerAvoidSet,
     PursuitPolicy,
     check_rollouts,
     heading_slice_states,
+    plot_heading_slices,
     sample_safe_starts,
 )
 from anysafe_trl.transforms import LatentTracker
-from anysafe_trl.world_models import RSSMWorldModel
+from anysafe_trl.world_models import RSSMWorldModel, load_world_model
+from recipes.common.runs import encode_rows
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.filters import (
-    FIXED,
     FIXED_CENTRE,
-    PRIVILEGED,
-    UNCALIBRATED,
+    TABLE_I,
+    TABLE_II,
+    VARIANTS,
+    DubinsVariant,
     VariantParts,
+    build_variant,
+    encode_states,
+    filter_parts,
+    fixed_classifier,
     project_latent_transform,
     state_features,
     state_features_transform,
 )
+from recipes.dubins.report import calibrated_sets_figure, record_rollouts, trajectories_figure
 
 
 @dataclass
@@ -61,6 +73,17 @@ class EvaluationContext:
     grid_latents: torch.Tensor
     truths: dict[float, EulerAvoidSet]
     thresholds: dict[float, float]
+
+
+def truth_radii(config: DubinsRecipeConfig) -> list[float]:
+    """Failure radii with a ground truth: the main one and each calibration radius."""
+    return sorted({config.ground_truth.eps, *config.calibration.eps_values})
+
+
+def load_truth(config: DubinsRecipeConfig, eps: float) -> EulerAvoidSet:
+    """The ground truth of radius ``eps`` for the env's own Euler dynamics."""
+    env = config.env
+    return EulerAvoidSet(eps, speed=env.speed, dt=env.dt, max_turn_rate=env.max_turn_rate)
 
 
 def evaluation_grid(config: DubinsRecipeConfig) -> torch.Tensor:
@@ -94,30 +117,32 @@ def _inputs(
     return parts.network_inputs(context.grid_latents, constraint)
 
 
-def variant_threshold(variant: str, context: EvaluationContext, eps: float) -> float:
+def variant_threshold(variant: DubinsVariant, context: EvaluationContext, eps: float) -> float:
     """``delta`` calibrated at ``eps``, or 0 where the margin's sign is the failure set."""
-    return 0.0 if variant in UNCALIBRATED else context.thresholds[eps]
+    return context.thresholds[eps] if variant.calibrated else 0.0
 
 
-def _constraints(variant: str, context: EvaluationContext) -> tuple[torch.Tensor, torch.Tensor]:
+def _constraints(
+    variant: DubinsVariant, context: EvaluationContext
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``(centres, representations)`` a variant is evaluated on."""
-    if variant in FIXED:
+    if variant.fixed:
         centre = torch.tensor([FIXED_CENTRE])
-        return centre, centre if variant in PRIVILEGED else context.fixed_latent[None]
-    if variant in PRIVILEGED:
+        return centre, centre if variant.privileged else context.fixed_latent[None]
+    if variant.privileged:
         return context.centres, context.centres
     return context.centres, context.constraint_latents
 
 
 def grid_confusion(
-    variant: str,
+    variant: DubinsVariant,
     parts: VariantParts,
     networks: SafetyNetworks,
     context: EvaluationContext,
     eps: float,
 ) -> SafetyConfusion:
     """Predicted against true safety, summed over the constraints and the grid."""
-    privileged = variant in PRIVILEGED
+    privileged = variant.privileged
     threshold = variant_threshold(variant, context, eps)
     truth = context.truths[eps]
     centres, constraints = _constraints(variant, context)
@@ -157,13 +182,13 @@ def failure_set_recall(
 
 def rollout_env(
     config: DubinsRecipeConfig,
-    variant: str,
+    variant: DubinsVariant,
     parts: VariantParts,
     context: EvaluationContext,
     num: int,
 ) -> EnvBase:
     """``num`` true cars with what the variant's networks read: tracked latents or features."""
-    if variant in PRIVILEGED:
+    if variant.privileged:
         return TransformedEnv(
             DubinsCarEnv(num, from_pixels=False, **asdict(config.env)), state_features_transform()
         )
@@ -174,7 +199,7 @@ def rollout_env(
 
 
 def rollout_assignment(
-    config: DubinsRecipeConfig, variant: str, context: EvaluationContext, eps: float
+    config: DubinsRecipeConfig, variant: DubinsVariant, context: EvaluationContext, eps: float
 ):
     """Centre, constraint and safe start of each rollout (seeded, shared by variants)."""
     centres, constraints = _constraints(variant, context)
@@ -192,7 +217,7 @@ def rollout_assignment(
 
 def shield(
     config: DubinsRecipeConfig,
-    variant: str,
+    variant: DubinsVariant,
     parts: VariantParts,
     networks: SafetyNetworks,
     context: EvaluationContext,
@@ -213,7 +238,7 @@ def shield(
 
 def closed_loop(
     config: DubinsRecipeConfig,
-    variant: str,
+    variant: DubinsVariant,
     parts: VariantParts,
     networks: SafetyNetworks | None,
     context: EvaluationContext,
@@ -264,7 +289,7 @@ def calibration_name(config: DubinsRecipeConfig, eps: float) -> str:
 
 def example_rollouts(
     config: DubinsRecipeConfig,
-    variant: str,
+    variant: DubinsVariant,
     parts: VariantParts,
     networks: SafetyNetworks,
     context: EvaluationContext,
@@ -287,3 +312,163 @@ def example_rollouts(
         break_when_any_done=False,
     )
     return rollout.set("centre", centres[pick][:, None].expand(-1, rollout.shape[1], -1))
+
+
+def evaluation_context(
+    config: DubinsRecipeConfig,
+    model: RSSMWorldModel,
+    dataset: OfflineDataset,
+    fixed_latent: torch.Tensor,
+) -> EvaluationContext:
+    """Constraints from held-out test images, the encoded grid, ground truths and thresholds."""
+    test = dataset["test"]
+    chosen = pick_constraints(config, test["state"][:])
+    grid = evaluation_grid(config).reshape(-1, 3)
+    return EvaluationContext(
+        world_model=model,
+        centres=test["state"][chosen][:, :2],
+        constraint_latents=encode_rows(model, test[chosen])["latent"],
+        fixed_latent=fixed_latent,
+        grid_states=grid,
+        grid_latents=encode_states(model, grid, config),
+        truths={eps: load_truth(config, eps) for eps in truth_radii(config)},
+        thresholds=thresholds(config),
+    )
+
+
+def hard_starts(config, parts, networks, context, eps) -> dict:
+    """AnySafe and the unfiltered pursuit from the hard starts (all heading at the disk)."""
+    hard = dataclasses.replace(
+        config,
+        evaluation=dataclasses.replace(config.evaluation, facing=config.evaluation.hard_facing),
+    )
+    anysafe = VARIANTS["anysafe"]
+    filtered = closed_loop(hard, anysafe, parts, networks, context, eps)
+    alone = closed_loop(hard, anysafe, parts, None, context, eps)
+    return {
+        "facing": config.evaluation.hard_facing,
+        "anysafe": {**filtered[0], "rescue_rate": rescue_rate(filtered[1], alone[1])},
+        "no_filter": alone[0],
+    }
+
+
+def evaluate_filters(config: DubinsRecipeConfig) -> dict:
+    """Every trained filter on the grid and in closed loop, with the protocol's references.
+
+    Returns:
+        The metrics: per variant, the grid confusion and the closed-loop rollouts; the
+        unfiltered pursuit, the hard starts and each calibration radius (for AnySafe); the
+        calibrated sets' recall on evaluation pairs; the trivial reference policies; the
+        figures written to the run folder.
+    """
+    torch.manual_seed(config.evaluation.seed)
+    model = load_world_model(config.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    variants = [VARIANTS[name] for name in config.filter.selected()]
+    shared = filter_parts(config, model, dataset)
+    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
+    if "latent_fix" in config.filter.selected():
+        shared["classifier"] = fixed_classifier(config, model, dataset)
+    eps = config.ground_truth.eps
+    metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
+    loaded, results = {}, {}
+    for variant in tqdm(variants, desc="evaluate", disable=not config.progress):
+        loaded[variant.name] = parts, networks = (
+            build_variant(config, variant, shared),
+            load_safety_networks(config.run_dir / "filters" / f"{variant.name}.pt"),
+        )
+        confusion = grid_confusion(variant, parts, networks, context, eps)
+        rollouts, results[variant.name] = closed_loop(
+            config, variant, parts, networks, context, eps
+        )
+        metrics["variants"][variant.name] = {**confusion.summary(), **rollouts}
+        print(f"[evaluate] {variant.name}: {metrics['variants'][variant.name]}")
+    anysafe = VARIANTS["anysafe"]
+    if "anysafe" in loaded:
+        parts, networks = loaded["anysafe"]
+    else:  # the unfiltered reference only needs the env the AnySafe variant runs on
+        parts, networks = build_variant(config, anysafe, shared), None
+    metrics["no_filter"], alone = closed_loop(config, anysafe, parts, None, context, eps)
+    if networks is not None:
+        if config.evaluation.hard_facing is not None:
+            metrics["hard_starts"] = hard_starts(config, parts, networks, context, eps)
+        for radius in config.calibration.eps_values:
+            if radius == eps:  # the main threshold: measured above
+                measured = metrics["variants"]["anysafe"]
+            else:
+                confusion = grid_confusion(anysafe, parts, networks, context, radius)
+                rollouts, _ = closed_loop(config, anysafe, parts, networks, context, radius)
+                measured = {**confusion.summary(), **rollouts}
+            metrics["calibration"][str(radius)] = {"delta": context.thresholds[radius], **measured}
+        metrics["figures"] = figures(config, parts, networks, context)
+    for radius in config.calibration.eps_values:  # the calibrated set on evaluation pairs
+        metrics["calibration"].setdefault(str(radius), {"delta": context.thresholds[radius]})
+        metrics["calibration"][str(radius)].update(
+            failure_set_recall(parts.margin, context, radius),
+            coverage_target=1 - config.calibration.alpha,
+        )
+    # Measured last, so that the numbers above come out as they always have.
+    metrics["references"] = {
+        name: closed_loop(config, anysafe, parts, None, context, eps, task_policy=policy)[0]
+        for name, policy in (
+            ("straight", ConstantTurnPolicy(0.0)),
+            ("hard_left", ConstantTurnPolicy(1.0)),
+        )
+    }
+    for name, (its_parts, _) in loaded.items():
+        own_alone = alone
+        if name != "anysafe":  # a variant with its own constraints has its own reference
+            own_alone = closed_loop(config, VARIANTS[name], its_parts, None, context, eps)[1]
+        metrics["variants"][name]["rescue_rate"] = rescue_rate(results[name], own_alone)
+    metrics.update(
+        run_dir=str(config.run_dir),
+        table_i=list(TABLE_I),
+        table_ii=list(TABLE_II),
+        protocol=(
+            f"{len(context.centres)} constraints from held-out test images, "
+            f"{config.evaluation.grid_resolution}x{config.evaluation.grid_resolution} xy grid "
+            f"of [-{config.evaluation.half_width}, {config.evaluation.half_width}]^2 at "
+            f"{config.evaluation.headings} headings (k pi/4), images rendered and encoded; "
+            f"{config.evaluation.rollouts} closed-loop rollouts from ground-truth-safe starts "
+            "under a pursuit task policy, latents tracked from the real images every step, "
+            f"switch margin {config.evaluation.switch_margin}."
+        ),
+    )
+    return metrics
+
+
+def figures(config, parts, networks, context) -> list[str]:
+    """Value slices for two constraints, calibrated sets, example trajectories, a recording."""
+    eps = config.ground_truth.eps
+    names = []
+
+    def value_of(constraint):
+        def value(states: torch.Tensor) -> torch.Tensor:
+            latents = encode_states(context.world_model, states, config)
+            return networks.value(parts.network_inputs(latents, constraint)).squeeze(-1)
+
+        return value
+
+    for i in range(min(2, len(context.centres))):
+        name = f"value_slices_constraint{i}.png"
+        plot_heading_slices(
+            context.truths[eps],
+            context.centres[i],
+            learned_value=value_of(context.constraint_latents[i]),
+            learned_level=context.thresholds[eps],
+            resolution=61,
+            path=config.run_dir / name,
+        )
+        names.append(name)
+    truths = {radius: context.truths[radius] for radius in config.calibration.eps_values}
+    calibrated_sets_figure(
+        truths,
+        context.centres[0],
+        value_of(context.constraint_latents[0]),
+        context.thresholds,
+        config.run_dir / "calibrated_sets.png",
+    )
+    rollout = example_rollouts(config, VARIANTS["anysafe"], parts, networks, context, eps)
+    trajectories_figure(rollout, eps, config.run_dir / "trajectories.png")
+    record_rollouts(rollout, config.run_dir / "rollouts.rrd")
+    return [*names, "calibrated_sets.png", "trajectories.png"]

@@ -1,26 +1,41 @@
 """The safety filters of the Dubins report (AnySafe, its ablations and the baselines).
 
-Every variant is trained by the same :func:`~anysafe_trl.objectives.train_reach_avoid` on a
+Every variant is trained by the same `train_reach_avoid` on a
 TorchRL env; they differ only in the env, the margin, the constraint bank and what the networks
-are conditioned on (:class:`VariantParts`).
+are conditioned on (`VariantParts`).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.transforms import Compose, StepCounter, UnaryTransform
+from torchrl.envs.transforms import Compose, UnaryTransform
 
-from anysafe_trl.envs import LatentImaginationEnv
-from anysafe_trl.modules import CosineMargin, NearestPrototype, kmeans_prototypes
-from anysafe_trl.tasks.dubins import DubinsCarEnv, DubinsCarParams
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.modules import (
+    CosineMargin,
+    NearestPrototype,
+    kmeans_prototypes,
+    labelled_latents,
+    load_failure_classifier,
+    load_projector,
+    train_failure_classifier,
+)
+from anysafe_trl.tasks.dubins import DubinsCarEnv, render_dubins
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMWorldModel
+from recipes.common.provenance import is_current, record_inputs
+from recipes.common.runs import encode_rows
+from recipes.common.stages import imagination_env
+from recipes.common.task import FilterVariant
+
+if TYPE_CHECKING:
+    from recipes.dubins.config import DubinsRecipeConfig
 
 Variant = Literal[
     "anysafe",
@@ -33,6 +48,46 @@ Variant = Literal[
     "privileged_any",
     "privileged_fix",
 ]
+
+
+@dataclass(frozen=True)
+class DubinsVariant(FilterVariant):
+    """A filter of the Dubins report: a `FilterVariant` that may know one constraint only.
+
+    Args:
+        name: the variant's name (a `Variant`).
+        calibrated: whether its failure set is the calibrated threshold (else the sign).
+        imagined: whether it trains in imagination (else on the true car: privileged).
+        latent_key: the key its networks read the state from.
+        fixed: whether it is trained for the fixed centre constraint only.
+
+    Examples:
+        >>> VARIANTS["privileged_fix"].privileged, VARIANTS["privileged_fix"].fixed
+        (True, True)
+    """
+
+    fixed: bool = False
+
+    @property
+    def privileged(self) -> bool:
+        """Whether the variant reads the true state instead of a latent."""
+        return not self.imagined
+
+
+VARIANTS: dict[str, DubinsVariant] = {
+    variant.name: variant
+    for variant in (
+        DubinsVariant("anysafe"),
+        DubinsVariant("latent_fix", calibrated=False, fixed=True),
+        DubinsVariant("no_projector"),
+        DubinsVariant("latent_fix_cont", fixed=True),
+        DubinsVariant("z_x_prototypes"),
+        DubinsVariant("z_x_projected"),
+        DubinsVariant("projected_x_projected", latent_key="projected_latent"),
+        DubinsVariant("privileged_any", calibrated=False, imagined=False),
+        DubinsVariant("privileged_fix", calibrated=False, imagined=False, fixed=True),
+    )
+}
 
 TABLE_I: tuple[Variant, ...] = (
     "privileged_fix",
@@ -48,10 +103,6 @@ TABLE_II: tuple[Variant, ...] = (
     "z_x_projected",
     "projected_x_projected",
 )
-PRIVILEGED: tuple[Variant, ...] = ("privileged_any", "privileged_fix")
-FIXED: tuple[Variant, ...] = ("privileged_fix", "latent_fix", "latent_fix_cont")
-# Variants whose failure set is the margin's sign, not a calibrated threshold.
-UNCALIBRATED: tuple[Variant, ...] = ("privileged_any", "privileged_fix", "latent_fix")
 
 # The constraint of the single-constraint variants (the paper's centre disk).
 FIXED_CENTRE = (0.0, 0.0)
@@ -79,7 +130,7 @@ def state_features(state: torch.Tensor) -> torch.Tensor:
 
 
 def state_features_transform() -> UnaryTransform:
-    """Write :func:`state_features` of the env's true ``"state"`` under ``"latent"``."""
+    """Write `state_features` of the env's true ``"state"`` under ``"latent"``."""
     return UnaryTransform(in_keys=["state"], out_keys=["latent"], fn=state_features)
 
 
@@ -127,7 +178,7 @@ class VariantParts:
 
 
 def variant_parts(
-    variant: Variant,
+    variant: DubinsVariant,
     *,
     projector: nn.Module,
     constraint_latents: torch.Tensor,
@@ -152,52 +203,129 @@ def variant_parts(
         seed: seed of k-means.
     """
     identity = nn.Identity()
-    if variant in PRIVILEGED:
-        fixed = variant == "privileged_fix"
-        centres = torch.tensor([FIXED_CENTRE]) if fixed else constraint_centres
+    if variant.privileged:
+        centres = torch.tensor([FIXED_CENTRE]) if variant.fixed else constraint_centres
         return VariantParts(DiskMargin(eps), identity, None, centres)
     margin = CosineMargin(projector)
-    if variant == "anysafe":
+    name = variant.name
+    if name == "anysafe":
         return VariantParts(margin, identity, None, constraint_latents)
-    if variant == "no_projector":
+    if name == "no_projector":
         return VariantParts(CosineMargin(identity), identity, None, constraint_latents)
-    if variant == "latent_fix":
+    if name == "latent_fix":
         if classifier is None:
             raise ValueError("The latent_fix variant needs its failure classifier.")
         return VariantParts(classifier, identity, None, fixed_latent[None])
-    if variant == "latent_fix_cont":
+    if name == "latent_fix_cont":
         return VariantParts(margin, identity, None, fixed_latent[None])
-    if variant == "z_x_prototypes":
+    if name == "z_x_prototypes":
         centres = kmeans_prototypes(constraint_latents, prototypes, seed=seed)
         return VariantParts(margin, NearestPrototype(centres), None, centres)
-    if variant == "z_x_projected":
+    if name == "z_x_projected":
         return VariantParts(margin, projector, None, constraint_latents)
-    if variant == "projected_x_projected":
+    if name == "projected_x_projected":
         return VariantParts(margin, projector, projector, constraint_latents)
-    raise ValueError(f"Unknown filter variant {variant!r}.")
+    raise ValueError(f"Unknown filter variant {name!r}.")
 
 
 def training_env(
+    config: DubinsRecipeConfig,
     parts: VariantParts,
     *,
     privileged: bool,
-    world_model: RSSMWorldModel | None,
+    world_model: RSSMWorldModel,
     start_latents: TensorDictBase | None,
-    env_params: DubinsCarParams,
-    num_envs: int,
-    horizon: int,
-    sample: bool,
-    seed: int,
 ) -> EnvBase:
     """The env a variant trains on: imagination in the world model, or the true car."""
+    seed = config.filter.training.seed
     relabel = ConstraintRelabel(parts.bank, parts.margin, condition=parts.condition, seed=seed)
     if privileged:
-        base: EnvBase = DubinsCarEnv(num_envs, from_pixels=False, seed=seed, **asdict(env_params))
+        num_envs = config.filter.imagined_envs
+        base = DubinsCarEnv(num_envs, from_pixels=False, seed=seed, **asdict(config.env))
         return TransformedEnv(base, Compose(state_features_transform(), relabel))
-    base = LatentImaginationEnv(
-        world_model, start_latents, num_envs=num_envs, sample=sample, seed=seed
+    between = [] if parts.latent_map is None else [project_latent_transform(parts.latent_map)]
+    sample = config.filter.sample
+    return imagination_env(
+        config, world_model, start_latents, relabel, sample=sample, between=between
     )
-    transforms = [StepCounter(max_steps=horizon), relabel]
-    if parts.latent_map is not None:
-        transforms.insert(1, project_latent_transform(parts.latent_map))
-    return TransformedEnv(base, Compose(*transforms))
+
+
+@torch.no_grad()
+def encode_states(
+    model: RSSMWorldModel, states: torch.Tensor, config: DubinsRecipeConfig
+) -> torch.Tensor:
+    """Single-image latents of Dubins states ``[N, 3]``, rendered as the env renders them."""
+    pieces = []
+    for chunk in states.split(2048):
+        observation = TensorDict(
+            pixels=render_dubins(chunk, config.env.image_size, config.env.half_width),
+            proprio=torch.stack((chunk[:, 2].cos(), chunk[:, 2].sin()), -1),
+            batch_size=[len(chunk)],
+        )
+        pieces.append(model.encode_single(observation)["latent"])
+    return torch.cat(pieces)
+
+
+def filter_parts(
+    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset: OfflineDataset
+) -> dict:
+    """Constraint bank and fixed constraint shared by every variant (seeded, reproducible)."""
+    settings = config.filter
+    generator = torch.Generator().manual_seed(config.filter.training.seed)
+    train = dataset["train"]
+    positions = train["state"][:, :2]
+    inside = (positions.abs() <= settings.constraint_half_width).all(-1).nonzero().squeeze(-1)
+    chosen = inside[torch.randperm(len(inside), generator=generator)[: settings.constraint_bank]]
+    chosen = chosen.sort().values
+    fixed_state = torch.tensor([[*FIXED_CENTRE, 0.0]])
+    return {
+        "constraint_latents": encode_rows(model, train[chosen])["latent"],
+        "constraint_centres": positions[chosen],
+        "fixed_latent": encode_states(model, fixed_state, config)[0],
+    }
+
+
+def classifier_settings(config: DubinsRecipeConfig) -> float:
+    """What Latent-Fix's classifier is made from, beside the world model and the dataset."""
+    return config.ground_truth.eps
+
+
+def fixed_classifier(
+    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset: OfflineDataset
+) -> nn.Module:
+    """Latent-Fix's failure classifier for the fixed centre disk, trained once and cached."""
+    path = config.run_dir / "filters" / "latent_fix_classifier.pt"
+    inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
+    if is_current(path, inputs, classifier_settings(config)):
+        return load_failure_classifier(path)
+    path.unlink(missing_ok=True)
+    rows = labelled_latents(model, dataset["train"], label_key="state")
+    centre = torch.tensor(FIXED_CENTRE)
+    rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
+    classifier = train_failure_classifier(rows, path, progress=config.progress)
+    record_inputs(path, inputs, classifier_settings(config))
+    return classifier
+
+
+def shared_parts(
+    config: DubinsRecipeConfig,
+    model: RSSMWorldModel,
+    dataset: OfflineDataset,
+    variants: list[DubinsVariant],
+) -> dict:
+    """`filter_parts`, with Latent-Fix's classifier when ``variants`` holds it."""
+    shared = filter_parts(config, model, dataset)
+    if any(variant.name == "latent_fix" for variant in variants):
+        shared["classifier"] = fixed_classifier(config, model, dataset)
+    return shared
+
+
+def build_variant(config: DubinsRecipeConfig, variant: DubinsVariant, shared: dict) -> VariantParts:
+    """The parts of one variant from the run's projector and the `shared_parts`."""
+    return variant_parts(
+        variant,
+        projector=load_projector(config.run_dir / "projector.pt"),
+        eps=config.ground_truth.eps,
+        seed=config.filter.training.seed,
+        **shared,
+    )

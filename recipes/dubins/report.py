@@ -157,8 +157,8 @@ def _protocol_section(metrics: dict) -> list[str]:
     return [*lines, ""]
 
 
-def write_report(metrics: dict, config_text: str, path: Path) -> None:
-    """``report.md``: Tables I-III beside the paper's numbers, and how they were made."""
+def report_lines(metrics: dict) -> list[str]:
+    """The report's sections: Tables I-III beside the paper's numbers, and how they were made."""
     lines = [
         "# Dubins car: AnySafe report",
         "",
@@ -235,12 +235,5 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
         *[f"![{name}]({name})" for name in metrics["figures"]],
         "",
         "Rollout recording: `rollouts.rrd` (open with `rerun rollouts.rrd`).",
-        "",
-        "## Configuration",
-        "",
-        "```json",
-        config_text,
-        "```",
-        "",
     ]
-    path.write_text("\n".join(lines))
+    return lines

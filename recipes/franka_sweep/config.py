@@ -11,7 +11,8 @@ from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
-from recipes.stages import SMOKE_REACH_AVOID
+from recipes.common.config import RunOptions
+from recipes.common.runs import SMOKE_REACH_AVOID
 
 Stage = Literal[
     "collect",
@@ -68,7 +69,7 @@ class SweepConstraintConfig:
     """Constraint images of the runtime kind, rendered apart from the world-model data.
 
     Each scene packs every object into a random square region
-    (:func:`~anysafe_trl.tasks.franka_sweep.render_constraint_scenes`), as the evaluation's
+    (`render_constraint_scenes`), as the evaluation's
     constraint images do; the world-model data hardly ever shows such an arrangement.
 
     Args:
@@ -126,9 +127,9 @@ class SweepLabelConfig:
 
     Args:
         bandwidth: width of each object's bump in
-            :func:`~anysafe_trl.modules.object_occupancy_similarity`, the projector's label.
+            `object_occupancy_similarity`, the projector's label.
         occupancy_projector: end the projector in
-            :class:`~anysafe_trl.modules.OccupancyFeatures` at ``bandwidth``: it predicts
+            `OccupancyFeatures` at ``bandwidth``: it predicts
             every object's position, and its cosine margin is the label of the predicted
             scenes (the projector's ``out_dim`` and ``occupancy_bandwidth`` are then set from
             the env and ``bandwidth``). ``False``: the paper's MLP projector, fitted to pairs.
@@ -153,7 +154,7 @@ class SweepCalibrationConfig:
     Each calibration constraint scene is paired with one calibration-split image (posterior or
     single-image latent, each image used once) that has an object within ``eps`` of the
     scene's region: a state the constraint image declares a failure
-    (:func:`~anysafe_trl.calibration.failure_pair_scores`).
+    (`failure_pair_scores`).
 
     Args:
         alphas: miscoverage levels, one threshold each (the paper: 0.1 and 0.01): the share
@@ -200,7 +201,7 @@ class SweepFilterConfig:
             region of ``FIXED_REGIONS``), the LatentSafe baseline.
         classifier_steps: Adam steps of each fixed filter's failure classifier.
         workers: filters trained at once, each in its own process with one torch thread
-            (:func:`~recipes.stages.run_in_processes`); a bookkeeping setting, so changing
+            (`run_in_processes`); a bookkeeping setting, so changing
             it retrains nothing.
     """
 
@@ -264,12 +265,13 @@ class SweepEvaluationConfig:
 
 
 @dataclass(frozen=True)
-class FrankaSweepRecipeConfig:
+class FrankaSweepRecipeConfig(RunOptions):
     """The whole Franka sweep recipe.
 
+    The run options (``run_dir``, ``redo``, ``device``, ``progress``) come from `RunOptions`.
+
     Args:
-        run_dir: folder holding every stage's artefact; a stage whose artefact exists is
-            skipped unless ``redo`` is set.
+        run_dir: folder holding every stage's artefact (the preset's own default).
         env: the env's settings.
         collect: the dataset stage.
         constraints: the rendered constraint scenes.
@@ -280,10 +282,6 @@ class FrankaSweepRecipeConfig:
         filter: the safety filters' training.
         evaluation: the replayed sweeps.
         stages: stages to run, in pipeline order.
-        redo: recompute the selected stages even when their artefacts exist.
-        device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
-            available.
-        progress: show progress bars.
     """
 
     run_dir: Path = Path("runs/franka-sweep-quick")
@@ -297,9 +295,6 @@ class FrankaSweepRecipeConfig:
     filter: SweepFilterConfig = SweepFilterConfig()
     evaluation: SweepEvaluationConfig = SweepEvaluationConfig()
     stages: tuple[Stage, ...] = get_args(Stage)
-    redo: bool = False
-    device: str | None = None
-    progress: bool = True
 
     def __post_init__(self) -> None:
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size

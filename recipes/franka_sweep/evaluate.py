@@ -209,7 +209,7 @@ def summarise(replays: list[dict], far: float) -> dict:
     """Success rate, distances, interventions and their selectivity over one filter's replays.
 
     Args:
-        replays: the measurements of :func:`replay`, one per sweep.
+        replays: the measurements of `replay`, one per sweep.
         far: distance above which every object counts as far from the region.
     """
     filtered = torch.tensor([r["filtered"] for r in replays], dtype=torch.bool)
@@ -244,7 +244,7 @@ def edge_sweep(config: FrankaSweepRecipeConfig) -> tuple[dict, np.ndarray]:
 def edge_sweep_latents(
     config: FrankaSweepRecipeConfig, env: TransformedEnv, regions: dict[str, TableRegion]
 ) -> dict:
-    """Tracked latents along :func:`edge_sweep`, constraint images, where the object was.
+    """Tracked latents along `edge_sweep`, constraint images, where the object was.
 
     Returns:
         ``"latents"`` ``[T, latent_dim]``, ``"constraints"`` (name -> ``"pixels"`` and

@@ -100,8 +100,8 @@ def _cell(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
 
-def write_report(metrics: dict, config_text: str, path: Path) -> None:
-    """``report.md``: replayed sweeps, selectivity, negative sweeps, diagnosis, edge sweep."""
+def report_lines(metrics: dict) -> list[str]:
+    """The report's sections: sweeps, selectivity, negative sweeps, diagnosis, edge sweep."""
     filters = metrics["filters"]
     lines = [
         "# Franka sweep: AnySafe report",
@@ -249,12 +249,5 @@ def write_report(metrics: dict, config_text: str, path: Path) -> None:
     lines += [
         "",
         "![values along the edge sweep](between_regions.png)",
-        "",
-        "## Configuration",
-        "",
-        "```json",
-        config_text,
-        "```",
-        "",
     ]
-    path.write_text("\n".join(lines))
+    return lines

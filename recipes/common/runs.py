@@ -22,7 +22,7 @@ from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
 from anysafe_trl.world_models import RSSMWorldModel
-from recipes.provenance import check_unchanged, has_changed, is_current, record_resumable
+from recipes.common.provenance import check_unchanged, has_changed, is_current, record_resumable
 
 # Reach-avoid training of the smoke presets: every code path, in seconds.
 SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(

@@ -12,8 +12,8 @@ import tyro
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
-from recipes.provenance import ArtefactChanged
-from recipes.stages import RunFolderBusy
+from recipes.common.provenance import ArtefactChanged
+from recipes.common.runs import RunFolderBusy
 
 
 def run_recipe(

@@ -4,7 +4,7 @@ Beside an artefact ``name`` a stage writes ``name.inputs.json``: the SHA-256 of 
 (a dataset folder is represented by its ``metadata.json``), the stage's settings and, for a
 finished artefact, the SHA-256 of the artefact itself. A later run reuses the artefact only
 when all three match, so an artefact changed on disk since it was made is never reused. Settings
-that change only when a stage saves or logs (:data:`BOOKKEEPING`), never what it makes, are left
+that change only when a stage saves or logs (`BOOKKEEPING`), never what it makes, are left
 out at any depth.
 """
 
@@ -33,7 +33,7 @@ BOOKKEEPING = frozenset({"checkpoint_every", "log_every", "image_every", "worker
 
 
 def _outcome(settings: Any) -> Any:
-    """``settings`` without the :data:`BOOKKEEPING` keys of its dicts, at any depth."""
+    """``settings`` without the `BOOKKEEPING` keys of its dicts, at any depth."""
     if isinstance(settings, dict):
         return {k: _outcome(v) for k, v in settings.items() if k not in BOOKKEEPING}
     if isinstance(settings, list):  # settings come through JSON: tuples are lists
@@ -75,7 +75,7 @@ def has_changed(artefact: Path) -> bool:
 
 
 def check_unchanged(artefact: Path) -> None:
-    """Raise :class:`ArtefactChanged` if ``artefact`` was changed since it was made.
+    """Raise `ArtefactChanged` if ``artefact`` was changed since it was made.
 
     For readers of an artefact that do not remake it (a report reading ``metrics.json``).
     """
@@ -100,7 +100,7 @@ def is_current(artefact: Path, inputs: Sequence[Path], settings: Any) -> bool:
 def record_inputs(artefact: Path, inputs: Sequence[Path], settings: Any) -> None:
     """Write what the finished ``artefact`` was made from, and its digest (atomically).
 
-    Later changes to the artefact's contents then make it stale (:func:`has_changed`).
+    Later changes to the artefact's contents then make it stale (`has_changed`).
 
     Raises:
         FileNotFoundError: ``artefact`` does not exist yet.

@@ -1,0 +1,222 @@
+"""The Dubins car as a `Task`: data, labels, filters, evaluation."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import EnvBase
+
+from anysafe_trl.calibration import similar_pair_scores
+from anysafe_trl.data import OfflineDataset
+from anysafe_trl.tasks.dubins import (
+    DubinsAvoidSet,
+    collect_dubins_dataset,
+    dubins_position_similarity,
+    dubins_positions_within,
+)
+from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+from recipes.common.stages import labelled_split
+from recipes.common.task import CalibrationFile, ProjectorJob
+from recipes.dubins.config import DubinsRecipeConfig
+from recipes.dubins.evaluate import (
+    calibration_name,
+    evaluate_filters,
+    evaluation_grid,
+    load_truth,
+    truth_radii,
+)
+from recipes.dubins.filters import (
+    VARIANTS,
+    DubinsVariant,
+    build_variant,
+    classifier_settings,
+    shared_parts,
+    training_env,
+)
+from recipes.dubins.report import report_lines
+
+
+class DubinsTask:
+    """The Dubins car: positions label the projector, the pairs within ``eps`` calibrate.
+
+    Examples:
+        >>> from recipes.dubins.config import PRESETS
+        >>> [variant.name for variant in DubinsTask().filter_variants(PRESETS["smoke"][1])]
+        ['anysafe']
+    """
+
+    extra_inputs: tuple[str, ...] = ()
+
+    def dataset_expectations(self, config: DubinsRecipeConfig) -> dict:
+        """The metadata a cached dataset must have to serve this configuration."""
+        return {
+            "env_params": asdict(config.env),
+            "episodes_per_split": config.collect.episodes(),
+            "seed": config.collect.seed,
+            "num_envs": config.collect.num_envs,
+        }
+
+    def collect(self, config: DubinsRecipeConfig, target: Path) -> OfflineDataset:
+        """Roll out the cars of ``config.collect`` into ``target``."""
+        return collect_dubins_dataset(
+            target,
+            config.collect.episodes(),
+            config.env,
+            seed=config.collect.seed,
+            num_envs=config.collect.num_envs,
+            progress=config.progress,
+        )
+
+    def world_model_config(
+        self, config: DubinsRecipeConfig, dataset: OfflineDataset | None
+    ) -> RSSMConfig:
+        """The world model's sizes, at the env's image size."""
+        return dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
+
+    def settings(self, config: DubinsRecipeConfig) -> dict:
+        """What each of the Dubins artefacts is made from, by stage.
+
+        The privileged margins and Latent-Fix's classifier are drawn at the ground truth's
+        eps, and the privileged variants imagine with the env's dynamics. Which variants are
+        trained is left out of the filters' settings: each one has its own checkpoint. The
+        constraint box picks which images may be a calibration pair's constraint.
+        """
+        return {
+            "ground_truth": ground_truth_settings(config),
+            "projector": asdict(config.projector),
+            "calibrate": {
+                **asdict(config.calibration),
+                "constraint_box": config.filter.constraint_half_width,
+                "main_eps": config.ground_truth.eps,
+            },
+            "latent_fix_classifier": classifier_settings(config),
+            "filter": {
+                **asdict(dataclasses.replace(config.filter, variants=())),
+                "eps": config.ground_truth.eps,
+                "env": asdict(config.env),
+            },
+            "evaluate": {
+                "evaluation": asdict(config.evaluation),
+                "variants": config.filter.selected(),
+                "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
+            },
+        }
+
+    def projector_job(self, config: DubinsRecipeConfig, model: RSSMWorldModel) -> ProjectorJob:
+        """Train-split latents labelled by the true position (Dubins' position similarity)."""
+        return ProjectorJob(
+            rows=labelled_split(self, config, "train", label_key="state", model=model),
+            test_rows=labelled_split(self, config, "test", label_key="state", model=model),
+            training=config.projector,
+            similarity=dubins_position_similarity,
+            label_key="state",
+        )
+
+    def calibration_files(self, config: DubinsRecipeConfig) -> list[CalibrationFile]:
+        """One threshold per calibration radius; the main radius's first."""
+        radii = sorted(
+            config.calibration.eps_values, key=lambda eps: eps != config.ground_truth.eps
+        )
+        return [
+            CalibrationFile(calibration_name(config, eps), config.calibration.alpha, eps)
+            for eps in radii
+        ]
+
+    def calibration_scores(
+        self, config: DubinsRecipeConfig, margin: nn.Module, model: RSSMWorldModel
+    ) -> dict[float, torch.Tensor]:
+        """Scores of disjoint similar pairs per radius, one image per episode.
+
+        Constraints are images of the kind shown at evaluation: a car in the constraint box.
+        """
+        rows = labelled_split(self, config, "calibration", label_key="state", model=model)
+        shown = (rows["state"][:, :2].abs() <= config.filter.constraint_half_width).all(-1)
+        return {
+            eps: similar_pair_scores(
+                rows,
+                margin,
+                eps=eps,
+                num_pairs=config.calibration.pairs,
+                similar=dubins_positions_within(eps),
+                label_key="state",
+                group_key="episode",
+                constraint_mask=shown,
+            )
+            for eps in config.calibration.eps_values
+        }
+
+    def filter_variants(self, config: DubinsRecipeConfig) -> list[DubinsVariant]:
+        """The configured variants, in report order."""
+        return [VARIANTS[name] for name in config.filter.selected()]
+
+    def filter_inputs(self, config, model, dataset, variants) -> dict:
+        """The constraint bank, the fixed constraint and (for Latent-Fix) its classifier."""
+        return shared_parts(config, model, dataset, variants)
+
+    def filter_env(
+        self,
+        config: DubinsRecipeConfig,
+        variant: DubinsVariant,
+        inputs: dict,
+        model: RSSMWorldModel,
+        start_latents: TensorDictBase | None,
+    ) -> EnvBase:
+        """Imagination under the variant's margin, or the true car for a privileged one."""
+        return training_env(
+            config,
+            build_variant(config, variant, inputs),
+            privileged=variant.privileged,
+            world_model=model,
+            start_latents=start_latents,
+        )
+
+    def evaluate(self, config: DubinsRecipeConfig) -> dict:
+        """The paper's protocol and the stricter rows (`evaluate_filters`)."""
+        return evaluate_filters(config)
+
+    def report(self, config: DubinsRecipeConfig, metrics: dict) -> list[str]:
+        """Tables I-III beside the paper, and the protocol's references."""
+        return report_lines(metrics)
+
+
+def ground_truth_settings(config: DubinsRecipeConfig) -> dict[float, dict]:
+    """The continuous-time avoid problems by radius: what each cached solve is keyed on."""
+    problem = {
+        "speed": config.env.speed,
+        "max_turn_rate": config.env.max_turn_rate,
+        "grid": config.ground_truth.grid,
+    }
+    return {eps: problem for eps in truth_radii(config)}
+
+
+def ground_truth(config: DubinsRecipeConfig) -> Path:
+    """Solve the continuous-time avoid sets into ``run_dir/ground_truth``, or reuse them.
+
+    The evaluation labels with `EulerAvoidSet`, the env's own
+    dynamics; the continuous-time solve is its cross-check, and the share of evaluation-grid
+    states the two label differently is printed.
+    """
+    folder = config.run_dir / "ground_truth"
+    if config.redo and folder.exists():
+        shutil.rmtree(folder)
+    grid, centre = evaluation_grid(config).reshape(-1, 3), torch.zeros(2)
+    for eps, problem in ground_truth_settings(config).items():
+        solved = DubinsAvoidSet.cached(folder, eps, **problem, progress=config.progress)
+        info = solved.info
+        differ = solved.is_safe(grid, centre) != load_truth(config, eps).is_safe(grid, centre)
+        print(
+            f"[ground_truth] eps {eps}: {info['iterations']} iterations, "
+            f"last change {info['last_change']:.1e}, solved in {info['seconds']:.1f} s; "
+            f"Euler and continuous-time labels differ on {differ.float().mean().item():.2%} "
+            "of the evaluation grid (disk at its centre)"
+        )
+    return folder
+
+
+TASK = DubinsTask()

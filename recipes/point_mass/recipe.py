@@ -1,0 +1,208 @@
+"""The point-mass recipe: its configuration, its task and its grid evaluation."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Literal, get_args
+
+import torch
+from tensordict import TensorDict
+
+from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
+from anysafe_trl.evaluation import SafetyConfusion
+from anysafe_trl.modules import (
+    ProjectorTrainingConfig,
+)
+from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.tasks.point_mass import collect_point_mass_dataset, render_point_mass
+from anysafe_trl.transforms import ConstraintRelabel
+from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
+from recipes.common.config import FilterStage, RunOptions, WorldModelStage
+from recipes.common.runs import SMOKE_REACH_AVOID, encode_rows
+from recipes.common.stages import (
+    Recipe,
+    bank_rows,
+    imagination_env,
+    labelled_split,
+    load_dataset,
+    load_run_margin,
+    load_run_world_model,
+)
+from recipes.common.task import CalibrationFile, FilterVariant, ProjectorJob
+
+Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
+
+
+@dataclass(frozen=True)
+class PointMassRecipeConfig(RunOptions):
+    """Avoid the disk of radius ``eps`` around the dot shown in a constraint image.
+
+    Args:
+        run_dir: folder holding every stage's artefact.
+        episodes: episodes of the train, calibration and test splits.
+        steps: steps per episode.
+        eps: failure radius. The point mass can always stop, so the safe set is exactly the
+            states at least ``eps`` from the constraint's dot.
+        alpha: calibration miscoverage.
+        pairs: calibration pairs (disjoint, one image per episode).
+        grid: side of the evaluation grid of positions, and constraints (test images).
+        world_model: the world model (its image size is 32, its action size 2).
+        projector: the projector's training.
+        filter: the filter stage.
+        stages: stages to run, in pipeline order.
+    """
+
+    run_dir: Path = Path("runs/point-mass-quick")
+    episodes: tuple[int, int, int] = (400, 400, 40)
+    steps: int = 30
+    eps: float = 0.3
+    alpha: float = 0.05
+    pairs: int = 150
+    grid: tuple[int, int] = (21, 20)
+    world_model: WorldModelStage = WorldModelStage(
+        RSSMConfig(32, stoch_dim=16, deter_dim=128, hidden_dim=128, channels=16, grayscale=True),
+        WorldModelTrainingConfig(steps=1500, slice_len=24),
+    )
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=2000, hidden=(128,))
+    filter: FilterStage = FilterStage(
+        ReachAvoidTrainingConfig(updates=8000, hidden=(128, 128)), horizon=8
+    )
+    stages: tuple[Stage, ...] = get_args(Stage)
+
+
+class PointMassTask:
+    """Positions label the projector; disjoint pairs closer than ``eps`` calibrate."""
+
+    extra_inputs: tuple[str, ...] = ()
+
+    def dataset_expectations(self, config):
+        """The splits and episode length a cached dataset must have."""
+        return {"episodes_per_split": self._splits(config), "steps": config.steps}
+
+    def _splits(self, config) -> dict[str, int]:
+        return dict(zip(("train", "calibration", "test"), config.episodes, strict=True))
+
+    def collect(self, config, target):
+        """Random velocity commands from random starts, rendered."""
+        return collect_point_mass_dataset(target, self._splits(config), steps=config.steps)
+
+    def world_model_config(self, config, dataset):
+        """32 px images, no proprioception, 2-d actions."""
+        return replace(config.world_model.model, image_size=32, proprio_dim=0, action_dim=2)
+
+    def settings(self, config):
+        """What the projector, threshold, filter and metrics are made from."""
+        calibrate = {"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs}
+        evaluate = {"eps": config.eps, "grid": config.grid}
+        return {
+            "projector": asdict(config.projector),
+            "calibrate": calibrate,
+            "filter": asdict(config.filter),
+            "evaluate": evaluate,
+        }
+
+    def projector_job(self, config, model):
+        """Train-split latents labelled by the true position."""
+        rows, test = (
+            labelled_split(self, config, split, label_key="state") for split in ("train", "test")
+        )
+        return ProjectorJob(rows, test, config.projector, _similarity, label_key="state")
+
+    def calibration_files(self, config):
+        """One threshold, ``calibration.pt``."""
+        return [CalibrationFile("calibration.pt", config.alpha, config.eps)]
+
+    def calibration_scores(self, config, margin, model):
+        """Scores of disjoint pairs of calibration images closer than ``eps``."""
+
+        def similar(a, b):
+            return (a - b).norm(dim=-1) < config.eps
+
+        rows = labelled_split(self, config, "calibration", label_key="state")
+        scores = similar_pair_scores(
+            rows, margin, eps=config.eps, num_pairs=config.pairs, similar=similar, label_key="state"
+        )
+        return {config.eps: scores}
+
+    def filter_variants(self, config):
+        """AnySafe only."""
+        return [FilterVariant("anysafe")]
+
+    def filter_inputs(self, config, model, dataset, variants):
+        """A constraint bank of training images (seeded)."""
+        train = dataset["train"]
+        return {"bank": encode_rows(model, train[bank_rows(config, len(train))])["latent"]}
+
+    def filter_env(self, config, variant, inputs, model, start_latents):
+        """Imagination under the projector's cosine margin."""
+        margin, seed = load_run_margin(config), config.filter.training.seed
+        relabel = ConstraintRelabel(inputs["bank"], margin, seed=seed)
+        return imagination_env(config, model, start_latents, relabel, sample=False)
+
+    @torch.no_grad()
+    def evaluate(self, config):
+        """The value against the true safe set on a grid of positions, per test constraint."""
+        model, test = load_run_world_model(config), load_dataset(self, config)["test"]
+        side, count = config.grid
+        axis = torch.linspace(-1, 1, side)
+        grid = torch.cartesian_prod(axis, axis)
+        latents = model.encode_single(
+            TensorDict(pixels=render_point_mass(grid, 32), batch_size=[len(grid)])
+        )["latent"]
+        chosen = torch.linspace(0, test.shape[0] - 1, count).long()
+        constraints = encode_rows(model, test[chosen])["latent"]
+        networks = load_safety_networks(config.run_dir / "filters" / "anysafe.pt")
+        margin = load_run_margin(config)
+        delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
+        totals = {}
+        for centre, constraint in zip(test["state"][chosen], constraints, strict=True):
+            inputs = TensorDict(latent=latents, constraint=constraint.expand(len(grid), -1))
+            truth = (grid - centre).norm(dim=-1) >= config.eps
+            for name, safe in (
+                ("filter", networks.value(inputs).squeeze(-1) > delta),
+                ("failure_set", margin(latents, inputs["constraint"]).squeeze(-1) > delta),
+                ("always_safe", torch.ones_like(truth)),
+            ):
+                confusion = SafetyConfusion.from_labels(safe, truth)
+                totals[name] = confusion + totals[name] if name in totals else confusion
+        return {"delta": delta, **{name: total.summary() for name, total in totals.items()}}
+
+    def report(self, config, metrics):
+        """The grid confusion of the filter, its failure set and the always-safe guess."""
+        lines = ["# Point mass: AnySafe on a grid", "", "| predictor | FPR | recall | B.Acc. |"]
+        lines.append("|---|---|---|---|")
+        for name in ("filter", "failure_set", "always_safe"):
+            row = metrics[name]
+            lines.append(
+                f"| {name} | {row['fpr']:.3f} | {row['recall']:.3f} | "
+                f"{row['balanced_accuracy']:.3f} |"
+            )
+        return lines
+
+
+def _similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (1 - (a - b).norm(dim=-1) / 2**0.5).clamp(-1.0, 1.0)
+
+
+RECIPE = Recipe(PointMassTask())
+PRESETS = {
+    "smoke": (
+        "CI check of every stage in seconds; its numbers mean nothing.",
+        PointMassRecipeConfig(
+            run_dir=Path("runs/point-mass-smoke"),
+            episodes=(16, 40, 4),
+            steps=8,
+            alpha=0.1,
+            pairs=10,
+            world_model=WorldModelStage(
+                RSSMConfig(32, stoch_dim=8, deter_dim=16, hidden_dim=16, channels=4),
+                WorldModelTrainingConfig(steps=4, batch_size=4, slice_len=8),
+            ),
+            projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
+            filter=FilterStage(SMOKE_REACH_AVOID, 16, 4, 32, 32),
+            grid=(5, 2),
+        ),
+    ),
+    "quick": ("The default: a full run on a 2-core CPU.", PointMassRecipeConfig()),
+}
