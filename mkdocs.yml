@@ -5,8 +5,10 @@ strict: true
 
 theme:
   name: material
+  font: false  # the system fonts: no request to a font CDN
   features:
     - navigation.sections
+    - toc.integrate  # the page's contents in the left sidebar: the content column gets the width
     - content.code.copy
 
 nav:
@@ -33,18 +35,33 @@ nav:
       - Checkpoints and recordings: api/utilities.md
       - anysafe_trl.tasks.dubins: api/tasks_dubins.md
       - anysafe_trl.tasks.franka_sweep: api/tasks_franka_sweep.md
+      - anysafe_trl.tasks.point_mass: api/tasks_point_mass.md
+  - Contributing: contributing.md
+  - Changelog: changelog.md
 
 markdown_extensions:
   - admonition
   - pymdownx.highlight
   - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
   - pymdownx.arithmatex:
       generic: true
   - toc:
       permalink: true
 
+# MathJax is served with the site (docs/hooks/serve_mathjax.py), so math renders with no network.
 extra_javascript:
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax.js
+  - assets/mathjax/tex-chtml.js
+
+extra_css:
+  - stylesheets/extra.css
+
+hooks:
+  - docs/hooks/serve_mathjax.py
+  - docs/hooks/version.py
 
 plugins:
   - search

@@ -6,7 +6,10 @@ It fails, listing each page and what it found, on:
 - raw Sphinx roles (``:class:``, ``:func:``, ``:meth:`` ...), which mkdocstrings leaves as text;
 - raw TeX (``\(``, ``\[``, ``$$``) outside the math containers MathJax renders;
 - Returns tables whose name column is empty or holds prose (``A``, ``The``): a description
-  with a colon that the docstring parser took for a name.
+  with a colon that the docstring parser took for a name;
+- scripts, stylesheets and fonts loaded from another site (a CDN): offline, the page would show
+  raw TeX or lose its styles;
+- a page with math whose MathJax script is missing from the site.
 """
 
 from __future__ import annotations
@@ -24,11 +27,25 @@ RETURNS_TABLE = re.compile(
 )
 FIRST_CELL = re.compile(r'<tr class="doc-section-item">\s*<td>(.*?)</td>', re.DOTALL)
 PROSE_NAMES = {"", "A", "An", "The"}
+REMOTE_ASSET = re.compile(
+    r'<(?:script|link)\b[^>]*\b(?:src|href)="((?:https?:)?//[^"]+)"[^>]*>', re.IGNORECASE
+)
+MATHJAX_SCRIPT = re.compile(r'<script\b[^>]*\bsrc="([^"]*tex-chtml\.js)"')
 
 
-def problems(html: str) -> list[str]:
-    """What is broken on one page, one line per finding."""
+def problems(html: str, page: Path | None = None) -> list[str]:
+    """What is broken on one page, one line per finding.
+
+    With the page's path, a relative MathJax script is also looked for beside it.
+    """
     found = [f"raw role {match.group(0)!r}" for match in RAW_ROLE.finditer(html)]
+    for match in REMOTE_ASSET.finditer(html):
+        if "stylesheet" in match.group(0) or "<script" in match.group(0).lower():
+            found.append(f"loads {match.group(1)} from another site")
+    if page is not None and MATH_CONTAINER.search(html):
+        script = MATHJAX_SCRIPT.search(html)
+        if script is None or not (page.parent / script.group(1)).is_file():
+            found.append("has math but its MathJax script is missing from the site")
     prose = CODE.sub("", MATH_CONTAINER.sub("", html))
     found += [f"raw TeX {match.group(0)!r}" for match in RAW_TEX.finditer(prose)]
     for table in RETURNS_TABLE.finditer(html):
@@ -47,7 +64,7 @@ def check_site(site: Path) -> dict[str, list[str]]:
         raise FileNotFoundError(f"{site} is not a built site: run mkdocs build first.")
     report = {}
     for page in sorted(site.rglob("*.html")):
-        found = problems(page.read_text(encoding="utf-8"))
+        found = problems(page.read_text(encoding="utf-8"), page)
         if found:
             report[str(page.relative_to(site))] = found
     return report
