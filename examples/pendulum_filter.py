@@ -2,10 +2,10 @@
 
 What a TorchRL user writes around the library for an env of their own: torchrl transforms put
 the observation under ``"latent"`` and rescale the torque to ``[-1, 1]``; a
-:class:`~anysafe_trl.transforms.ConstraintRelabel` draws a forbidden angle per episode; the
-filter is trained either with :func:`~anysafe_trl.objectives.train_reach_avoid` (DDPG or TD3)
-or with the user's own loop around :class:`~anysafe_trl.objectives.ReachAvoidTD3Loss`; and a
-:class:`~anysafe_trl.modules.LeastRestrictiveFilter` keeps a swing-up policy out of the
+`ConstraintRelabel` draws a forbidden angle per episode; the
+filter is trained either with `train_reach_avoid` (DDPG or TD3)
+or with the user's own loop around `ReachAvoidTD3Loss`; and a
+`LeastRestrictiveFilter` keeps a swing-up policy out of the
 forbidden angle.
 
 The evaluation counts violations on *savable* starts only: starts outside the forbidden arc

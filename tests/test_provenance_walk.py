@@ -71,6 +71,7 @@ POINT_MASS_READS = {
     "episodes": {"collect"},
     "steps": {"collect"},
     "eps": {"calibrate", "evaluate"},
+    "label_bandwidth": {"projector"},
     "alpha": {"calibrate"},
     "pairs": {"calibrate"},
     "grid": {"evaluate"},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal, get_args
@@ -44,12 +45,17 @@ class PointMassRecipeConfig(RunOptions):
         steps: steps per episode.
         eps: failure radius. The point mass can always stop, so the safe set is exactly the
             states at least ``eps`` from the constraint's dot.
+        label_bandwidth: the projector's label is the Gaussian kernel of the two positions'
+            distance with this bandwidth (a kernel, so cosines can fit it).
         alpha: calibration miscoverage.
         pairs: calibration pairs (disjoint, one image per episode).
         grid: side of the evaluation grid of positions, and constraints (test images).
         world_model: the world model (its image size is 32, its action size 2).
         projector: the projector's training.
-        filter: the filter stage.
+        filter: the filter stage. Its target reads each state's own margin
+            (``next_margin=False``): the point mass moves 0.1 a step, so from within 0.1 of the
+            disk's edge it leaves in one step, and a value of the next margins alone calls those
+            states safe.
         stages: stages to run, in pipeline order.
     """
 
@@ -57,6 +63,7 @@ class PointMassRecipeConfig(RunOptions):
     episodes: tuple[int, int, int] = (400, 400, 40)
     steps: int = 30
     eps: float = 0.3
+    label_bandwidth: float = 0.2
     alpha: float = 0.05
     pairs: int = 150
     grid: tuple[int, int] = (21, 20)
@@ -66,7 +73,10 @@ class PointMassRecipeConfig(RunOptions):
     )
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=2000, hidden=(128,))
     filter: FilterStage = FilterStage(
-        ReachAvoidTrainingConfig(updates=8000, hidden=(128, 128)), horizon=8
+        ReachAvoidTrainingConfig(
+            updates=8000, hidden=(128, 128), gamma_anneal_updates=4000, next_margin=False
+        ),
+        horizon=8,
     )
     stages: tuple[Stage, ...] = get_args(Stage)
 
@@ -96,7 +106,7 @@ class PointMassTask:
         calibrate = {"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs}
         evaluate = {"eps": config.eps, "grid": config.grid}
         return {
-            "projector": asdict(config.projector),
+            "projector": {**asdict(config.projector), "label_bandwidth": config.label_bandwidth},
             "calibrate": calibrate,
             "filter": asdict(config.filter),
             "evaluate": evaluate,
@@ -107,7 +117,8 @@ class PointMassTask:
         rows, test = (
             labelled_split(self, config, split, label_key="state") for split in ("train", "test")
         )
-        return ProjectorJob(rows, test, config.projector, _similarity, label_key="state")
+        similarity = functools.partial(_similarity, bandwidth=config.label_bandwidth)
+        return ProjectorJob(rows, test, config.projector, similarity, label_key="state")
 
     def calibration_files(self, config):
         """One threshold, ``calibration.pt``."""
@@ -181,8 +192,8 @@ class PointMassTask:
         return lines
 
 
-def _similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (1 - (a - b).norm(dim=-1) / 2**0.5).clamp(-1.0, 1.0)
+def _similarity(a: torch.Tensor, b: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    return torch.exp(-((a - b) ** 2).sum(-1) / (2 * bandwidth**2))
 
 
 RECIPE = Recipe(PointMassTask())
@@ -200,7 +211,7 @@ PRESETS = {
                 WorldModelTrainingConfig(steps=4, batch_size=4, slice_len=8),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
-            filter=FilterStage(SMOKE_REACH_AVOID, 16, 4, 32, 32),
+            filter=FilterStage(replace(SMOKE_REACH_AVOID, next_margin=False), 16, 4, 32, 32),
             grid=(5, 2),
         ),
     ),
