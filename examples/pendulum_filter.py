@@ -1,12 +1,10 @@
 """A constraint-conditioned safety filter for torchrl's ``GymEnv("Pendulum-v1")``.
 
 What a TorchRL user writes around the library for an env of their own: torchrl transforms put
-the observation under ``"latent"`` and rescale the torque to ``[-1, 1]``; a
-`ConstraintRelabel` draws a forbidden angle per episode; the
-filter is trained either with `train_reach_avoid` (DDPG or TD3)
-or with the user's own loop around `ReachAvoidTD3Loss`; and a
-`LeastRestrictiveFilter` keeps a swing-up policy out of the
-forbidden angle.
+the observation under ``"latent"`` and rescale the torque to ``[-1, 1]``; a `ConstraintRelabel`
+draws a forbidden angle per episode; the filter is trained either with `train_reach_avoid`
+(DDPG or TD3) or with the user's own loop around `ReachAvoidTD3Loss`; and a
+`LeastRestrictiveFilter` keeps a swing-up policy out of the forbidden angle.
 
 The evaluation counts violations on *savable* starts only: starts outside the forbidden arc
 from which at least one simple strategy (hold a constant torque, or brake) stays out of it
