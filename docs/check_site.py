@@ -7,8 +7,8 @@ It fails, listing each page and what it found, on:
 - raw TeX (``\(``, ``\[``, ``$$``) outside the math containers MathJax renders;
 - Returns tables whose name column is empty or holds prose (``A``, ``The``): a description
   with a colon that the docstring parser took for a name;
-- scripts, stylesheets and fonts loaded from another site (a CDN): offline, the page would show
-  raw TeX or lose its styles;
+- scripts and stylesheets loaded from another site (a CDN): offline, the page would show raw
+  TeX or lose its styles (the theme's web fonts are off, `theme.font: false`);
 - a page with math whose MathJax script is missing from the site.
 """
 

@@ -181,13 +181,14 @@ def expected_reads(path, reads, derived):
 
 
 RECIPES = {
-    "dubins": (dubins.PRESETS, DUBINS, DUBINS_READS, DUBINS_DERIVED, DUBINS_READERS),
+    "dubins": (dubins.PRESETS, DUBINS, DUBINS_READS, DUBINS_DERIVED, DUBINS_READERS, 100),
     "franka_sweep": (
         franka_sweep.PRESETS,
         FRANKA,
         FRANKA_READS,
         FRANKA_DERIVED,
         FRANKA_READERS,
+        110,
     ),
     "point_mass": (
         point_mass.PRESETS,
@@ -195,13 +196,14 @@ RECIPES = {
         POINT_MASS_READS,
         POINT_MASS_DERIVED,
         POINT_MASS_READERS,
+        40,
     ),
 }
 
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
-    presets, pipeline, reads, derived, readers = RECIPES[recipe]
+    presets, pipeline, reads, derived, readers, fields = RECIPES[recipe]
     config = presets["smoke"][1]
     before = {stage: normalise(of) for stage, of in pipeline.settings(config).items()}
     assert set(remade(before, readers)) == set(before)  # the graph names real stages
@@ -221,5 +223,5 @@ def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
                 f"should remake {sorted(expected)}"
             )
         walked += 1
-    assert walked > 40
+    assert walked >= fields
     assert not wrong, "\n".join(wrong)

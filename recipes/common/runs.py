@@ -217,7 +217,7 @@ def _one_torch_thread() -> None:
 def run_in_processes(function: Callable[[Any], Any], jobs: Sequence[Any], workers: int) -> list:
     """Call ``function(job)`` for every job, in up to ``workers`` processes of one torch thread.
 
-    Independent trainings (the Franka recipe's filters) then use every core without the
+    Independent trainings (a recipe's filters) then use every core without the
     slowdown of torch threads that wait on each other. ``function`` and the jobs must pickle
     (a module-level function, frozen dataclasses); processes are spawned, not forked. With
     one worker or one job, the jobs run here, in order.

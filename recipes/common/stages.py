@@ -262,8 +262,10 @@ def train_filters(task: Task, config: Any) -> Path:
     """Train each of the task's filters into ``run_dir/filters/<name>.pt``.
 
     The filters train ``filter.workers`` at a time, each in its own process of one torch
-    thread (with one worker, here, in order). The threshold is applied after training, so a
-    filter depends on the projector but not on the calibration.
+    thread (with one worker or one filter to train, here, in order, on this process's
+    threads: the thread count changes the last bits of a training). The threshold is applied
+    after training (it is only logged during it), so a filter depends on the projector but not
+    on the calibration.
     """
     folder = _path(config, "filters")
     names = ("world_model.pt", "projector.pt", "dataset", *task.extra_inputs)
@@ -281,8 +283,10 @@ def train_filters(task: Task, config: Any) -> Path:
     shared = {"task": task.filter_inputs(config, model, dataset, todo), "start_latents": None}
     if any(variant.imagined for variant in todo):
         shared["start_latents"] = start_latents(config, model, dataset)
-    threshold = _path(config, task.calibration_files(config)[0].name)
-    shared["delta"] = CalibrationResult.load(threshold).delta
+    shared["delta"] = None
+    if any(variant.calibrated for variant in todo):
+        threshold = _path(config, task.calibration_files(config)[0].name)
+        shared["delta"] = CalibrationResult.load(threshold).delta
     # Named like a staging file, so that an interrupted run's copy is removed at the next start.
     handle, shared_path = tempfile.mkstemp(prefix=".filter-inputs.", dir=folder)
     os.close(handle)

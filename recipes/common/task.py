@@ -100,6 +100,11 @@ class CalibrationFile:
 class Task(Protocol):
     """What differs between recipes; the shared stages call it for each such piece.
 
+    Examples:
+        >>> from recipes.point_mass.recipe import PointMassTask
+        >>> [variant.name for variant in PointMassTask().filter_variants(None)]
+        ['anysafe']
+
     ``config`` is the recipe's configuration. The shared stages read its ``run_dir``,
     ``redo``, ``progress``, ``device``, ``world_model.training`` and ``filter`` (``training``,
     ``imagined_envs``, ``horizon``, ``single_image_starts`` and ``workers``) fields.
@@ -124,7 +129,7 @@ class Task(Protocol):
         """What each stage's artefact is made from, beside its input files, by stage name.
 
         Holds ``"projector"``, ``"calibrate"``, ``"filter"``, ``"evaluate"`` and each of the
-        task's own stages.
+        task's own stages and cached artefacts (Dubins' ``"latent_fix_classifier"``, say).
         """
 
     def projector_job(self, config: Any, model: RSSMWorldModel) -> ProjectorJob:

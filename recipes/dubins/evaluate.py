@@ -352,8 +352,12 @@ def hard_starts(config, parts, networks, context, eps) -> dict:
     }
 
 
-def evaluate_filters(config: DubinsRecipeConfig) -> dict:
+def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dict:
     """Every trained filter on the grid and in closed loop, with the protocol's references.
+
+    Args:
+        config: the recipe configuration.
+        dataset: the run's dataset (its test split gives the constraints).
 
     Returns:
         The metrics: per variant, the grid confusion and the closed-loop rollouts; the
@@ -363,8 +367,9 @@ def evaluate_filters(config: DubinsRecipeConfig) -> dict:
     """
     torch.manual_seed(config.evaluation.seed)
     model = load_world_model(config.run_dir / "world_model.pt")
-    dataset = OfflineDataset.load(config.run_dir / "dataset")
     variants = [VARIANTS[name] for name in config.filter.selected()]
+    # The grid is encoded before Latent-Fix's classifier is loaded (or trained, if missing),
+    # as it always was, so that the numbers below do not move.
     shared = filter_parts(config, model, dataset)
     context = evaluation_context(config, model, dataset, shared["fixed_latent"])
     if "latent_fix" in config.filter.selected():

@@ -322,10 +322,16 @@ def shared_parts(
 
 def build_variant(config: DubinsRecipeConfig, variant: DubinsVariant, shared: dict) -> VariantParts:
     """The parts of one variant from the run's projector and the `shared_parts`."""
-    return variant_parts(
+    parts = variant_parts(
         variant,
         projector=load_projector(config.run_dir / "projector.pt"),
         eps=config.ground_truth.eps,
         seed=config.filter.training.seed,
         **shared,
     )
+    if parts.latent_key != variant.latent_key:
+        raise ValueError(
+            f"Variant {variant.name!r} trains on {variant.latent_key!r} but its parts write "
+            f"{parts.latent_key!r}."
+        )
+    return parts

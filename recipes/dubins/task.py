@@ -21,7 +21,7 @@ from anysafe_trl.tasks.dubins import (
     dubins_positions_within,
 )
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
-from recipes.common.stages import labelled_split
+from recipes.common.stages import labelled_split, load_dataset
 from recipes.common.task import CalibrationFile, ProjectorJob
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.evaluate import (
@@ -178,7 +178,7 @@ class DubinsTask:
 
     def evaluate(self, config: DubinsRecipeConfig) -> dict:
         """The paper's protocol and the stricter rows (`evaluate_filters`)."""
-        return evaluate_filters(config)
+        return evaluate_filters(config, load_dataset(self, config))
 
     def report(self, config: DubinsRecipeConfig, metrics: dict) -> list[str]:
         """Tables I-III beside the paper, and the protocol's references."""

@@ -57,6 +57,10 @@ class PointMassRecipeConfig(RunOptions):
             disk's edge it leaves in one step, and a value of the next margins alone calls those
             states safe.
         stages: stages to run, in pipeline order.
+
+    Examples:
+        >>> PointMassRecipeConfig(eps=0.2).eps
+        0.2
     """
 
     run_dir: Path = Path("runs/point-mass-quick")
@@ -82,7 +86,13 @@ class PointMassRecipeConfig(RunOptions):
 
 
 class PointMassTask:
-    """Positions label the projector; disjoint pairs closer than ``eps`` calibrate."""
+    """Positions label the projector; disjoint pairs closer than ``eps`` calibrate.
+
+    Examples:
+        >>> task = PointMassTask()
+        >>> [file.name for file in task.calibration_files(PRESETS["smoke"][1])]
+        ['calibration.pt']
+    """
 
     extra_inputs: tuple[str, ...] = ()
 
@@ -166,18 +176,20 @@ class PointMassTask:
         networks = load_safety_networks(config.run_dir / "filters" / "anysafe.pt")
         margin = load_run_margin(config)
         delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
-        totals = {}
+        totals, values = {}, []
         for centre, constraint in zip(test["state"][chosen], constraints, strict=True):
             inputs = TensorDict(latent=latents, constraint=constraint.expand(len(grid), -1))
             truth = (grid - centre).norm(dim=-1) >= config.eps
+            values.append(networks.value(inputs).squeeze(-1))
             for name, safe in (
-                ("filter", networks.value(inputs).squeeze(-1) > delta),
+                ("filter", values[-1] > delta),
                 ("failure_set", margin(latents, inputs["constraint"]).squeeze(-1) > delta),
                 ("always_safe", torch.ones_like(truth)),
             ):
                 confusion = SafetyConfusion.from_labels(safe, truth)
                 totals[name] = confusion + totals[name] if name in totals else confusion
-        return {"delta": delta, **{name: total.summary() for name, total in totals.items()}}
+        summaries = {name: total.summary() for name, total in totals.items()}
+        return {"delta": delta, "mean_value": torch.cat(values).mean().item(), **summaries}
 
     def report(self, config, metrics):
         """The grid confusion of the filter, its failure set and the always-safe guess."""
@@ -211,7 +223,13 @@ PRESETS = {
                 WorldModelTrainingConfig(steps=4, batch_size=4, slice_len=8),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
-            filter=FilterStage(replace(SMOKE_REACH_AVOID, next_margin=False), 16, 4, 32, 32),
+            filter=FilterStage(
+                replace(SMOKE_REACH_AVOID, next_margin=False),
+                imagined_envs=16,
+                horizon=4,
+                single_image_starts=32,
+                constraint_bank=32,
+            ),
             grid=(5, 2),
         ),
     ),

@@ -1,0 +1,1 @@
+"""What every recipe shares: the stages, the `Task` protocol, configuration, runs and the CLI."""
