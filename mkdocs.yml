@@ -13,6 +13,7 @@ theme:
 
 nav:
   - Home: index.md
+  - README: readme.md
   - Installation: install.md
   - Concepts: concepts.md
   - Architecture: architecture.md
@@ -62,6 +63,7 @@ extra_css:
 hooks:
   - docs/hooks/serve_mathjax.py
   - docs/hooks/version.py
+  - docs/hooks/readme.py
 
 plugins:
   - search
