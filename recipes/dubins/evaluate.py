@@ -31,6 +31,7 @@ from anysafe_trl.tasks.dubins import (
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model
 from recipes.common.runs import encode_rows
+from recipes.common.stages import filter_path
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.filters import (
     FIXED_CENTRE,
@@ -380,7 +381,7 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
     for variant in tqdm(variants, desc="evaluate", disable=not config.progress):
         loaded[variant.name] = parts, networks = (
             build_variant(config, variant, shared),
-            load_safety_networks(config.run_dir / "filters" / f"{variant.name}.pt"),
+            load_safety_networks(filter_path(config, variant)),
         )
         confusion = grid_confusion(variant, parts, networks, context, eps)
         rollouts, results[variant.name] = closed_loop(

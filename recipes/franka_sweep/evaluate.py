@@ -28,7 +28,7 @@ from anysafe_trl.tasks.franka_sweep import (
     FrankaSweepEnv,
     TableRegion,
     random_region,
-    sweep_toward,
+    sweep_action,
 )
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel
@@ -119,12 +119,7 @@ def plan_sweeps(
             obs, _ = env.reset(**reset)
             actions, closest = [], np.inf
             for _ in range(settings.steps):
-                action = sweep_toward(
-                    torch.from_numpy(obs["proprio"]).double(),
-                    torch.from_numpy(obs["object_positions"]).double(),
-                    torch.from_numpy(goal),
-                    env.config.step_size,
-                ).numpy()
+                action = sweep_action(obs, goal, env.config.step_size)
                 obs, *_ = env.step(action)
                 actions.append(action)
                 closest = min(closest, float(region.distance(obs["object_positions"]).min()))

@@ -41,11 +41,6 @@ def sweep_filters(config: FrankaSweepRecipeConfig) -> list[SweepFilter]:
     return [SweepFilter("anysafe"), *(fixed if config.filter.fixed else [])]
 
 
-def filter_path(config: FrankaSweepRecipeConfig, name: str) -> Path:
-    """Checkpoint of one filter."""
-    return config.run_dir / "filters" / f"{name}.pt"
-
-
 def calibration_path(config: FrankaSweepRecipeConfig, alpha: float) -> Path:
     """File of the threshold calibrated at ``alpha``."""
     return config.run_dir / f"calibration-alpha{alpha}.pt"

@@ -24,6 +24,7 @@ from anysafe_trl.modules import (
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.world_models import load_world_model
 from recipes.common.runs import encode_rows
+from recipes.common.stages import filter_path
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
 from recipes.franka_sweep.evaluate import (
     ReplayActions,
@@ -36,7 +37,6 @@ from recipes.franka_sweep.evaluate import (
 from recipes.franka_sweep.filters import (
     calibration_path,
     constraint_rows,
-    filter_path,
     sweep_filters,
 )
 from recipes.franka_sweep.report import record_replays
@@ -261,7 +261,7 @@ def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
     negatives, negative_draws = plan_sweeps(config, negative=True)
     env = sweep_env(config, model)
     networks = {
-        variant.name: load_safety_networks(filter_path(config, variant.name))
+        variant.name: load_safety_networks(filter_path(config, variant))
         for variant in sweep_filters(config)
     }
     calibrations = {

@@ -24,6 +24,7 @@ from recipes.common.runs import SMOKE_REACH_AVOID, encode_rows
 from recipes.common.stages import (
     Recipe,
     bank_rows,
+    filter_path,
     imagination_env,
     labelled_split,
     load_dataset,
@@ -173,7 +174,7 @@ class PointMassTask:
         )["latent"]
         chosen = torch.linspace(0, test.shape[0] - 1, count).long()
         constraints = encode_rows(model, test[chosen])["latent"]
-        networks = load_safety_networks(config.run_dir / "filters" / "anysafe.pt")
+        networks = load_safety_networks(filter_path(config, FilterVariant("anysafe")))
         margin = load_run_margin(config)
         delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
         totals, values = {}, []

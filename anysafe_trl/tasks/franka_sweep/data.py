@@ -17,7 +17,7 @@ from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig
 from anysafe_trl.tasks.franka_sweep.env import FrankaSweepEnv
 from anysafe_trl.tasks.franka_sweep.regions import TableRegion
-from anysafe_trl.tasks.franka_sweep.sweeper import sweep_toward
+from anysafe_trl.tasks.franka_sweep.sweeper import sweep_action
 
 __all__ = [
     "SWEEP_GOAL_AREA",
@@ -162,12 +162,7 @@ def simulate_sweep_episode(
     observations, actions, terminated = [obs], [np.zeros(3)], False
     for _ in range(steps):
         if scripted:
-            action = sweep_toward(
-                torch.from_numpy(obs["proprio"]).double(),
-                torch.from_numpy(obs["object_positions"]).double(),
-                torch.from_numpy(goal),
-                env.config.step_size,
-            ).numpy()
+            action = sweep_action(obs, goal, env.config.step_size)
             action = action + noise_std * rng.standard_normal(3)
         else:
             action = drift + random_std * rng.standard_normal(3)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["SweepTowardPolicy", "sweep_toward"]
+__all__ = ["SweepTowardPolicy", "sweep_action", "sweep_toward"]
 
 # Geometry of the brush and the boxes (see anysafe_trl.tasks.franka_sweep), in metres.
 _BEHIND = 0.012 + 0.025 + 0.025  # brush half-thickness + box half-size + clearance
@@ -84,6 +86,37 @@ def sweep_toward(
     action = torch.cat((planar, yaw_error.unsqueeze(-1)), -1) / steps
     action = action.clamp(-1.0, 1.0)
     return torch.where(pending.any(-1, keepdim=True), action, torch.zeros_like(action))
+
+
+def sweep_action(
+    observation: Mapping[str, np.ndarray],
+    goal: np.ndarray,
+    step_size: tuple[float, float, float] = (0.02, 0.02, 0.1),
+) -> np.ndarray:
+    """The scripted sweeper's action for one observation of the gymnasium env, in numpy.
+
+    [`sweep_toward`][anysafe_trl.tasks.franka_sweep.sweep_toward] in float64, as the env's
+    arrays are.
+
+    Args:
+        observation: the env's observation, with ``"proprio"`` and ``"object_positions"``.
+        goal: goal point ``[2]``.
+        step_size: the env's ``step_size``.
+
+    Returns:
+        The action ``[3]``.
+
+    Examples:
+        >>> obs = {"proprio": np.zeros(3), "object_positions": np.array([[0.3, 0.0]])}
+        >>> sweep_action(obs, np.array([0.3, 0.0])).tolist()
+        [0.0, 0.0, 0.0]
+    """
+    return sweep_toward(
+        torch.from_numpy(np.asarray(observation["proprio"], dtype=np.float64)),
+        torch.from_numpy(np.asarray(observation["object_positions"], dtype=np.float64)),
+        torch.from_numpy(np.asarray(goal, dtype=np.float64)),
+        step_size,
+    ).numpy()
 
 
 class SweepTowardPolicy(TensorDictModuleBase):
