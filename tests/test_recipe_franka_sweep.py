@@ -57,7 +57,12 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     metrics = json.loads(paths["evaluate"].read_text())
     assert smoke_metrics_match(metrics, "franka_sweep")  # the numbers of the recorded smoke run
     assert metrics["sweeps"] == 2
-    assert set(metrics["filters"]) == {"unfiltered", "anysafe_alpha0.1", "fixed_nearest_region"}
+    assert set(metrics["filters"]) == {
+        "unfiltered",
+        "anysafe_alpha0.1",
+        "anysafe_imagined_alpha0.1",
+        "fixed_nearest_region",
+    }
     # Every kept sweep brings an object into its region when nothing filters it.
     assert metrics["filters"]["unfiltered"]["success_rate"] == 0.0
     assert metrics["filters"]["unfiltered"]["steps_filtered"] == 0.0
@@ -77,9 +82,9 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     }
     bands = metrics["diagnosis"]["by_distance"]
     assert sum(band["steps"] for band in bands) == metrics["diagnosis"]["steps"]
-    for band in bands:  # the imagined minimum starts at the margin and can only go down
+    for band in bands:  # the imagined value starts at the margin and can only go down
         if band["steps"]:
-            assert band["imagined_minimum_median"] <= band["margin_median"] + 1e-6
+            assert band["imagined_value_median"] <= band["margin_median"] + 1e-6
     report = paths["report"].read_text()
     assert "| inside |" in report
     assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report

@@ -11,6 +11,7 @@ from anysafe_trl.modules.conditioned import (
     make_constraint_actor,
     make_constraint_critic,
 )
+from anysafe_trl.modules.imagined_value import ImaginedFallbackValue
 from anysafe_trl.modules.projector import (
     CosineMargin,
     FailureProjector,
@@ -34,6 +35,7 @@ __all__ = [
     "CosineMargin",
     "FailureClassifier",
     "FailureProjector",
+    "ImaginedFallbackValue",
     "LeastRestrictiveFilter",
     "NearestPrototype",
     "OccupancyFeatures",

@@ -172,6 +172,8 @@ def latent_safety_filter(
     networks: str | os.PathLike | SafetyNetworks,
     calibration: str | os.PathLike | CalibrationResult,
     switch_margin: float = 0.0,
+    imagined_horizon: int = 0,
+    projector: str | os.PathLike | torch.nn.Module | None = None,
 ) -> tuple[LatentTracker, LeastRestrictiveFilter]:
     """A filter for a real env from saved parts and one constraint image.
 
@@ -179,7 +181,10 @@ def latent_safety_filter(
     world model reads it) is encoded with
     [`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]; the filter is
     conditioned on that latent (AnySafe's default ``Z x Z`` conditioning) and uses the calibrated
-    ``delta``.
+    ``delta``. The task action is checked with the trained critic ``Q(z, a; z_c)``, or, with
+    ``imagined_horizon`` steps, with [`ImaginedFallbackValue`][]: the lowest margin
+    ``l(z; z_c)`` (from ``projector``) along the world model's imagination of the task action
+    followed by the fallback.
 
     Args:
         task_policy: the policy to filter.
@@ -189,6 +194,10 @@ def latent_safety_filter(
             ([`train_reach_avoid`][anysafe_trl.objectives.train_reach_avoid]).
         calibration: the calibration result or its file.
         switch_margin: see [`LeastRestrictiveFilter`][].
+        imagined_horizon: 0 checks with the critic; ``H >= 1`` with the lowest margin along
+            ``H`` imagined steps.
+        projector: the failure projector (or its checkpoint) of the margin; needed with
+            ``imagined_horizon``.
 
     Returns:
         The [`LatentTracker`][anysafe_trl.transforms.LatentTracker] to append to the real env, and
@@ -220,6 +229,9 @@ def latent_safety_filter(
     """
     # Imported here: these modules import anysafe_trl.modules themselves.
     from anysafe_trl.calibration import CalibrationResult
+    from anysafe_trl.modules.imagined_value import ImaginedFallbackValue
+    from anysafe_trl.modules.projector import similarity_margin
+    from anysafe_trl.modules.projector_training import load_projector
     from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
     from anysafe_trl.transforms import LatentTracker
     from anysafe_trl.world_models import load_world_model
@@ -235,12 +247,24 @@ def latent_safety_filter(
             "latent_safety_filter: constraint_observation must be one unbatched observation, "
             f"got batch size {tuple(constraint_observation.batch_size)}."
         )
+    critic = networks.critic
+    if imagined_horizon:
+        if projector is None:
+            raise ValueError(
+                "latent_safety_filter: imagined_horizon needs the projector of the margin."
+            )
+        if not isinstance(projector, torch.nn.Module):
+            projector = load_projector(projector)
+        margin = similarity_margin(projector, constraint_key="constraint")
+        critic = ImaginedFallbackValue(
+            world_model, networks.actor, margin, horizon=imagined_horizon
+        )
     with torch.no_grad():
         constraint = world_model.encode_single(constraint_observation.unsqueeze(0))["latent"][0]
     shield = LeastRestrictiveFilter(
         task_policy,
         networks.actor,
-        networks.critic,
+        critic,
         threshold=calibration,
         switch_margin=switch_margin,
         constraint=constraint,

@@ -245,6 +245,10 @@ class SweepEvaluationConfig:
         far: objects farther than this (metres) from the region are far; a filter that
             intervenes while every object is far is not selective.
         switch_margin: margin above ``delta`` before the filter trusts the task action.
+        imagined_horizon: AnySafe is also replayed with the imagined check
+            (`ImaginedFallbackValue`): the task action passes while the lowest margin along
+            this many imagined steps (the task action, then the fallback) is above the switch
+            point; 0 replays only the critic's check.
         seed: seed of regions, starts and constraint images.
     """
 
@@ -258,10 +262,16 @@ class SweepEvaluationConfig:
     # 0.1 kept one more sweep out of 30 and filtered 2.5 times more negative-sweep steps
     # (docs/franka_sweep.md).
     switch_margin: float = 0.05
+    imagined_horizon: int = 10
     seed: int = 0
 
     def __post_init__(self) -> None:
         require_counts(self, "sweeps", "steps", "negative_sweeps")
+        if self.imagined_horizon < 0:
+            raise ValueError(
+                "SweepEvaluationConfig: imagined_horizon must be >= 0, got "
+                f"{self.imagined_horizon}."
+            )
 
 
 @dataclass(frozen=True)

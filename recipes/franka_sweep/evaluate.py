@@ -242,7 +242,9 @@ def edge_sweep_latents(
     """Tracked latents along `edge_sweep`, constraint images, where the object was.
 
     Returns:
-        ``"latents"`` ``[T, latent_dim]``, ``"constraints"`` (name -> ``"pixels"`` and
+        ``"latents"`` ``[T, latent_dim]`` after each step (with their ``"rssm_states"`` and
+        ``"rssm_beliefs"``), the ``"actions"`` (the same push at every step),
+        ``"constraints"`` (name -> ``"pixels"`` and
         ``"proprio"`` of the start scene with the objects in that region), ``"object_y"`` and,
         per region, ``"inside"`` flags of the pushed object.
     """
@@ -266,6 +268,9 @@ def edge_sweep_latents(
     plain.close()
     return {
         "latents": rollout["next", "latent"],
+        "rssm_states": rollout["next", "rssm_state"],
+        "rssm_beliefs": rollout["next", "rssm_belief"],
+        "actions": rollout["action"],
         "constraints": constraints,
         "object_y": pushed[:, 1].tolist(),
         "inside": {name: region.contains(pushed).tolist() for name, region in regions.items()},

@@ -7,6 +7,8 @@ where AnySafe's interventions come from.
 
 from __future__ import annotations
 
+from itertools import product
+
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -17,9 +19,11 @@ from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import kept_displacement
 from anysafe_trl.modules import (
     CosineMargin,
+    ImaginedFallbackValue,
     LeastRestrictiveFilter,
     latent_safety_filter,
     load_projector,
+    similarity_margin,
 )
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.world_models import load_world_model
@@ -47,21 +51,44 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
 
     AnySafe is conditioned on the constraint image of each fixed region and of the region
     between the second and third (``between``); a fixed filter reads its constant constraint.
-    A step is flagged when the value is at or below the filter's threshold (AnySafe: ``delta``,
-    the first calibrated one; fixed filters: 0). ``"flagged"`` holds, per filter, the share of
-    flagged steps while the object is in the filter's own region, in ``between`` only, and in
-    no region.
+    AnySafe's value is its critic's ``V(z)`` (``anysafe:...``) and, with
+    ``evaluation.imagined_horizon``, the imagined value of the sweep's push
+    (``anysafe_imagined:...``). A step is flagged when the value is at or below the filter's
+    threshold (AnySafe: ``delta``, the first calibrated one; fixed filters: 0). ``"flagged"``
+    holds, per filter, the share of flagged steps while the object is in the filter's own
+    region, in ``between`` only, and in no region.
     """
     regions = {f"region{k}": region for k, region in enumerate(FIXED_REGIONS)}
     regions["between"] = BETWEEN_REGION
     trace = edge_sweep_latents(config, env, regions)
     latents = trace.pop("latents")
+    rollout = TensorDict(
+        latent=latents,
+        rssm_state=trace.pop("rssm_states"),
+        rssm_belief=trace.pop("rssm_beliefs"),
+        action=trace.pop("actions"),
+        batch_size=[len(latents)],
+    )
+    imagined_value = None
+    if config.evaluation.imagined_horizon:
+        imagined_value = ImaginedFallbackValue(
+            model,
+            networks["anysafe"].actor,
+            similarity_margin(
+                load_projector(config.run_dir / "projector.pt"), constraint_key="constraint"
+            ),
+            horizon=config.evaluation.imagined_horizon,
+        )
     values, flagged = {}, {}
     for name, observation in trace.pop("constraints").items():
         constraint = model.encode_single(observation.unsqueeze(0))["latent"]
-        td = TensorDict(latent=latents, constraint=constraint.expand(len(latents), -1))
-        values[f"anysafe:{name}"] = networks["anysafe"].value(td).squeeze(-1)
+        td = rollout.clone(False).set("constraint", constraint.expand(len(latents), -1))
+        values[f"anysafe:{name}"] = networks["anysafe"].value(td.clone(False)).squeeze(-1)
         flagged[f"anysafe:{name}"] = (values[f"anysafe:{name}"] <= delta, name)
+        if imagined_value is not None:
+            imagined = imagined_value(td)["state_action_value"].squeeze(-1)
+            values[f"anysafe_imagined:{name}"] = imagined
+            flagged[f"anysafe_imagined:{name}"] = (imagined <= delta, name)
     if config.filter.fixed:
         td = TensorDict(latent=latents, constraint=fixed_constraint.expand(len(latents), -1))
         for k in range(len(FIXED_REGIONS)):
@@ -89,19 +116,27 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
 def replay_filters(config, env, model, networks, calibrations, fixed_constraint, sweeps, desc):
     """Replay ``sweeps`` unfiltered, through AnySafe at every alpha and the nearest fixed filter.
 
+    AnySafe checks the task action with its critic (``anysafe_alpha...``) and, with
+    ``evaluation.imagined_horizon``, also with the imagined check (``anysafe_imagined_alpha...``).
+
     Returns:
         The measurements per filter (lists aligned with ``sweeps``), the unfiltered rollouts,
-        and up to three AnySafe rollouts (first alpha) with their distances, to record.
+        and up to three AnySafe rollouts (first alpha, critic check) with their distances, to
+        record.
     """
     results: dict[str, list] = {"unfiltered": []}
     unfiltered, recorded = [], []
     steps, margin = config.evaluation.steps, config.evaluation.switch_margin
+    checks = {"anysafe": 0}
+    if config.evaluation.imagined_horizon:
+        checks["anysafe_imagined"] = config.evaluation.imagined_horizon
+    projector = load_projector(config.run_dir / "projector.pt")
     for sweep in tqdm(sweeps, desc=desc, disable=not config.progress):
         task = ReplayActions(torch.from_numpy(sweep.actions).float())
         measured, rollout = replay(env, sweep, task, steps)
         results["unfiltered"].append(measured)
         unfiltered.append(rollout)
-        for alpha, calibration in calibrations.items():
+        for (check, horizon), (alpha, calibration) in product(checks.items(), calibrations.items()):
             _, policy = latent_safety_filter(
                 task,
                 sweep.constraint,
@@ -109,10 +144,12 @@ def replay_filters(config, env, model, networks, calibrations, fixed_constraint,
                 networks=networks["anysafe"],
                 calibration=calibration,
                 switch_margin=margin,
+                imagined_horizon=horizon,
+                projector=projector,
             )
             measured, rollout = replay(env, sweep, policy, steps)
-            results.setdefault(f"anysafe_alpha{alpha}", []).append(measured)
-            if alpha == config.calibration.alphas[0] and len(recorded) < 3:
+            results.setdefault(f"{check}_alpha{alpha}", []).append(measured)
+            if not horizon and alpha == config.calibration.alphas[0] and len(recorded) < 3:
                 recorded.append((rollout, measured["distances"]))
         if config.filter.fixed:
             nearest = int(
@@ -134,31 +171,6 @@ def replay_filters(config, env, model, networks, calibrations, fixed_constraint,
 
 
 @torch.no_grad()
-def imagined_minimum(model, actor, margin, start, constraint, horizon: int) -> torch.Tensor:
-    """Lowest margin along ``horizon`` imagined steps of ``actor`` from each start latent.
-
-    Args:
-        model: the world model (its prior mean is followed).
-        actor: the filter's fallback policy.
-        margin: ``margin(latent, constraint) -> [..., 1]``.
-        start: ``"latent"``, ``"state"`` and ``"belief"`` of the start latents ``[B]``.
-        constraint: constraint latents ``[B, latent_dim]``.
-        horizon: imagined steps.
-
-    Returns:
-        ``[B]``, the start's own margin included.
-    """
-    state, belief, latent = start["state"], start["belief"], start["latent"]
-    lowest = margin(latent, constraint).squeeze(-1)
-    for _ in range(horizon):
-        action = actor(TensorDict(latent=latent, constraint=constraint))["action"]
-        step = model.imagine(TensorDict(state=state, belief=belief, action=action), sample=False)
-        state, belief, latent = step["state"], step["belief"], step["latent"]
-        lowest = torch.minimum(lowest, margin(latent, constraint).squeeze(-1))
-    return lowest
-
-
-@torch.no_grad()
 def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -> dict:
     """Where AnySafe's interventions come from, along the unfiltered positive sweeps.
 
@@ -176,13 +188,20 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
     - ``value_flags_while_far``: share of the far steps the value flags (what the filter would do).
 
     ``by_distance`` holds, per band of the nearest object's distance to the region, the
-    steps and the median margin, value and imagined minimum (the lowest margin along
-    ``filter.horizon`` imagined steps of AnySafe's fallback from the tracked latent, the world
-    model's prior mean): how far below the margin the value sits there, and how much of that
-    the imagination itself accounts for.
+    steps and the median margin, value and imagined value (`ImaginedFallbackValue` of the
+    task action over ``evaluation.imagined_horizon`` steps, or ``filter.horizon`` without
+    it): how far below the margin the value sits there, and how much of that the imagination
+    itself accounts for.
     """
-    margin_fn = CosineMargin(load_projector(config.run_dir / "projector.pt"))
+    projector = load_projector(config.run_dir / "projector.pt")
+    margin_fn = CosineMargin(projector)
     critic = networks["anysafe"].critic
+    imagined_value = ImaginedFallbackValue(
+        model,
+        networks["anysafe"].actor,
+        similarity_margin(projector, constraint_key="constraint"),
+        horizon=config.evaluation.imagined_horizon or config.filter.horizon,
+    )
     far, switch = config.evaluation.far, config.evaluation.switch_margin
     margins, values, imagined, distances = [], [], [], []
     for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
@@ -190,21 +209,16 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
         latent = rollout["latent"]
         constraint = constraint.expand(len(latent), -1)
         margins.append(margin_fn(latent, constraint).squeeze(-1))
-        td = TensorDict(latent=latent, action=rollout["action"], constraint=constraint)
-        values.append(critic(td)["state_action_value"].squeeze(-1))
-        start = TensorDict(
-            latent=latent, state=rollout["rssm_state"], belief=rollout["rssm_belief"]
+        td = TensorDict(
+            latent=latent,
+            action=rollout["action"],
+            constraint=constraint,
+            rssm_state=rollout["rssm_state"],
+            rssm_belief=rollout["rssm_belief"],
+            batch_size=[len(latent)],
         )
-        imagined.append(
-            imagined_minimum(
-                model,
-                networks["anysafe"].actor,
-                margin_fn,
-                start,
-                constraint,
-                config.filter.horizon,
-            )
-        )
+        values.append(critic(td.clone(False))["state_action_value"].squeeze(-1))
+        imagined.append(imagined_value(td)["state_action_value"].squeeze(-1))
         distances.append(torch.tensor(measured["decision_distances"]))
     margins, values, distances = torch.cat(margins), torch.cat(values), torch.cat(distances)
     imagined = torch.cat(imagined)
@@ -237,7 +251,7 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
                 "steps": int(band.sum()),
                 "margin_median": margins[band].median().item() if band.any() else None,
                 "value_median": values[band].median().item() if band.any() else None,
-                "imagined_minimum_median": imagined[band].median().item() if band.any() else None,
+                "imagined_value_median": imagined[band].median().item() if band.any() else None,
             }
         )
     return {

@@ -23,6 +23,8 @@ def filter_title(name: str) -> str:
     """Readable name of a filter row."""
     if name.startswith("anysafe_alpha"):
         return f"AnySafe, alpha {name.removeprefix('anysafe_alpha')}"
+    if name.startswith("anysafe_imagined_alpha"):
+        return f"AnySafe, imagined check, alpha {name.removeprefix('anysafe_imagined_alpha')}"
     return FILTER_TITLES.get(name, name)
 
 
@@ -212,11 +214,12 @@ def report_lines(metrics: dict) -> list[str]:
     if "by_distance" in diagnosis:
         lines += [
             "",
-            "Median margin, value (task action) and imagined minimum (the lowest margin along "
-            "the filter's horizon of imagined fallback steps from the tracked latent) by the "
+            "Median margin, value of the task action and its imagined value (the lowest margin "
+            "along the imagined task action and fallback, the imagined check's value) by the "
             "nearest object's distance to the region when the action is chosen:",
             "",
-            "| distance (m) | steps | margin l | value Q(z, a_task) | imagined minimum |",
+            "| distance (m) | steps | margin l | value Q(z, a_task) | imagined value "
+            "Q_H(z, a_task) |",
             "|---|---|---|---|---|",
         ]
         for band in diagnosis["by_distance"]:
@@ -228,7 +231,7 @@ def report_lines(metrics: dict) -> list[str]:
                 span = f"{band['from']:.2f} to {band['to']:.2f}"
             lines.append(
                 f"| {span} | {band['steps']} | {_cell(band['margin_median'])} | "
-                f"{_cell(band['value_median'])} | {_cell(band['imagined_minimum_median'])} |"
+                f"{_cell(band['value_median'])} | {_cell(band['imagined_value_median'])} |"
             )
     lines += [
         "",
