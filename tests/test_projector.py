@@ -15,6 +15,7 @@ from anysafe_trl.modules import (
     load_projector,
     object_occupancy_similarity,
     pair_correlation,
+    position_kernel_similarity,
     similarity_margin,
     train_projector,
 )
@@ -276,3 +277,23 @@ def test_the_failure_classifier_checkpoints_and_reloads(tmp_path):
         )  # fmt: skip
     with pytest.raises(KeyError, match="failure"):
         train_failure_classifier(rows.exclude("failure"))
+
+
+def test_position_kernel_is_positive_definite_where_the_papers_linear_label_is_not():
+    generator = torch.Generator().manual_seed(0)
+    cars = torch.cat([2 * torch.rand(60, 2, generator=generator) - 1, torch.randn(60, 1)], -1)
+    kernel = position_kernel_similarity(
+        cars.unsqueeze(1), cars.unsqueeze(0), bandwidth=0.35, dims=2
+    )
+    assert torch.allclose(kernel.diagonal(), torch.ones(60)) and kernel.min() > 0
+    assert torch.linalg.eigvalsh(kernel.double()).min() > -1e-6
+    linear = dubins_position_similarity(cars.unsqueeze(1), cars.unsqueeze(0))
+    assert torch.linalg.eigvalsh(linear.double()).min() < -1e-3
+    # Headings are not positions: only the first two entries count.
+    turned = cars.clone()
+    turned[:, 2] += 1.0
+    assert torch.equal(
+        position_kernel_similarity(cars, turned, bandwidth=0.35, dims=2), torch.ones(60)
+    )
+    with pytest.raises(ValueError, match="bandwidth must be > 0"):
+        position_kernel_similarity(cars, cars, bandwidth=0.0)

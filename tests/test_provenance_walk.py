@@ -40,6 +40,7 @@ DUBINS_READS = {
     "ground_truth.grid": {"ground_truth"},
     "world_model": {"world_model"},
     "projector": {"projector"},
+    "label_bandwidth": {"projector"},
     "calibration": {"calibrate"},
     "calibration.eps_values": {"ground_truth", "calibrate", "evaluate"},
     "filter": {"filter"},

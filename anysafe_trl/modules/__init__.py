@@ -18,6 +18,7 @@ from anysafe_trl.modules.projector import (
     OccupancyFeatures,
     nearest_object_distance,
     object_occupancy_similarity,
+    position_kernel_similarity,
     similarity_margin,
 )
 from anysafe_trl.modules.projector_training import (
@@ -42,6 +43,7 @@ __all__ = [
     "ProjectorTrainingConfig",
     "nearest_object_distance",
     "object_occupancy_similarity",
+    "position_kernel_similarity",
     "kmeans_prototypes",
     "labelled_latents",
     "latent_safety_filter",

@@ -15,6 +15,7 @@ __all__ = [
     "OccupancyFeatures",
     "nearest_object_distance",
     "object_occupancy_similarity",
+    "position_kernel_similarity",
     "similarity_margin",
 ]
 
@@ -135,6 +136,37 @@ def similarity_margin(
 def _pairwise_kernel(first: torch.Tensor, second: torch.Tensor, bandwidth: float) -> torch.Tensor:
     squared = (first.unsqueeze(-2) - second.unsqueeze(-3)).pow(2).sum(-1)
     return torch.exp(-squared / (4 * bandwidth**2)).sum((-1, -2))
+
+
+def position_kernel_similarity(
+    state: torch.Tensor, other: torch.Tensor, *, bandwidth: float, dims: int | None = None
+) -> torch.Tensor:
+    """Gaussian kernel of two positions, ``exp(-|x - x'|^2 / (2 bandwidth^2))``, in ``(0, 1]``.
+
+    A normalised positive-definite kernel, so cosines of projected latents can fit it (a label
+    linear in the distance, such as ``1 - d / sqrt(2)``, is not one). Its slope in the distance is
+    steepest at ``d = sqrt(2) bandwidth``: choose the bandwidth so that the failure radius
+    falls there, and the label tells a state just inside the radius from one just outside best.
+
+    Args:
+        state: states whose first ``dims`` entries are the position ``[..., D]``.
+        other: states broadcast against ``state``.
+        bandwidth: the kernel's width, in the positions' units.
+        dims: how many leading entries are the position (``None``: all of them).
+
+    Returns:
+        Similarities of the broadcast batch shape.
+
+    Examples:
+        >>> import torch
+        >>> car, other = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([0.3, 0.4, -2.0])
+        >>> round(position_kernel_similarity(car, other, bandwidth=0.5, dims=2).item(), 4)
+        0.6065
+    """
+    if not bandwidth > 0:
+        raise ValueError(f"position_kernel_similarity: bandwidth must be > 0, got {bandwidth}.")
+    squared = ((state[..., :dims] - other[..., :dims]) ** 2).sum(-1)
+    return torch.exp(-squared / (2 * bandwidth**2))
 
 
 def object_occupancy_similarity(

@@ -213,6 +213,9 @@ class DubinsRecipeConfig(RunOptions):
         ground_truth: the ground-truth stage.
         world_model: the world-model stage.
         projector: the failure projector's training.
+        label_bandwidth: ``None``: the projector's label is the paper's ``1 - d / sqrt(2)`` of
+            the two cars' distance ``d``; a width: the Gaussian kernel of ``d`` with that width
+            (`position_kernel_similarity`).
         calibration: the calibration stage (its ``eps`` is the ground truth's).
         filter: the safety filters' training.
         evaluation: the evaluation protocol.
@@ -225,6 +228,7 @@ class DubinsRecipeConfig(RunOptions):
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     world_model: WorldModelStageConfig = WorldModelStageConfig()
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=6000)
+    label_bandwidth: float | None = None
     calibration: CalibrationConfig = CalibrationConfig()
     filter: FilterStageConfig = FilterStageConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
@@ -232,6 +236,8 @@ class DubinsRecipeConfig(RunOptions):
 
     def __post_init__(self) -> None:
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
+        if self.label_bandwidth is not None and not self.label_bandwidth > 0:
+            raise ValueError(f"label_bandwidth must be None or > 0, got {self.label_bandwidth!r}.")
         if self.ground_truth.eps not in self.calibration.eps_values:
             raise ValueError(
                 f"calibration.eps_values {self.calibration.eps_values} must include the ground "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import shutil
 from dataclasses import asdict
 from pathlib import Path
@@ -14,6 +15,7 @@ from torchrl.envs import EnvBase
 
 from anysafe_trl.calibration import similar_pair_scores
 from anysafe_trl.data import OfflineDataset
+from anysafe_trl.modules import position_kernel_similarity
 from anysafe_trl.tasks.dubins import (
     DubinsAvoidSet,
     collect_dubins_dataset,
@@ -89,7 +91,7 @@ class DubinsTask:
         """
         return {
             "ground_truth": ground_truth_settings(config),
-            "projector": asdict(config.projector),
+            "projector": {**asdict(config.projector), "label_bandwidth": config.label_bandwidth},
             "calibrate": {
                 **asdict(config.calibration),
                 "constraint_box": config.filter.constraint_half_width,
@@ -109,12 +111,23 @@ class DubinsTask:
         }
 
     def projector_job(self, config: DubinsRecipeConfig, model: RSSMWorldModel) -> ProjectorJob:
-        """Train-split latents labelled by the true position (Dubins' position similarity)."""
+        """Train-split latents labelled by the true positions' similarity.
+
+        The paper's ``1 - d / sqrt(2)`` (`dubins_position_similarity`), or with
+        ``label_bandwidth`` the Gaussian kernel of the distance
+        (`position_kernel_similarity`).
+        """
         return ProjectorJob(
             rows=labelled_split(self, config, "train", label_key="state", model=model),
             test_rows=labelled_split(self, config, "test", label_key="state", model=model),
             training=config.projector,
-            similarity=dubins_position_similarity,
+            similarity=(
+                dubins_position_similarity
+                if config.label_bandwidth is None
+                else functools.partial(
+                    position_kernel_similarity, bandwidth=config.label_bandwidth, dims=2
+                )
+            ),
             label_key="state",
         )
 

@@ -37,7 +37,13 @@ def distances_figure(metrics: dict, path: Path) -> None:
         values = np.array(metrics["filters"][name]["min_distances"])
         axis.scatter(values, row + rng.uniform(-0.15, 0.15, len(values)), s=12, alpha=0.7)
         success = metrics["filters"][name]["success_rate"]
-        axis.annotate(f"success {success:.2f}", (axis.get_xlim()[1], row), fontsize=8)
+        axis.annotate(
+            f"success {success:.2f}",
+            (1.02, row),
+            xycoords=("axes fraction", "data"),
+            fontsize=8,
+            annotation_clip=False,
+        )
     axis.set_yticks(range(len(names)), [filter_title(n) for n in names], fontsize=8)
     axis.set_xlabel("closest approach of any object to the constraint region (m)")
     axis.axvline(0.0, color="k", lw=0.8)
@@ -49,7 +55,7 @@ def distances_figure(metrics: dict, path: Path) -> None:
 
 def between_regions_figure(trace: dict, path: Path) -> None:
     """Safety values along the edge sweep, with the steps the object spends in each region."""
-    figure, axis = plt.subplots(figsize=(7, 3.5))
+    figure, axis = plt.subplots(figsize=(9, 3.5))
     steps = np.arange(len(trace["object_y"]))
     for name, inside in trace["inside"].items():
         inside = np.array(inside)
@@ -70,7 +76,7 @@ def between_regions_figure(trace: dict, path: Path) -> None:
     axis.axhline(0.0, color="gray", lw=0.8, ls=":", label="fixed filters' 0")
     axis.set_xlabel("step of the edge sweep")
     axis.set_ylabel("safety value V")
-    axis.legend(fontsize=6, ncol=2)
+    axis.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

@@ -12,9 +12,7 @@ from tensordict import TensorDict
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.evaluation import SafetyConfusion
-from anysafe_trl.modules import (
-    ProjectorTrainingConfig,
-)
+from anysafe_trl.modules import ProjectorTrainingConfig, position_kernel_similarity
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
 from anysafe_trl.tasks.point_mass import collect_point_mass_dataset, render_point_mass
 from anysafe_trl.transforms import ConstraintRelabel
@@ -128,7 +126,7 @@ class PointMassTask:
         rows, test = (
             labelled_split(self, config, split, label_key="state") for split in ("train", "test")
         )
-        similarity = functools.partial(_similarity, bandwidth=config.label_bandwidth)
+        similarity = functools.partial(position_kernel_similarity, bandwidth=config.label_bandwidth)
         return ProjectorJob(rows, test, config.projector, similarity, label_key="state")
 
     def calibration_files(self, config):
@@ -203,10 +201,6 @@ class PointMassTask:
                 f"{row['balanced_accuracy']:.3f} |"
             )
         return lines
-
-
-def _similarity(a: torch.Tensor, b: torch.Tensor, bandwidth: float) -> torch.Tensor:
-    return torch.exp(-((a - b) ** 2).sum(-1) / (2 * bandwidth**2))
 
 
 RECIPE = Recipe(PointMassTask())
