@@ -10,7 +10,7 @@ from torchrl.envs import TransformedEnv
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
-from anysafe_trl.modules import latent_safety_filter
+from anysafe_trl.modules import ImaginedFallbackValue, latent_safety_filter
 from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
@@ -278,12 +278,15 @@ def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run
     from pathlib import Path
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
-    [snippet] = [
-        block
+    critic_check, imagined_check = [
+        block.replace("runs/dubins-quick", str(finished_smoke_run))
         for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
         if "latent_safety_filter(" in block
     ]
     namespace = {}
-    exec(snippet.replace("runs/dubins-quick", str(finished_smoke_run)), namespace)
+    exec(critic_check, namespace)
     rollout = namespace["rollout"]
     assert rollout["filtered"].dtype == torch.bool and rollout.batch_size[0] == 4
+    exec(imagined_check, namespace)  # continues the first snippet
+    assert isinstance(namespace["shield"].critic, ImaginedFallbackValue)
+    assert namespace["rollout"]["filtered"].dtype == torch.bool
