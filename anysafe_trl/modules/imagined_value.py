@@ -102,8 +102,8 @@ class ImaginedFallbackValue(TensorDictModuleBase):
         missing = [key for key in self.in_keys if tensordict.get(key, None) is None]
         if missing:
             raise KeyError(
-                f"ImaginedFallbackValue: the input lacks {missing}; append a LatentTracker "
-                "to the env for the RSSM state."
+                f"ImaginedFallbackValue: the input lacks {missing} (a LatentTracker on the "
+                "env writes the RSSM state)."
             )
         imagined = tensordict.select(*self.in_keys).clone(False)
         state, belief = tensordict.get(self.state_key), tensordict.get(self.belief_key)

@@ -46,7 +46,7 @@ from recipes.franka_sweep.filters import (
 from recipes.franka_sweep.report import record_replays
 
 
-def between_region_values(config, env, model, networks, fixed_constraint, delta) -> dict:
+def between_region_values(config, env, model, networks, projector, fixed_constraint, delta) -> dict:
     """Safety values along the edge sweep: AnySafe per region image, and each fixed filter.
 
     AnySafe is conditioned on the constraint image of each fixed region and of the region
@@ -74,9 +74,7 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
         imagined_value = ImaginedFallbackValue(
             model,
             networks["anysafe"].actor,
-            similarity_margin(
-                load_projector(config.run_dir / "projector.pt"), constraint_key="constraint"
-            ),
+            similarity_margin(projector, constraint_key="constraint"),
             horizon=config.evaluation.imagined_horizon,
         )
     values, flagged = {}, {}
@@ -113,7 +111,9 @@ def between_region_values(config, env, model, networks, fixed_constraint, delta)
     return trace
 
 
-def replay_filters(config, env, model, networks, calibrations, fixed_constraint, sweeps, desc):
+def replay_filters(
+    config, env, model, networks, projector, calibrations, fixed_constraint, sweeps, desc
+):
     """Replay ``sweeps`` unfiltered, through AnySafe at every alpha and the nearest fixed filter.
 
     AnySafe checks the task action with its critic (``anysafe_alpha...``) and, with
@@ -130,7 +130,6 @@ def replay_filters(config, env, model, networks, calibrations, fixed_constraint,
     checks = {"anysafe": 0}
     if config.evaluation.imagined_horizon:
         checks["anysafe_imagined"] = config.evaluation.imagined_horizon
-    projector = load_projector(config.run_dir / "projector.pt")
     for sweep in tqdm(sweeps, desc=desc, disable=not config.progress):
         task = ReplayActions(torch.from_numpy(sweep.actions).float())
         measured, rollout = replay(env, sweep, task, steps)
@@ -171,7 +170,7 @@ def replay_filters(config, env, model, networks, calibrations, fixed_constraint,
 
 
 @torch.no_grad()
-def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -> dict:
+def diagnose(config, model, networks, projector, calibrations, sweeps, replays, rollouts) -> dict:
     """Where AnySafe's interventions come from, along the unfiltered positive sweeps.
 
     For every step of every unfiltered sweep, with the sweep's constraint image: the margin
@@ -193,7 +192,6 @@ def diagnose(config, model, networks, calibrations, sweeps, replays, rollouts) -
     it): how far below the margin the value sits there, and how much of that the imagination
     itself accounts for.
     """
-    projector = load_projector(config.run_dir / "projector.pt")
     margin_fn = CosineMargin(projector)
     critic = networks["anysafe"].critic
     imagined_value = ImaginedFallbackValue(
@@ -285,14 +283,17 @@ def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
     dataset = OfflineDataset.load(config.run_dir / "dataset")
     first = constraint_rows(config, dataset)[:1]
     fixed_constraint = encode_rows(model, dataset["train"][first])["latent"][0]
-    parts = (config, env, model, networks, calibrations, fixed_constraint)
+    projector = load_projector(config.run_dir / "projector.pt")
+    parts = (config, env, model, networks, projector, calibrations, fixed_constraint)
     results, unfiltered, recorded = replay_filters(*parts, sweeps, "replayed sweeps")
     negative_results, _, _ = replay_filters(*parts, negatives, "negative sweeps")
     diagnosis = diagnose(
-        config, model, networks, calibrations, sweeps, results["unfiltered"], unfiltered
+        config, model, networks, projector, calibrations, sweeps, results["unfiltered"], unfiltered
     )
     first_delta = calibrations[config.calibration.alphas[0]].delta
-    edge = between_region_values(config, env, model, networks, fixed_constraint, first_delta)
+    edge = between_region_values(
+        config, env, model, networks, projector, fixed_constraint, first_delta
+    )
     env.close()
     record_replays(recorded, config.run_dir / "rollouts.rrd")
     far = config.evaluation.far
