@@ -17,8 +17,8 @@ def smoke_metrics_match():
 
     The files in ``tests/data`` hold what the smoke presets measured when they were written
     (timings and the run folder aside), so a refactor that changes a number fails. A change
-    meant to change the numbers rewrites them from ``python -m recipes.RECIPE smoke``'s
-    ``metrics.json``, without ``seconds`` and ``run_dir``.
+    meant to change the numbers rewrites them from ``python -m recipes.RECIPE smoke --threads
+    2``'s ``metrics.json``, without ``seconds`` and ``run_dir``.
     """
 
     def match(metrics: dict, recipe: str) -> bool:

@@ -21,6 +21,7 @@ nav:
       - World models and imagination: world_models.md
       - Safety filters: filters.md
       - Use the components in your own TorchRL script: guide_own_env.md
+      - Running at scale: scale.md
   - Benchmarks:
       - Dubins car: dubins.md
       - Franka sweep: franka_sweep.md
@@ -33,7 +34,7 @@ nav:
       - anysafe_trl.modules: api/modules.md
       - anysafe_trl.transforms: api/transforms.md
       - anysafe_trl.objectives: api/objectives.md
-      - Checkpoints and recordings: api/utilities.md
+      - Checkpoints, recordings and threads: api/utilities.md
       - anysafe_trl.tasks.dubins: api/tasks_dubins.md
       - anysafe_trl.tasks.franka_sweep: api/tasks_franka_sweep.md
       - anysafe_trl.tasks.point_mass: api/tasks_point_mass.md

@@ -14,7 +14,14 @@ images and constraints (the recipe's own), it prints
   heading and the bearing to the constraint;
 - for the hard starts (every start heads at its constraint), the true value at the start of
   the rollouts the filter lost against those it kept: how close to the edge of the safe set
-  the lost ones began.
+  the lost ones began;
+- on truly safe grid states near the edge (true value below 0.35 m) heading within 45 deg of
+  the constraint, the share called safe by three readings of the same margin: the critic, the
+  lowest margin along the world model's imagination of the fallback (`ImaginedFallbackValue`),
+  and the lowest margin along the fallback's real path in the env (latents tracked from the
+  real images); then the gap between the imagined and the real margins, step by step, when
+  the imagination replays the real path's actions. A critic that matches the imagination and
+  not the real path learned what it was shown: the imagination is what is pessimistic.
 """
 
 from __future__ import annotations
@@ -25,17 +32,27 @@ import math
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import SafetyConfusion
+from anysafe_trl.modules import ImaginedFallbackValue
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.tasks.dubins import EulerAvoidSet
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins.config import PRESETS
-from recipes.dubins.evaluate import closed_loop, evaluation_context, rollout_assignment
+from recipes.dubins.evaluate import (
+    closed_loop,
+    evaluation_context,
+    rollout_assignment,
+    rollout_env,
+)
 from recipes.dubins.filters import VARIANTS, build_variant, filter_parts
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
+EDGE_STATES_PER_CONSTRAINT = 60
+PATH_STEPS = 30
 
 
 def effective_radius(inside: torch.Tensor, distance: torch.Tensor, floor: float) -> float:
@@ -128,6 +145,77 @@ def main() -> None:
             f"hard starts {name}: {int(chosen.sum())}, true value at the start (min, median, "
             f"max): {', '.join(f'{q:.3f}' for q in quantiles)} m"
         )
+
+    print_imagination_drift(config, parts, networks, context, eps)
+
+
+def edge_states(context, truth, per_constraint: int) -> dict[str, torch.Tensor]:
+    """Truly safe grid states within 0.35 m of the edge, heading within 45 deg of the disk."""
+    generator = torch.Generator().manual_seed(0)
+    grid, picked = context.grid_states, {"states": [], "centres": [], "constraints": []}
+    for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
+        bearing = torch.atan2(centre[1] - grid[:, 1], centre[0] - grid[:, 0])
+        offset = torch.remainder(grid[:, 2] - bearing + math.pi, 2 * math.pi) - math.pi
+        value = truth.value(grid, centre)
+        near = ((value > 0) & (value < 0.35) & (offset.abs() < math.pi / 4)).nonzero()[:, 0]
+        near = near[torch.randperm(len(near), generator=generator)[:per_constraint]]
+        picked["states"].append(grid[near])
+        picked["centres"].append(centre.expand(len(near), 2))
+        picked["constraints"].append(constraint.expand(len(near), -1))
+    return {key: torch.cat(value) for key, value in picked.items()}
+
+
+def print_imagination_drift(config, parts, networks, context, eps) -> None:
+    """Critic, imagination and real path on the edge states; the imagined margins' drift."""
+    delta = context.thresholds[eps]
+    edge = edge_states(context, context.truths[eps], EDGE_STATES_PER_CONSTRAINT)
+    count = len(edge["states"])
+    condition = parts.condition(edge["constraints"])
+    margin = TensorDictModule(parts.margin, ["latent", "constraint_latent"], ["margin"])
+    env = rollout_env(config, VARIANTS["anysafe"], parts, context, count)
+    start = env.reset(TensorDict(state=edge["states"], batch_size=[count]), set_state=True)
+    start.update({"constraint": condition, "constraint_latent": edge["constraints"]})
+    start = networks.actor(start)
+    critic = networks.critic(start.clone())["state_action_value"]
+    imagined = ImaginedFallbackValue(
+        context.world_model, networks.actor, margin, horizon=PATH_STEPS
+    )
+    imagined_value = imagined(start.clone())["state_action_value"]
+
+    def fallback(td):
+        return networks.actor(td.set("constraint", condition))
+
+    path = env.rollout(
+        PATH_STEPS, fallback, tensordict=start, auto_reset=False, break_when_any_done=False
+    )
+    done = path["next", "done"].squeeze(-1)
+    in_episode = (done.cumsum(-1) - done.int()) == 0
+    constraints = edge["constraints"][:, None].expand(-1, PATH_STEPS, -1)
+    real = parts.margin(path["latent"], constraints).squeeze(-1)
+    replayed = [start["latent"]]
+    state, belief = start["rssm_state"], start["rssm_belief"]
+    for step in range(PATH_STEPS - 1):
+        prior = context.world_model.imagine(
+            TensorDict(
+                state=state, belief=belief, action=path["action"][:, step], batch_size=[count]
+            ),
+            sample=False,
+        )
+        state, belief = prior["state"], prior["belief"]
+        replayed.append(prior["latent"])
+    replayed = parts.margin(torch.stack(replayed, 1), constraints).squeeze(-1)
+    real_lowest = real.masked_fill(~in_episode, math.inf).amin(-1)
+    print(
+        f"{count} truly safe states within 0.35 m of the edge, heading within 45 deg of the disk; "
+        f"called safe by the critic {(critic > delta).float().mean():.3f}, by the fallback's "
+        f"imagination over {PATH_STEPS} steps {(imagined_value > delta).float().mean():.3f}, by "
+        f"the margins along its real path {(real_lowest > delta).float().mean():.3f}"
+    )
+    gaps = ", ".join(
+        f"{step}: {(replayed - real)[in_episode[:, step], step].mean():+.3f}"
+        for step in (1, 4, 8, 12, 16, 24)
+    )
+    print(f"imagined minus real margin on the real path's actions, by step: {gaps}")
 
 
 if __name__ == "__main__":

@@ -80,7 +80,7 @@ POINT_MASS_READS = {
     "projector": {"projector"},
     "filter": {"filter"},
 }
-RUN_OPTIONS = {"run_dir", "stages", "redo", "device", "progress"}
+RUN_OPTIONS = {"run_dir", "stages", "redo", "device", "threads", "progress"}
 # Model sizes a recipe sets from its env (its docstring says so): changing one does nothing.
 DUBINS_DERIVED = {"world_model.model.image_size"}
 POINT_MASS_DERIVED = {

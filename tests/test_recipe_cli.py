@@ -15,6 +15,7 @@ from recipes.common.runs import RunFolderBusy, run_folder_lock, run_in_processes
 class _Config:
     run_dir: Path
     stages: tuple[str, ...] = ("only",)
+    threads: int | None = None
 
 
 def _presets(run_dir: Path) -> dict:
@@ -46,6 +47,21 @@ def test_stages_run_under_the_lock_and_a_busy_folder_ends_with_one_line(tmp_path
         with pytest.raises(SystemExit) as exit_info:
             run_recipe(_presets(tmp_path), lambda c: run_stages({"only": stage}, c), "d", [])
     assert "in use by process" in str(exit_info.value.code)
+
+
+def test_stages_run_on_the_configured_threads_and_the_previous_count_comes_back(tmp_path):
+    before = torch.get_num_threads()
+    seen = []
+    try:
+        torch.set_num_threads(3)
+        run_stages(
+            {"only": lambda config: seen.append(torch.get_num_threads())},
+            _Config(tmp_path, threads=1),
+        )
+        assert seen == [1]
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])

@@ -18,6 +18,9 @@ from recipes.dubins.__main__ import main
 
 
 def smoke(tmp_path, **changes):
+    # Two torch threads, as the recorded smoke metrics were measured with: the count changes
+    # the last bits, and the default would depend on how busy the machine is.
+    changes = {"threads": 2, **changes}
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 
@@ -68,11 +71,14 @@ def test_command_line_runs_the_smoke_preset(tmp_path, smoke_metrics_match):
             "--run-dir",
             str(tmp_path),
             "--no-progress",
+            "--threads",
+            "2",  # as the recorded smoke metrics were measured
         ],
         capture_output=True,
         text=True,
         check=True,
     )
+    assert "[run] torch uses 2 thread(s)" in result.stdout
     assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
     assert "[world_model]" in result.stdout
     assert load_world_model(tmp_path / "world_model.pt").config.image_size == 64

@@ -19,6 +19,9 @@ from recipes.franka_sweep.task import latent_rows
 
 
 def smoke(tmp_path, **changes):
+    # Two torch threads, as the recorded smoke metrics were measured with: the count changes
+    # the last bits, and the default would depend on how busy the machine is.
+    changes = {"threads": 2, **changes}
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 

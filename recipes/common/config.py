@@ -20,6 +20,10 @@ class RunOptions:
         redo: recompute the selected stages even when their artefacts are current.
         device: device for training (``"cpu"``, ``"cuda"``); ``None`` picks CUDA when
             available.
+        threads: torch's intra-op threads; ``None`` measures, when the run starts, the usable
+            cores that other processes leave free
+            ([`choose_threads`][anysafe_trl.threads.choose_threads]). The thread count changes
+            the last bits of every number, so pin it to rerun a result bit for bit.
         progress: show progress bars.
 
     Examples:
@@ -30,6 +34,7 @@ class RunOptions:
     run_dir: Path = Path("runs/recipe")
     redo: bool = False
     device: str | None = None
+    threads: int | None = None
     progress: bool = True
 
 

@@ -21,8 +21,12 @@ from anysafe_trl._io import remove_staging
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.threads import usable_cores, use_threads
 from anysafe_trl.world_models import RSSMWorldModel
 from recipes.common.provenance import check_unchanged, has_changed, is_current, record_resumable
+
+# Seconds over which a run measures the cores other processes keep busy.
+THREAD_CHECK_SECONDS = 0.25
 
 # Reach-avoid training of the smoke presets: every code path, in seconds.
 SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(
@@ -115,7 +119,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     """Run the stages named in ``config.stages``, in the order of ``stages``, holding the lock.
 
     What interrupted writes left in the run folder (staging files and folders) is removed
-    first.
+    first. torch runs on ``config.threads`` threads, or as many as `choose_threads` finds
+    free, and gets its previous count back after.
 
     Args:
         stages: every stage of a recipe, in pipeline order.
@@ -131,10 +136,16 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     unknown = set(config.stages) - set(stages)
     if unknown:
         raise ValueError(f"Unknown stages {sorted(unknown)}; the stages are {list(stages)}.")
+    previous = torch.get_num_threads()
     with run_folder_lock(Path(config.run_dir)):
         for leftover in remove_staging(config.run_dir):
             print(f"[run] removed {leftover}, left by an interrupted write")
-        return {name: stage(config) for name, stage in stages.items() if name in config.stages}
+        threads = use_threads(config.threads, interval=THREAD_CHECK_SECONDS)
+        print(f"[run] torch uses {threads} thread(s) of {usable_cores()} usable core(s)")
+        try:
+            return {name: stage(config) for name, stage in stages.items() if name in config.stages}
+        finally:
+            torch.set_num_threads(previous)
 
 
 def collect_dataset(

@@ -1,0 +1,180 @@
+"""What a robot pays per control step for the latent safety filter: one image in, one action out.
+
+Run from the repository root: ``python -m benchmarks.filter_latency [--threads 1]``. For the
+Dubins car (64 and 128 px) and the Franka sweep (64, 128 and 224 px) it builds the ``quick``
+preset's world model at that image size and the safety networks the recipes train (random
+weights: the cost does not depend on them), and times one control step at batch 1:
+
+- the tracker: the posterior update from the new image and the previous action, the
+  `RSSMWorldModel.observe` call that `LatentTracker` makes on every env step;
+- the filter: `LeastRestrictiveFilter` around a task policy that returns a constant action; it
+  runs the critic on the task action and the fallback actor on every step, whichever action
+  it executes.
+
+Each is timed eager and under ``torch.compile``; the table gives the median and the 99th
+percentile of the whole step in milliseconds and the tracker's share of the median. By
+default torch runs on one thread, as one core of a robot's computer would give it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from anysafe_trl.modules import (
+    LeastRestrictiveFilter,
+    make_constraint_actor,
+    make_constraint_critic,
+)
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+from recipes.dubins import PRESETS as DUBINS_PRESETS
+from recipes.franka_sweep import PRESETS as FRANKA_PRESETS
+
+# The RSSM encodes 32, 64 or 128 px images: a larger camera image is resized to this first.
+LARGEST_ENCODED = 128
+# (world-model sizes from the quick preset, proprioception size, action size, camera sizes)
+TASKS = {
+    "dubins": (DUBINS_PRESETS["quick"][1].world_model.model, 2, 1, (64, 128)),
+    "franka_sweep": (FRANKA_PRESETS["quick"][1].world_model.model, 3, 3, (64, 128, 224)),
+}
+
+
+def control_step(model: RSSMWorldModel, shield: LeastRestrictiveFilter) -> Callable:
+    """One tracked-and-filtered step: ``(state, window) -> (state, action, tracker seconds)``.
+
+    Camera images above 128 px are first resized to 128 px (antialiased bilinear), which the
+    tracker's time includes.
+    """
+
+    def resize(pixels: torch.Tensor) -> torch.Tensor:
+        size = (LARGEST_ENCODED, LARGEST_ENCODED)
+        smaller = F.interpolate(pixels.float(), size, mode="bilinear", antialias=True)
+        return smaller.round().clamp(0, 255).to(torch.uint8)
+
+    def step(previous: TensorDict, window: TensorDict) -> tuple[TensorDict, torch.Tensor, float]:
+        start = time.perf_counter()
+        pixels = window["pixels"]
+        if pixels.shape[-1] > LARGEST_ENCODED:
+            window["pixels"] = resize(pixels.flatten(0, 1)).unflatten(0, pixels.shape[:2])
+        latents = model.observe(window, previous, sample=False).squeeze(-1)
+        tracked = time.perf_counter()
+        td = TensorDict(latent=latents["latent"], batch_size=[1])
+        action = shield(td)["action"]
+        state = TensorDict(state=latents["state"], belief=latents["belief"], batch_size=[1])
+        return state, action, tracked - start
+
+    return step
+
+
+@torch.no_grad()
+def time_steps(
+    model: RSSMWorldModel,
+    shield: LeastRestrictiveFilter,
+    image_size: int,
+    proprio_dim: int,
+    steps: int,
+    warmup: int,
+) -> tuple[list[float], list[float]]:
+    """Wall time of ``steps`` control steps and the tracker's part of each, in seconds."""
+    step = control_step(model, shield)
+    generator = torch.Generator().manual_seed(0)
+    images = torch.randint(
+        0, 256, (16, 1, 1, 3, image_size, image_size), dtype=torch.uint8, generator=generator
+    )
+    state = model.initial_state(torch.Size([1]))
+    action = torch.zeros(1, model.config.action_dim)
+    totals, tracker = [], []
+    for index in range(warmup + steps):
+        window = TensorDict(
+            pixels=images[index % len(images)],
+            prev_action=action[:, None],
+            batch_size=[1, 1],
+        )
+        if proprio_dim:
+            window["proprio"] = torch.zeros(1, 1, proprio_dim)
+        start = time.perf_counter()
+        state, action, tracked = step(state, window)
+        if index >= warmup:
+            totals.append(time.perf_counter() - start)
+            tracker.append(tracked)
+    return totals, tracker
+
+
+def build(config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int):
+    """The world model and the filter, sized as the recipes train them."""
+    encoded = min(image_size, LARGEST_ENCODED)
+    model = RSSMWorldModel(
+        dataclasses.replace(
+            config, image_size=encoded, proprio_dim=proprio_dim, action_dim=action_dim
+        )
+    ).eval()
+    latent_dim = model.config.stoch_dim + model.config.deter_dim
+    sizes = ReachAvoidTrainingConfig()
+    networks = {"hidden": sizes.hidden, "constraint_embed": sizes.constraint_embed}
+    actor = make_constraint_actor(latent_dim, latent_dim, action_dim, **networks).eval()
+    critic = make_constraint_critic(latent_dim, latent_dim, action_dim, **networks).eval()
+    task = TensorDictModule(
+        lambda latent: torch.zeros(*latent.shape[:-1], action_dim), ["latent"], ["action"]
+    )
+    shield = LeastRestrictiveFilter(
+        task, actor, critic, threshold=0.0, constraint=torch.zeros(latent_dim)
+    )
+    return model, shield
+
+
+def compiled(model: RSSMWorldModel, shield: LeastRestrictiveFilter):
+    """The same parts with the world model's observe step and the networks compiled."""
+    model.observe = torch.compile(model.observe)
+    shield.actor.module = torch.compile(shield.actor.module)
+    shield.critic.module = torch.compile(shield.critic.module)
+    return model, shield
+
+
+def percentile(values: list[float], share: float) -> float:
+    """The ``share`` quantile of ``values`` (nearest rank)."""
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(share * len(ordered)))]
+
+
+def main() -> None:
+    """Print median and p99 latency per task, image size and mode."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--warmup", type=int, default=30)
+    parser.add_argument("--no-compile", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), batch 1")
+    print("| task | image | mode | median ms | p99 ms | tracker share of median |")
+    print("|---|---|---|---|---|---|")
+    modes = ("eager",) if args.no_compile else ("eager", "compile")
+    for task, (config, proprio_dim, action_dim, image_sizes) in TASKS.items():
+        for image_size in image_sizes:
+            for mode in modes:
+                model, shield = build(config, proprio_dim, action_dim, image_size)
+                if mode == "compile":
+                    model, shield = compiled(model, shield)
+                totals, tracker = time_steps(
+                    model, shield, image_size, proprio_dim, args.steps, args.warmup
+                )
+                median = statistics.median(totals)
+                print(
+                    f"| {task} | {image_size} px | {mode} | {1e3 * median:.2f} | "
+                    f"{1e3 * percentile(totals, 0.99):.2f} | "
+                    f"{statistics.median(tracker) / median:.2f} |"
+                )
+
+
+if __name__ == "__main__":
+    main()
