@@ -27,7 +27,18 @@ __all__ = [
 
 
 class ThreadOversubscriptionWarning(RuntimeWarning):
-    """More torch threads were asked for than there are cores that other processes leave free."""
+    """More torch threads were asked for than there are cores that other processes leave free.
+
+    Examples:
+        >>> import warnings
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("error", ThreadOversubscriptionWarning)
+        ...     try:
+        ...         choose_threads(10_000)
+        ...     except ThreadOversubscriptionWarning as warning:
+        ...         print("10000 torch threads" in str(warning))
+        True
+    """
 
 
 def usable_cores() -> int:
@@ -129,6 +140,9 @@ def use_threads(requested: int | None = None, *, interval: float = 0.5) -> int:
     Args:
         requested: see `choose_threads`.
         interval: see `choose_threads`.
+
+    Returns:
+        The thread count torch now uses.
 
     Examples:
         >>> threads = torch.get_num_threads()

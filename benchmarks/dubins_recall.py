@@ -152,7 +152,7 @@ def main() -> None:
 def edge_states(context, truth, per_constraint: int) -> dict[str, torch.Tensor]:
     """Truly safe grid states within 0.35 m of the edge, heading within 45 deg of the disk."""
     generator = torch.Generator().manual_seed(0)
-    grid, picked = context.grid_states, {"states": [], "centres": [], "constraints": []}
+    grid, picked = context.grid_states, {"states": [], "constraints": []}
     for centre, constraint in zip(context.centres, context.constraint_latents, strict=True):
         bearing = torch.atan2(centre[1] - grid[:, 1], centre[0] - grid[:, 0])
         offset = torch.remainder(grid[:, 2] - bearing + math.pi, 2 * math.pi) - math.pi
@@ -160,7 +160,6 @@ def edge_states(context, truth, per_constraint: int) -> dict[str, torch.Tensor]:
         near = ((value > 0) & (value < 0.35) & (offset.abs() < math.pi / 4)).nonzero()[:, 0]
         near = near[torch.randperm(len(near), generator=generator)[:per_constraint]]
         picked["states"].append(grid[near])
-        picked["centres"].append(centre.expand(len(near), 2))
         picked["constraints"].append(constraint.expand(len(near), -1))
     return {key: torch.cat(value) for key, value in picked.items()}
 

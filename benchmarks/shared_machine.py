@@ -18,16 +18,16 @@ import time
 
 import torch
 
+from anysafe_trl.threads import use_threads
+from anysafe_trl.world_models import RSSMWorldModel
+from benchmarks.world_model_speed import training_steps_per_second
+from recipes.dubins import PRESETS
+
 DEFAULT, CHOSEN = "torch default", "choose_threads"
 
 
 def worker(setting: str, steps: int) -> None:
     """Print the thread count and the seconds per world-model training step."""
-    from anysafe_trl.threads import use_threads
-    from anysafe_trl.world_models import RSSMWorldModel
-    from benchmarks.world_model_speed import training_steps_per_second
-    from recipes.dubins import PRESETS
-
     if setting == CHOSEN:
         use_threads()
     config = PRESETS["quick"][1].world_model
