@@ -117,7 +117,7 @@ def build(config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int
             config, image_size=encoded, proprio_dim=proprio_dim, action_dim=action_dim
         )
     ).eval()
-    latent_dim = model.config.stoch_dim + model.config.deter_dim
+    latent_dim = model.config.latent_dim
     sizes = ReachAvoidTrainingConfig()
     networks = {"hidden": sizes.hidden, "constraint_embed": sizes.constraint_embed}
     actor = make_constraint_actor(latent_dim, latent_dim, action_dim, **networks).eval()
