@@ -77,19 +77,24 @@ def make_loss(kind: str):
     return loss, updater, optimisers
 
 
+def apply_update(compute, optimisers, updater: SoftUpdate, sample: TensorDict) -> None:
+    """One update: both losses on ``sample``, their backward, the Adam steps, the targets."""
+    losses = compute(sample)
+    for optimiser in optimisers:
+        optimiser.zero_grad(set_to_none=True)
+    (losses["loss_value"] + losses["loss_actor"]).backward()
+    for optimiser in optimisers:
+        optimiser.step()
+    updater.step()
+
+
 def updates_per_second(kind: str, compiled: bool, steps: int, batches: list) -> float:
     """Timed updates after a warm-up (which also triggers compilation)."""
     loss, updater, optimisers = make_loss(kind)
     compute = torch.compile(loss) if compiled else loss
 
     def update(sample):
-        losses = compute(sample)
-        for optimiser in optimisers:
-            optimiser.zero_grad(set_to_none=True)
-        (losses["loss_value"] + losses["loss_actor"]).backward()
-        for optimiser in optimisers:
-            optimiser.step()
-        updater.step()
+        apply_update(compute, optimisers, updater, sample)
 
     for sample in batches[:5]:
         update(sample)

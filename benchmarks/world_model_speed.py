@@ -19,7 +19,8 @@ from anysafe_trl.world_models import RSSMWorldModel, RSSMWorldModelLoss
 from recipes.dubins import PRESETS
 
 
-def training_steps_per_second(model: RSSMWorldModel, batch: int, length: int, steps: int) -> float:
+def training_step(model: RSSMWorldModel, batch: int, length: int):
+    """One training step of ``model`` on a fixed random window batch, as a callable."""
     size, config = model.config.image_size, model.config
     window = TensorDict(
         pixels=torch.randint(0, 256, (batch, length, 3, size, size), dtype=torch.uint8),
@@ -36,6 +37,11 @@ def training_steps_per_second(model: RSSMWorldModel, batch: int, length: int, st
         sum(value for key, value in values.items() if key.startswith("loss_")).backward()
         optimizer.step()
 
+    return step
+
+
+def training_steps_per_second(model: RSSMWorldModel, batch: int, length: int, steps: int) -> float:
+    step = training_step(model, batch, length)
     step()
     start = time.perf_counter()
     for _ in range(steps):

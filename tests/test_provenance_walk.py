@@ -104,6 +104,9 @@ CHANGES = {
     "world_model.training.auxiliary_key": [None],
     "world_model.model.reconstruction_size": [32],
 }
+# Fields whose checks accept a change only beside another setting: walked from the smoke
+# preset with that setting made.
+ALONGSIDE = {"collect.workers": (("collect", "seeding"), "per_episode")}
 
 
 def leaves(config, prefix=()):
@@ -210,13 +213,17 @@ def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
     assert set(remade(before, readers)) == set(before)  # the graph names real stages
     wrong, walked = [], 0
     for path, value, annotation in leaves(config):
+        base, unchanged = config, before
+        if ".".join(path) in ALONGSIDE:
+            base = replace_at(config, *ALONGSIDE[".".join(path)])
+            unchanged = {stage: normalise(of) for stage, of in pipeline.settings(base).items()}
         try:
-            other = changed(config, path, value, annotation)
+            other = changed(base, path, value, annotation)
         except AssertionError as err:
             wrong.append(str(err))
             continue
         after = pipeline.settings(other)
-        direct = {stage for stage in before if normalise(after[stage]) != before[stage]}
+        direct = {stage for stage in before if normalise(after[stage]) != unchanged[stage]}
         expected = remade(expected_reads(path, reads, derived), readers)
         if remade(direct, readers) != expected:
             wrong.append(

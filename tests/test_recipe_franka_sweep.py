@@ -115,6 +115,24 @@ def test_cached_dataset_of_another_env_is_refused(tmp_path):
         run(other)
 
 
+def test_collect_workers_are_bookkeeping_and_seeding_is_not(tmp_path, capsys):
+    def collect(**changes):
+        base = PRESETS["smoke"][1].collect
+        config = smoke(tmp_path, stages=("collect",), collect=dataclasses.replace(base, **changes))
+        run(config)
+        return OfflineDataset.load(tmp_path / "dataset")
+
+    parallel = collect(seeding="per_episode", workers=2)
+    assert parallel.metadata["seeding"] == "per_episode"
+    capsys.readouterr()
+    assert collect(seeding="per_episode", workers=1).fingerprint == parallel.fingerprint
+    assert "[collect] reusing" in capsys.readouterr().out
+    with pytest.raises(DatasetError, match="seeding"):
+        collect()  # one random stream: another dataset
+    with pytest.raises(ValueError, match="--collect.seeding per_episode"):
+        dataclasses.replace(PRESETS["smoke"][1].collect, workers=2)
+
+
 def test_command_line_runs_the_collect_stage(tmp_path):
     result = subprocess.run(
         [

@@ -91,7 +91,7 @@ class WorldModelStageConfig:
         reconstruction_size=32,
     )
     training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=1700, foreground_weight=20.0
+        steps=3400, foreground_weight=20.0
     )
 
 
@@ -165,7 +165,11 @@ class FilterStageConfig:
         variants: filters to train and evaluate (``anysafe`` is the method; the others are
             Table I's baselines and Table II's conditioning ablations; ``all`` is every one).
         imagined_envs: imagined rollouts stepped as one batch.
-        horizon: imagination horizon (the public code: 16).
+        horizon: imagination horizon (the public code: 16). Each imagined step drifts the
+            margin a little below the real one, and the targets chain the steps; with
+            ``quick``'s world model trained 1,700 steps, horizon 4 kept 0.964 of the head-on
+            starts safe against 0.896 at 16
+            (``benchmarks.dubins_recall`` measures the drift).
         sample: sample the stochastic states in imagination; ``False`` (the default) follows
             the prior means: the min over time of sampled margins is biased low, and on
             ``quick`` following the means gave a safe rate of 0.992 against 0.948.
@@ -179,10 +183,10 @@ class FilterStageConfig:
             it retrains nothing.
     """
 
-    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=24_000)
+    training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000)
     variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
     imagined_envs: int = 256
-    horizon: int = 16
+    horizon: int = 4
     sample: bool = False
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
@@ -213,9 +217,10 @@ class DubinsRecipeConfig(RunOptions):
         ground_truth: the ground-truth stage.
         world_model: the world-model stage.
         projector: the failure projector's training.
-        label_bandwidth: ``None``: the projector's label is the paper's ``1 - d / sqrt(2)`` of
-            the two cars' distance ``d``; a width: the Gaussian kernel of ``d`` with that width
-            (`position_kernel_similarity`).
+        label_bandwidth: a width: the projector's label is the Gaussian kernel of the two
+            cars' distance ``d`` with that width (`position_kernel_similarity`); ``None``: the
+            paper's ``1 - d / sqrt(2)``. The kernel is near 1 inside the failure radius and
+            falls steeply around it, so the calibrated set fits the disk more tightly.
         calibration: the calibration stage (its ``eps`` is the ground truth's).
         filter: the safety filters' training.
         evaluation: the evaluation protocol.
@@ -228,7 +233,7 @@ class DubinsRecipeConfig(RunOptions):
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     world_model: WorldModelStageConfig = WorldModelStageConfig()
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=6000)
-    label_bandwidth: float | None = None
+    label_bandwidth: float | None = 0.35
     calibration: CalibrationConfig = CalibrationConfig()
     filter: FilterStageConfig = FilterStageConfig()
     evaluation: EvaluationConfig = EvaluationConfig()

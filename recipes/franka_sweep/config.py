@@ -39,6 +39,12 @@ class SweepCollectConfig:
         scripted_fraction: share of scripted sweeps (the rest: random actions); the paper's
             300 teleoperated and 1000 random trajectories are 0.23.
         seed: seed of the collection.
+        seeding: ``"stream"``: every episode draws from one random stream (the dataset the
+            docs' figures come from); ``"per_episode"``: each from its own, so that episodes
+            can be played in parallel (`collect_franka_sweep_dataset`).
+        workers: episodes played at once, each in a process of a torchrl ``ParallelEnv``;
+            more than one needs ``seeding="per_episode"``. A bookkeeping setting: every count
+            writes the same dataset.
     """
 
     train_episodes: int = 300
@@ -48,11 +54,24 @@ class SweepCollectConfig:
     steps: int = 40
     scripted_fraction: float = 0.25
     seed: int = 0
+    seeding: Literal["stream", "per_episode"] = "stream"
+    workers: int = 1
 
     def __post_init__(self) -> None:
         require_counts(
-            self, "train_episodes", "val_episodes", "calibration_episodes", "test_episodes", "steps"
+            self,
+            "train_episodes",
+            "val_episodes",
+            "calibration_episodes",
+            "test_episodes",
+            "steps",
+            "workers",
         )
+        if self.workers > 1 and self.seeding == "stream":
+            raise ValueError(
+                f"SweepCollectConfig: workers={self.workers} needs seeding='per_episode' "
+                "(--collect.seeding per_episode): one random stream is played in one process."
+            )
 
     def episodes(self) -> dict[str, int]:
         """Episodes per split, in the order the splits are collected."""

@@ -61,6 +61,7 @@ class FrankaSweepTask:
             "steps": collect.steps,
             "scripted_fraction": collect.scripted_fraction,
             "seed": collect.seed,
+            "seeding": None if collect.seeding == "stream" else collect.seeding,
         }
         return json.loads(json.dumps(expected))
 
@@ -73,6 +74,8 @@ class FrankaSweepTask:
             steps=config.collect.steps,
             scripted_fraction=config.collect.scripted_fraction,
             seed=config.collect.seed,
+            seeding=config.collect.seeding,
+            workers=config.collect.workers,
             progress=config.progress,
         )
 

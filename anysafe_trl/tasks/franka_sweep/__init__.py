@@ -7,6 +7,7 @@ Importing it imports MuJoCo (the ``franka`` extra). The env is registered with g
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig, franka_assets_dir
 from anysafe_trl.tasks.franka_sweep.data import (
     SWEEP_GOAL_AREA,
+    SweepEpisodeScript,
     collect_franka_sweep_dataset,
     random_region,
     render_constraint_scenes,
@@ -20,6 +21,7 @@ __all__ = [
     "SWEEP_GOAL_AREA",
     "FrankaSweepConfig",
     "FrankaSweepEnv",
+    "SweepEpisodeScript",
     "SweepTowardPolicy",
     "TableRegion",
     "collect_franka_sweep_dataset",

@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Mapping
 from dataclasses import asdict
+from typing import Literal
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import GymEnv, ParallelEnv
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 import anysafe_trl
 from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
+from anysafe_trl.envs.registration import FRANKA_SWEEP_ID, register_envs
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig
 from anysafe_trl.tasks.franka_sweep.env import FrankaSweepEnv
 from anysafe_trl.tasks.franka_sweep.regions import TableRegion
@@ -24,6 +29,7 @@ __all__ = [
     "collect_franka_sweep_dataset",
     "random_region",
     "render_constraint_scenes",
+    "SweepEpisodeScript",
     "simulate_sweep_episode",
 ]
 
@@ -125,6 +131,60 @@ def _stacked_observations(observations: list[dict[str, np.ndarray]]) -> TensorDi
     )
 
 
+class SweepEpisodeScript:
+    """The actions of one dataset episode: a noisy scripted sweep or drifting random actions.
+
+    Scripted episodes follow [`sweep_toward`][anysafe_trl.tasks.franka_sweep.sweep_toward] toward a
+    goal drawn in `SWEEP_GOAL_AREA`, with Gaussian noise ``noise_std`` on every action (a
+    teleoperator's imprecision). Random episodes draw ``a_t ~ N(m, random_std^2)``, with a drift
+    ``m ~ U[-0.5, 0.5]^3`` per episode so the brush travels instead of dithering in place.
+    Actions are clipped to ``[-1, 1]``. Every draw comes from ``rng``, in a fixed order: the
+    reset seed, the goal, the drift, then one action per step.
+
+    Args:
+        rng: source of the reset seed, the goal and the actions.
+        scripted: scripted sweep or random actions.
+        step_size: the env's ``step_size`` (the sweeper's gains).
+        noise_std: action noise of scripted episodes.
+        random_std: standard deviation of random actions.
+
+    Examples:
+        >>> import numpy as np
+        >>> script = SweepEpisodeScript(np.random.default_rng(0), scripted=False)
+        >>> obs = {"proprio": np.zeros(3), "object_positions": np.zeros((4, 2))}
+        >>> action = script.action(obs)
+        >>> action.shape, bool(np.abs(action).max() <= 1.0)
+        ((3,), True)
+    """
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        *,
+        scripted: bool,
+        step_size: tuple[float, float, float] = (0.02, 0.02, 0.1),
+        noise_std: float = 0.3,
+        random_std: float = 0.6,
+    ) -> None:
+        self.rng = rng
+        self.scripted = scripted
+        self.step_size = step_size
+        self.noise_std = noise_std
+        self.random_std = random_std
+        self.reset_seed = int(rng.integers(2**31))
+        self.goal = SWEEP_GOAL_AREA.sample(rng, 1)[0]
+        self.drift = rng.uniform(-0.5, 0.5, 3)
+
+    def action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The next action, from the env's observation (``"proprio"``, ``"object_positions"``)."""
+        if self.scripted:
+            action = sweep_action(observation, self.goal, self.step_size)
+            action = action + self.noise_std * self.rng.standard_normal(3)
+        else:
+            action = self.drift + self.random_std * self.rng.standard_normal(3)
+        return np.clip(action, -1.0, 1.0)
+
+
 def simulate_sweep_episode(
     env: FrankaSweepEnv,
     steps: int,
@@ -134,13 +194,9 @@ def simulate_sweep_episode(
     noise_std: float = 0.3,
     random_std: float = 0.6,
 ) -> TensorDict:
-    """One episode of the dataset: a scripted sweep toward a random goal, or random actions.
+    """One episode of the dataset, on one env: the actions of a [`SweepEpisodeScript`][].
 
-    Scripted episodes follow [`sweep_toward`][anysafe_trl.tasks.franka_sweep.sweep_toward] toward a
-    goal drawn in `SWEEP_GOAL_AREA`, with Gaussian noise ``noise_std`` on every action (a
-    teleoperator's imprecision). Random episodes draw ``a_t ~ N(m, random_std^2)`` clipped to ``[-1,
-    1]``, with a drift ``m ~ U[-0.5, 0.5]^3`` per episode so the brush travels instead of dithering
-    in place. The episode ends early if an object falls off the table.
+    The episode ends early if an object falls off the table.
 
     Args:
         env: the env (its config decides image size and object count).
@@ -156,22 +212,32 @@ def simulate_sweep_episode(
         ``"prev_action"`` (zeros on the first row), ``"is_init"``, ``"terminated"``,
         ``"truncated"``, ``"scripted"`` and ``"step"``.
     """
-    obs, _ = env.reset(seed=int(rng.integers(2**31)))
-    goal = SWEEP_GOAL_AREA.sample(rng, 1)[0]
-    drift = rng.uniform(-0.5, 0.5, 3)
+    script = SweepEpisodeScript(
+        rng,
+        scripted=scripted,
+        step_size=env.config.step_size,
+        noise_std=noise_std,
+        random_std=random_std,
+    )
+    obs, _ = env.reset(seed=script.reset_seed)
     observations, actions, terminated = [obs], [np.zeros(3)], False
     for _ in range(steps):
-        if scripted:
-            action = sweep_action(obs, goal, env.config.step_size)
-            action = action + noise_std * rng.standard_normal(3)
-        else:
-            action = drift + random_std * rng.standard_normal(3)
-        action = np.clip(action, -1.0, 1.0)
+        action = script.action(obs)
         obs, _, terminated, _, _ = env.step(action)
         observations.append(obs)
         actions.append(action)
         if terminated:
             break
+    return _episode_rows(observations, actions, terminated, scripted)
+
+
+def _episode_rows(
+    observations: list[dict[str, np.ndarray]],
+    actions: list[np.ndarray],
+    terminated: bool,
+    scripted: bool,
+) -> TensorDict:
+    """One episode's rows: the observations with the action that led to each."""
     length = len(observations)
     last = torch.arange(length) == length - 1
     return _stacked_observations(observations).update(
@@ -194,14 +260,23 @@ def collect_franka_sweep_dataset(
     steps: int = 40,
     scripted_fraction: float = 0.25,
     seed: int = 0,
+    seeding: Literal["stream", "per_episode"] = "stream",
+    workers: int = 1,
     progress: bool = True,
 ) -> OfflineDataset:
     """Collect the Franka sweep world-model dataset and write it to disk.
 
-    Each split mixes scripted sweeps and random-action episodes
-    ([`simulate_sweep_episode`][]) in the proportion ``scripted_fraction`` (the paper's
-    300 teleoperated and 1000 random trajectories: 0.23), interleaved so every prefix of a split
-    has the same mix. Splits get disjoint episode ids in the order given.
+    Each split mixes scripted sweeps and random-action episodes ([`SweepEpisodeScript`][]) in
+    the proportion ``scripted_fraction`` (the paper's 300 teleoperated and 1000 random
+    trajectories: 0.23), interleaved so every prefix of a split has the same mix. Splits get
+    disjoint episode ids in the order given.
+
+    ``seeding="stream"`` plays the episodes one after the other on one env, all drawing from
+    one random stream seeded by ``seed``. With ``seeding="per_episode"`` episode ``k`` draws
+    from its own stream, seeded by ``(seed, k)``, so any process can play any episode:
+    ``workers=N`` plays ``N`` at once on a torchrl `ParallelEnv` of ``N`` processes, and
+    every ``N`` writes the same dataset (another one than the single stream's; the metadata
+    records ``"seeding": "per_episode"``).
 
     Args:
         path: destination folder (must not exist); written atomically.
@@ -210,6 +285,9 @@ def collect_franka_sweep_dataset(
         steps: actions per episode.
         scripted_fraction: share of scripted episodes, in ``[0, 1]``.
         seed: seed of the whole collection.
+        seeding: ``"stream"`` or ``"per_episode"`` (see above).
+        workers: episodes played at once, each in its own process; more than one needs
+            ``seeding="per_episode"``. One plays them in this process.
         progress: show a tqdm bar.
 
     Returns:
@@ -233,6 +311,20 @@ def collect_franka_sweep_dataset(
         )
     if steps < 1:
         raise ValueError(f"collect_franka_sweep_dataset: steps must be >= 1, got {steps}.")
+    if seeding not in ("stream", "per_episode"):
+        raise ValueError(
+            f"collect_franka_sweep_dataset: seeding must be 'stream' or 'per_episode', "
+            f"got {seeding!r}."
+        )
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(
+            f"collect_franka_sweep_dataset: workers must be an int >= 1, got {workers!r}."
+        )
+    if workers > 1 and seeding == "stream":
+        raise ValueError(
+            f"collect_franka_sweep_dataset: workers={workers} needs seeding='per_episode': "
+            "episodes of one random stream can only be played one after the other."
+        )
     if not episodes:
         raise ValueError("collect_franka_sweep_dataset: episodes must name at least one split.")
     for name, count in episodes.items():
@@ -240,25 +332,32 @@ def collect_franka_sweep_dataset(
             raise ValueError(
                 f"collect_franka_sweep_dataset: split {name!r} needs >= 1 episodes, got {count!r}."
             )
-    rng = np.random.default_rng(seed)
-    env = FrankaSweepEnv(config)
-    bar = tqdm(total=sum(episodes.values()), desc="sweep episodes", unit="ep", disable=not progress)
-    splits, first = {}, 0
+    schedule, first = [], 0
+    for name, count in episodes.items():
+        # Interleaved: the k-th episode is scripted when the running share falls short.
+        schedule += [
+            (
+                name,
+                first + index,
+                int((index + 1) * scripted_fraction) > int(index * scripted_fraction),
+            )
+            for index in range(count)
+        ]
+        first += count
+    bar = tqdm(total=len(schedule), desc="sweep episodes", unit="ep", disable=not progress)
     try:
-        for name, count in episodes.items():
-            rows = []
-            for index in range(count):
-                # Interleaved: the k-th episode is scripted when the running share falls short.
-                scripted = int((index + 1) * scripted_fraction) > int(index * scripted_fraction)
-                episode = simulate_sweep_episode(env, steps, scripted=scripted, rng=rng)
-                episode["episode"] = torch.full((episode.shape[0],), first + index)
-                rows.append(episode)
-                bar.update()
-            splits[name] = torch.cat(rows)
-            first += count
+        if workers == 1:
+            played = _play_in_process(config, schedule, steps, seed, seeding, bar)
+        else:
+            played = _play_in_workers(config, schedule, steps, seed, workers, bar)
     finally:
         bar.close()
-        env.close()
+    splits = {
+        name: torch.cat(
+            [rows for (split, _, _), rows in zip(schedule, played, strict=True) if split == name]
+        )
+        for name in episodes
+    }
     metadata = {
         "generator": "collect_franka_sweep_dataset",
         "library_version": anysafe_trl.__version__,
@@ -268,4 +367,110 @@ def collect_franka_sweep_dataset(
         "scripted_fraction": scripted_fraction,
         "seed": seed,
     }
+    if seeding == "per_episode":  # datasets of one stream predate the key
+        metadata["seeding"] = seeding
     return write_offline_dataset(path, splits, metadata)
+
+
+def _play_in_process(
+    config: FrankaSweepConfig,
+    schedule: list[tuple[str, int, bool]],
+    steps: int,
+    seed: int,
+    seeding: str,
+    bar,
+) -> list[TensorDict]:
+    """Every episode of ``schedule`` on one env, from one stream or from each episode's own."""
+    stream = np.random.default_rng(seed)
+    env = FrankaSweepEnv(config)
+    played = []
+    try:
+        for _, episode, scripted in schedule:
+            rng = stream if seeding == "stream" else np.random.default_rng([seed, episode])
+            rows = simulate_sweep_episode(env, steps, scripted=scripted, rng=rng)
+            played.append(rows.set("episode", torch.full((rows.shape[0],), episode)))
+            bar.update()
+    finally:
+        env.close()
+    return played
+
+
+def _sweep_gym_env(config: FrankaSweepConfig, steps: int) -> GymEnv:
+    """The registered env behind torchrl's `GymEnv`: the factory each worker process runs.
+
+    Mesa's software renderer is kept to one thread in the worker, so that the workers, one
+    per core, do not contend for the cores.
+    """
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    register_envs()
+    return GymEnv(FRANKA_SWEEP_ID, config=config, max_episode_steps=steps)
+
+
+def _play_in_workers(
+    config: FrankaSweepConfig,
+    schedule: list[tuple[str, int, bool]],
+    steps: int,
+    seed: int,
+    workers: int,
+    bar,
+) -> list[TensorDict]:
+    """The episodes of ``schedule`` ``workers`` at a time on a `ParallelEnv`, each its own stream.
+
+    A wave resets every worker with its episode's reset seed and steps all of them ``steps``
+    times; an episode that terminates early keeps only its rows up to the termination. The last
+    wave's spare workers replay a copy of its first episode, and their rows are dropped.
+    """
+    # Without shared buffers the parent blocks on the workers' pipes instead of spinning on
+    # a core, and the workers describe the env themselves (no copy is built in this process).
+    env = ParallelEnv(
+        workers,
+        functools.partial(_sweep_gym_env, config, steps),
+        use_buffers=False,
+        metadata_from_workers=True,
+    )
+    played = []
+    try:
+        for start in range(0, len(schedule), workers):
+            wave = schedule[start : start + workers]
+            padded = wave + [wave[0]] * (workers - len(wave))
+            scripts = [
+                SweepEpisodeScript(
+                    np.random.default_rng([seed, episode]),
+                    scripted=scripted,
+                    step_size=config.step_size,
+                )
+                for _, episode, scripted in padded
+            ]
+            state = env.reset(list_of_kwargs=[{"seed": script.reset_seed} for script in scripts])
+            observations = [[_numpy_observation(state[i])] for i in range(len(wave))]
+            actions = [[np.zeros(3)] for _ in wave]
+            ended = [False] * len(wave)
+            for _ in range(steps):
+                if all(ended):
+                    break
+                action = [
+                    script.action(_numpy_observation(state[i])) for i, script in enumerate(scripts)
+                ]
+                state["action"] = torch.from_numpy(np.stack(action))  # float64, as in process
+                state = env.step(state)
+                for i in range(len(wave)):
+                    if not ended[i]:
+                        observations[i].append(_numpy_observation(state["next"][i]))
+                        actions[i].append(action[i])
+                        ended[i] = bool(state["next", "terminated"][i])
+                state = step_mdp(state)
+            for i, (_, episode, scripted) in enumerate(wave):
+                rows = _episode_rows(observations[i], actions[i], ended[i], scripted)
+                played.append(rows.set("episode", torch.full((rows.shape[0],), episode)))
+            bar.update(len(wave))
+    finally:
+        env.close()
+    return played
+
+
+def _numpy_observation(state: TensorDictBase) -> dict[str, np.ndarray]:
+    """One worker's observation as the gymnasium env returns it."""
+    return {key: state[key].numpy() for key in _OBSERVATION_KEYS}
+
+
+_OBSERVATION_KEYS = ("pixels", "proprio", "object_positions", "object_pixels")

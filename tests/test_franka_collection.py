@@ -1,0 +1,87 @@
+"""The Franka dataset seeded per episode: one dataset in process or on torchrl's ParallelEnv."""
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("mujoco")
+
+from anysafe_trl.tasks.franka_sweep import (  # noqa: E402
+    FrankaSweepConfig,
+    FrankaSweepEnv,
+    SweepEpisodeScript,
+    collect_franka_sweep_dataset,
+    simulate_sweep_episode,
+)
+
+EPISODES = {"train": 3, "test": 2}
+STEPS = 4
+
+
+@pytest.fixture(scope="module")
+def parallel_datasets(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("collection")
+    return {
+        workers: collect_franka_sweep_dataset(
+            folder / f"workers{workers}",
+            EPISODES,
+            steps=STEPS,
+            seeding="per_episode",
+            workers=workers,
+            progress=False,
+        )
+        for workers in (1, 2)
+    }
+
+
+def test_every_worker_count_collects_the_same_dataset(parallel_datasets):
+    one, two = parallel_datasets[1], parallel_datasets[2]
+    for split in EPISODES:
+        assert set(one[split].keys()) == set(two[split].keys())
+        for key in one[split].keys():
+            assert torch.equal(one[split][key], two[split][key]), (split, key)
+    assert one.metadata["seeding"] == two.metadata["seeding"] == "per_episode"
+    assert one.fingerprint == two.fingerprint
+    # Five episodes over two workers: the last wave has a spare worker, whose rows are dropped.
+    assert two["test"]["episode"].unique().tolist() == [3, 4]
+
+
+def test_a_parallel_episode_is_the_episode_its_own_seed_plays_on_one_env(parallel_datasets):
+    rows = parallel_datasets[2]["train"]
+    episode = rows[rows["episode"] == 0]
+    env = FrankaSweepEnv(FrankaSweepConfig())
+    try:
+        alone = simulate_sweep_episode(
+            env, STEPS, scripted=bool(episode["scripted"][0]), rng=np.random.default_rng([0, 0])
+        )
+    finally:
+        env.close()
+    for key in ("pixels", "proprio", "object_positions", "prev_action", "terminated"):
+        assert torch.equal(episode[key], alone[key]), key
+
+
+def test_one_stream_records_no_per_episode_seeding(tmp_path):
+    data = collect_franka_sweep_dataset(tmp_path / "d", {"train": 1}, steps=2, progress=False)
+    assert "seeding" not in data.metadata
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_a_worker_count_below_one_is_refused(tmp_path, workers):
+    with pytest.raises(ValueError, match="workers must be an int >= 1"):
+        collect_franka_sweep_dataset(
+            tmp_path / "d", {"train": 1}, steps=2, seeding="per_episode", workers=workers
+        )
+
+
+def test_one_stream_cannot_be_split_over_workers(tmp_path):
+    with pytest.raises(ValueError, match="needs seeding='per_episode'"):
+        collect_franka_sweep_dataset(tmp_path / "d", {"train": 1}, steps=2, workers=2)
+    with pytest.raises(ValueError, match="seeding must be"):
+        collect_franka_sweep_dataset(tmp_path / "d", {"train": 1}, steps=2, seeding="random")
+
+
+def test_a_script_draws_its_reset_seed_goal_and_drift_first():
+    rng = np.random.default_rng(3)
+    script = SweepEpisodeScript(np.random.default_rng(3), scripted=True)
+    assert script.reset_seed == int(rng.integers(2**31))
+    assert script.goal.shape == (2,) and script.drift.shape == (3,)
