@@ -420,8 +420,9 @@ def _play_in_workers(
     times; an episode that terminates early keeps only its rows up to the termination. The last
     wave's spare workers replay a copy of its first episode, and their rows are dropped.
     """
-    # Without shared buffers the parent blocks on the workers' pipes instead of spinning on
-    # a core, and the workers describe the env themselves (no copy is built in this process).
+    # Without shared buffers the actions reach the workers as the float64 the in-process
+    # episodes step with (a shared buffer casts them to the spec's float32), and the workers
+    # describe the env themselves (no copy of it is built in this process).
     env = ParallelEnv(
         workers,
         functools.partial(_sweep_gym_env, config, steps),
