@@ -13,7 +13,6 @@ says whether they did.
 from __future__ import annotations
 
 import argparse
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -49,8 +48,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.workers[0] != 1:
         parser.error("--workers must start with 1: it is the baseline of the ratios")
-    scratch = Path(tempfile.mkdtemp())
-    try:
+    with tempfile.TemporaryDirectory() as folder:
+        scratch = Path(folder)
         rates, fingerprints = {}, {}
         for workers in args.workers:
             data, rates[workers] = timed_collection(
@@ -63,8 +62,6 @@ def main() -> None:
             print(f"{workers:>7} {rate:>8.0f} {rate / rates[1]:>12.2f}")
         same = len(set(fingerprints.values())) == 1
         print(f"every worker count wrote the same dataset (fingerprint): {same}")
-    finally:
-        shutil.rmtree(scratch)
 
 
 if __name__ == "__main__":

@@ -443,22 +443,23 @@ def _play_in_workers(
                 for _, episode, scripted in padded
             ]
             state = env.reset(list_of_kwargs=[{"seed": script.reset_seed} for script in scripts])
-            observations = [[_numpy_observation(state[i])] for i in range(len(wave))]
+            current = [_numpy_observation(state[i]) for i in range(workers)]
+            observations = [[obs] for obs in current[: len(wave)]]
             actions = [[np.zeros(3)] for _ in wave]
             ended = [False] * len(wave)
             for _ in range(steps):
                 if all(ended):
                     break
-                action = [
-                    script.action(_numpy_observation(state[i])) for i, script in enumerate(scripts)
-                ]
+                action = [script.action(obs) for script, obs in zip(scripts, current, strict=True)]
                 state["action"] = torch.from_numpy(np.stack(action))  # float64, as in process
                 state = env.step(state)
+                current = [_numpy_observation(state["next"][i]) for i in range(workers)]
+                terminated = state["next", "terminated"]
                 for i in range(len(wave)):
                     if not ended[i]:
-                        observations[i].append(_numpy_observation(state["next"][i]))
+                        observations[i].append(current[i])
                         actions[i].append(action[i])
-                        ended[i] = bool(state["next", "terminated"][i])
+                        ended[i] = bool(terminated[i])
                 state = step_mdp(state)
             for i, (_, episode, scripted) in enumerate(wave):
                 rows = _episode_rows(observations[i], actions[i], ended[i], scripted)
@@ -469,9 +470,9 @@ def _play_in_workers(
     return played
 
 
+_OBSERVATION_KEYS = ("pixels", "proprio", "object_positions", "object_pixels")
+
+
 def _numpy_observation(state: TensorDictBase) -> dict[str, np.ndarray]:
     """One worker's observation as the gymnasium env returns it."""
     return {key: state[key].numpy() for key in _OBSERVATION_KEYS}
-
-
-_OBSERVATION_KEYS = ("pixels", "proprio", "object_positions", "object_pixels")
