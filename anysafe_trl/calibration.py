@@ -123,6 +123,7 @@ def similar_pair_scores(
     group_key: str | None = "episode",
     constraint_mask: torch.Tensor | None = None,
     seed: int = 0,
+    encode: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Nonconformity scores ``l(z; z_c)`` of disjoint similar pairs, no image used twice.
 
@@ -162,12 +163,19 @@ def similar_pair_scores(
         constraint_mask: optional boolean ``[len(rows)]``, ``True`` on the rows that may be a
             pair's constraint (the other rows can only be its state); any row if ``None``.
         seed: seed of the draws.
+        encode: maps the rows of the chosen pairs to their latents ``[n, latent_dim]``; by
+            default their ``"latent"`` entry is read. The pairs are drawn from the labels
+            alone, so with ``encode`` the rows need no ``"latent"`` entry and only the images
+            of the chosen pairs are encoded (for example with
+            [`row_latents`][anysafe_trl.modules.row_latents] on
+            [`labelled_rows`][anysafe_trl.modules.labelled_rows]).
 
     Returns:
         The ``num_pairs`` scores, a 1-D tensor.
 
     Raises:
-        KeyError: the rows lack ``"latent"``, ``label_key`` or ``group_key``.
+        KeyError: the rows lack ``"latent"`` (without ``encode``), ``label_key`` or
+            ``group_key``.
         ValueError: ``eps`` or ``num_pairs`` is not positive, or ``constraint_mask`` is not a
             boolean tensor of shape ``[len(rows)]``.
         RuntimeError: the groups give fewer than ``num_pairs`` disjoint similar pairs.
@@ -188,8 +196,8 @@ def similar_pair_scores(
         raise ValueError(
             f"similar_pair_scores: eps and num_pairs must be positive, got {eps}, {num_pairs}."
         )
-    keys = ("latent", label_key) if group_key is None else ("latent", label_key, group_key)
-    require_entries(rows, keys, "similar_pair_scores")
+    keys = (label_key,) if encode is not None else ("latent", label_key)
+    require_entries(rows, keys if group_key is None else (*keys, group_key), "similar_pair_scores")
     if constraint_mask is None:
         constraint_mask = torch.ones(rows.shape[0], dtype=torch.bool)
     if constraint_mask.dtype != torch.bool or constraint_mask.shape != rows.shape[:1]:
@@ -224,9 +232,10 @@ def similar_pair_scores(
             f"{num_pairs} disjoint similar pairs ({int(may_constrain.sum())} may be a "
             "constraint); use more groups (episodes), fewer pairs or a larger eps."
         )
-    latents = rows["latent"]
+    chosen = torch.cat((*states, *constraints))
     with torch.no_grad():
-        return margin(latents[torch.cat(states)], latents[torch.cat(constraints)]).squeeze(-1)
+        latents = rows["latent"][chosen] if encode is None else encode(rows[chosen])
+        return margin(latents[:num_pairs], latents[num_pairs:]).squeeze(-1)
 
 
 def one_row_per_group(

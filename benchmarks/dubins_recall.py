@@ -35,20 +35,18 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.modules import ImaginedFallbackValue
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.tasks.dubins import EulerAvoidSet
-from anysafe_trl.world_models import load_world_model
 from recipes.dubins.config import PRESETS
 from recipes.dubins.evaluate import (
     closed_loop,
-    evaluation_context,
+    load_run_context,
     rollout_assignment,
     rollout_env,
 )
-from recipes.dubins.filters import VARIANTS, build_variant, filter_parts
+from recipes.dubins.filters import VARIANTS, build_variant
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
 EDGE_STATES_PER_CONSTRAINT = 60
@@ -72,10 +70,7 @@ def main() -> None:
     parser.add_argument("--preset", default="quick")
     args = parser.parse_args()
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
-    model = load_world_model(args.run_dir / "world_model.pt")
-    dataset = OfflineDataset.load(args.run_dir / "dataset")
-    shared = filter_parts(config, model, dataset)
-    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
+    shared, context = load_run_context(config)
     parts = build_variant(config, VARIANTS["anysafe"], shared)
     networks = load_safety_networks(args.run_dir / "filters" / "anysafe.pt")
     eps, env = config.ground_truth.eps, config.env

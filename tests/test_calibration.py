@@ -127,6 +127,35 @@ def test_similar_pairs_are_similar_disjoint_and_use_one_image_per_episode():
         )
 
 
+def test_similar_pairs_encode_only_the_chosen_rows_when_given_an_encoder():
+    from anysafe_trl.calibration import similar_pair_scores
+    from anysafe_trl.modules import CosineMargin
+    from anysafe_trl.tasks.dubins import dubins_positions_within
+
+    rows = _episode_rows(num_episodes=600, frames=5)
+    margin = CosineMargin(torch.nn.Identity())
+    settings = {"eps": 0.2, "num_pairs": 150, "seed": 3, "label_key": "state"}
+    settings["similar"] = dubins_positions_within(0.2)
+    encoded = []
+
+    def encode(chosen):
+        encoded.append(chosen.shape[0])
+        return chosen["latent"]
+
+    from_latents = similar_pair_scores(rows, margin, **settings)
+    rows["row"] = torch.arange(rows.shape[0])
+    lazily = similar_pair_scores(
+        rows.exclude("latent"),
+        margin,
+        encode=lambda chosen: encode(rows[chosen["row"]]),
+        **settings,
+    )
+    torch.testing.assert_close(lazily, from_latents)
+    assert encoded == [300]  # one call, for the 150 states and their 150 constraints
+    with pytest.raises(KeyError, match="latent"):
+        similar_pair_scores(rows.exclude("latent"), margin, **settings)
+
+
 def test_similar_pairs_take_their_constraints_from_the_allowed_rows():
     from anysafe_trl.calibration import similar_pair_scores
     from anysafe_trl.tasks.dubins import dubins_positions_within

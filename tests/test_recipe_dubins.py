@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 
@@ -79,6 +80,7 @@ def test_command_line_runs_the_smoke_preset(tmp_path, smoke_metrics_match):
         check=True,
     )
     assert "[run] torch uses 2 thread(s)" in result.stdout
+    assert re.search(r"\[run\] done in \d+ s \(collect \d+ s, ground_truth \d+ s, ", result.stdout)
     assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
     assert "[world_model]" in result.stdout
     assert load_world_model(tmp_path / "world_model.pt").config.image_size == 64

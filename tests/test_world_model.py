@@ -153,6 +153,26 @@ def test_observe_episodes_matches_filtering_each_episode(model, dataset):
         start += count
 
 
+def test_row_latents_of_a_subset_equal_those_of_all_rows(model, dataset):
+    from anysafe_trl.modules import labelled_latents, labelled_rows, row_latents
+
+    rows = dataset["test"]
+    everything = labelled_latents(model, rows, label_key="state")
+    labelled = labelled_rows(rows, label_key="state")
+    assert labelled.batch_size == everything.batch_size
+    for key in ("state", "single_image", "episode", "image"):
+        torch.testing.assert_close(labelled[key], everything[key])
+    # Posterior and single-image rows of several episodes, out of order, one asked for twice.
+    count = rows.shape[0]
+    chosen = torch.tensor([count + 5, 7, count - 1, 2, count, 7, 3 * count // 4])
+    torch.testing.assert_close(
+        row_latents(model, rows, labelled[chosen]), everything["latent"][chosen]
+    )
+    assert row_latents(model, rows, labelled[:0]).shape == (0, model.config.latent_dim)
+    with pytest.raises(KeyError, match="image"):
+        row_latents(model, rows, labelled.exclude("image"))
+
+
 def test_training_steps_reduce_the_loss_on_a_fixed_batch(model, window):
     loss = RSSMWorldModelLoss(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)

@@ -24,8 +24,10 @@ from anysafe_trl.modules.projector import (
 from anysafe_trl.modules.projector_training import (
     ProjectorTrainingConfig,
     labelled_latents,
+    labelled_rows,
     load_projector,
     pair_correlation,
+    row_latents,
     train_projector,
 )
 from anysafe_trl.modules.prototypes import NearestPrototype, kmeans_prototypes
@@ -46,11 +48,13 @@ __all__ = [
     "position_kernel_similarity",
     "kmeans_prototypes",
     "labelled_latents",
+    "labelled_rows",
     "latent_safety_filter",
     "load_projector",
     "make_constraint_actor",
     "make_constraint_critic",
     "pair_correlation",
+    "row_latents",
     "similarity_margin",
     "load_failure_classifier",
     "train_failure_classifier",

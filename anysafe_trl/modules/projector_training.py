@@ -27,8 +27,10 @@ if TYPE_CHECKING:
 __all__ = [
     "ProjectorTrainingConfig",
     "labelled_latents",
+    "labelled_rows",
     "load_projector",
     "pair_correlation",
+    "row_latents",
     "train_projector",
 ]
 
@@ -143,6 +145,125 @@ def pair_correlation(
 
 
 @torch.no_grad()
+def labelled_rows(
+    rows: TensorDictBase, *, label_key: str, single_images: bool = True
+) -> TensorDict:
+    """The rows [`labelled_latents`][] gives, without their latents.
+
+    Every row of ``rows`` appears once as a posterior row and, with ``single_images``, once
+    more as a single-image row. A pair or calibration draw that needs only the labels can be
+    made on these, and [`row_latents`][] then computes the latents of the rows it chose.
+
+    Args:
+        rows: dataset rows with ``"episode"`` and ``label_key`` entries.
+        label_key: the label carried along.
+        single_images: add the single-image rows.
+
+    Returns:
+        ``label_key``, ``"single_image"``, ``"episode"`` and ``"image"`` (the index of the
+        source row), the posterior rows first.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict(episode=torch.tensor([0, 0, 1]), label=torch.rand(3, 2),
+        ...                   batch_size=[3])
+        >>> labelled = labelled_rows(rows, label_key="label")
+        >>> labelled["image"].tolist(), labelled["single_image"].tolist()
+        ([0, 1, 2, 0, 1, 2], [False, False, False, True, True, True])
+    """
+    require_entries(rows, ("episode", label_key), "labelled_rows")
+    count = rows.shape[0]
+    kinds = (False, True) if single_images else (False,)
+    return torch.cat(
+        [
+            TensorDict(
+                {
+                    label_key: rows[label_key][:],
+                    "single_image": torch.full((count,), single),
+                    "episode": rows["episode"][:],
+                    "image": torch.arange(count),
+                },
+                batch_size=[count],
+            )
+            for single in kinds
+        ]
+    )
+
+
+@torch.no_grad()
+def row_latents(
+    world_model: RSSMWorldModel,
+    rows: TensorDictBase,
+    labelled: TensorDictBase,
+    *,
+    chunk: int = 2048,
+) -> torch.Tensor:
+    """Latents of [`labelled_rows`][] entries, computing only what they need.
+
+    A posterior row's latent is filtered through its episode up to its own frame
+    ([`observe_episodes`][anysafe_trl.world_models.RSSMWorldModel.observe_episodes] on the
+    episode's frames up to the last one asked for; filtering is causal, so the later frames
+    would not change it). A single-image row's latent is its image alone
+    ([`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]).
+
+    Args:
+        world_model: the frozen world model.
+        rows: the dataset rows the ``labelled`` entries point into (whole episodes, episodes
+            contiguous, with the observation keys, ``"prev_action"`` and ``"episode"``).
+        labelled: ``"image"`` and ``"single_image"`` entries, any subset of
+            ``labelled_rows(rows, ...)`` in any order.
+        chunk: single images encoded at once.
+
+    Returns:
+        ``[len(labelled), latent_dim]`` latents, in ``labelled``'s order.
+    """
+    require_entries(labelled, ("image", "single_image"), "row_latents")
+    images, single = labelled["image"], labelled["single_image"]
+    computed = []
+    if single.any():
+        keys = ["pixels", "proprio"] if world_model.config.proprio_dim else ["pixels"]
+        encoded = [
+            world_model.encode_single(rows[part].select(*keys).to_tensordict())["latent"]
+            for part in images[single].split(chunk)
+        ]
+        computed.append((single, torch.cat(encoded)))
+    if (~single).any():
+        prefix, position = _episode_prefixes(rows["episode"][:], images[~single])
+        history = rows if len(prefix) == rows.shape[0] else rows[prefix]
+        computed.append((~single, world_model.observe_episodes(history)["latent"][position]))
+    if not computed:
+        return torch.empty(0, world_model.config.latent_dim)
+    latents = computed[0][1].new_empty(len(labelled), world_model.config.latent_dim)
+    for mask, values in computed:
+        latents[mask] = values
+    return latents
+
+
+def _episode_prefixes(
+    episodes: torch.Tensor, wanted: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of each episode up to its last ``wanted`` row, and where each wanted row lands.
+
+    Returns ``(prefix, position)``: the indices of the rows to filter (episodes in order, each
+    cut after its last wanted row) and the index of each wanted row within them.
+    """
+    _, episode_of, lengths = torch.unique_consecutive(
+        episodes, return_inverse=True, return_counts=True
+    )
+    starts = lengths.cumsum(0) - lengths
+    last = torch.full_like(lengths, -1).scatter_reduce(0, episode_of[wanted], wanted, reduce="amax")
+    needed = (last >= 0).nonzero().squeeze(-1)
+    kept = last[needed] - starts[needed] + 1
+    first_kept = kept.cumsum(0) - kept
+    within = torch.arange(int(kept.sum())) - first_kept.repeat_interleave(kept)
+    prefix = starts[needed].repeat_interleave(kept) + within
+    offset = torch.zeros_like(lengths)
+    offset[needed] = first_kept
+    position = offset[episode_of[wanted]] + wanted - starts[episode_of[wanted]]
+    return prefix, position
+
+
 def labelled_latents(
     world_model: RSSMWorldModel,
     rows: TensorDictBase,
@@ -158,7 +279,8 @@ def labelled_latents(
     ``single_images``, also the latent of its image alone
     ([`encode_single`][anysafe_trl.world_models.RSSMWorldModel.encode_single]). Constraint images
     and evaluation grids are single images, so a projector and a threshold that should serve them
-    need both kinds.
+    need both kinds. Where only some of these rows are needed, draw them on
+    [`labelled_rows`][] and compute their latents with [`row_latents`][].
 
     Args:
         world_model: the frozen world model.
@@ -173,37 +295,8 @@ def labelled_latents(
         ``"episode"`` and ``"image"`` (the index of the source row, shared by an image's two
         latents), the posterior rows first.
     """
-    labels = rows[label_key][:]
-    episodes = rows["episode"][:]
-    images = torch.arange(rows.shape[0])
-    posterior = world_model.observe_episodes(rows)["latent"]
-    parts = [(posterior, False)]
-    if single_images:
-        keys = ["pixels", "proprio"] if world_model.config.proprio_dim else ["pixels"]
-        single = torch.cat(
-            [
-                world_model.encode_single(rows[i : i + chunk].select(*keys).to_tensordict())[
-                    "latent"
-                ]
-                for i in range(0, rows.shape[0], chunk)
-            ]
-        )
-        parts.append((single, True))
-    return torch.cat(
-        [
-            TensorDict(
-                {
-                    "latent": latent,
-                    label_key: labels,
-                    "single_image": torch.full((len(latent),), flag),
-                    "episode": episodes,
-                    "image": images,
-                },
-                batch_size=[len(latent)],
-            )
-            for latent, flag in parts
-        ]
-    )
+    labelled = labelled_rows(rows, label_key=label_key, single_images=single_images)
+    return labelled.set("latent", row_latents(world_model, rows, labelled, chunk=chunk))
 
 
 def train_projector(

@@ -120,7 +120,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
 
     What interrupted writes left in the run folder (staging files and folders) is removed
     first. torch runs on ``config.threads`` threads, or as many as `choose_threads` finds
-    free, and gets its previous count back after.
+    free, and gets its previous count back after. The time of each stage is printed at the
+    end.
 
     Args:
         stages: every stage of a recipe, in pipeline order.
@@ -142,10 +143,19 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
             print(f"[run] removed {leftover}, left by an interrupted write")
         threads = use_threads(config.threads, interval=THREAD_CHECK_SECONDS)
         print(f"[run] torch uses {threads} thread(s) of {usable_cores()} usable core(s)")
+        started = time.perf_counter()
+        artefacts, seconds = {}, {}
         try:
-            return {name: stage(config) for name, stage in stages.items() if name in config.stages}
+            for name, stage in stages.items():
+                if name in config.stages:
+                    start = time.perf_counter()
+                    artefacts[name] = stage(config)
+                    seconds[name] = time.perf_counter() - start
         finally:
             torch.set_num_threads(previous)
+        timings = ", ".join(f"{name} {took:.0f} s" for name, took in seconds.items())
+        print(f"[run] done in {time.perf_counter() - started:.0f} s ({timings})")
+        return artefacts
 
 
 def collect_dataset(

@@ -109,7 +109,7 @@ def pick_constraints(config: DubinsRecipeConfig, test_states: torch.Tensor) -> t
     return candidates[order[: settings.constraints]].sort().values
 
 
-def _inputs(
+def grid_inputs(
     parts: VariantParts, privileged: bool, context: EvaluationContext, constraint: torch.Tensor
 ) -> TensorDictBase:
     """Network inputs on the grid for one constraint (a latent, or a centre if privileged)."""
@@ -123,7 +123,7 @@ def variant_threshold(variant: DubinsVariant, context: EvaluationContext, eps: f
     return context.thresholds[eps] if variant.calibrated else 0.0
 
 
-def _constraints(
+def variant_constraints(
     variant: DubinsVariant, context: EvaluationContext
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``(centres, representations)`` a variant is evaluated on."""
@@ -146,10 +146,10 @@ def grid_confusion(
     privileged = variant.privileged
     threshold = variant_threshold(variant, context, eps)
     truth = context.truths[eps]
-    centres, constraints = _constraints(variant, context)
+    centres, constraints = variant_constraints(variant, context)
     total = None
     for centre, constraint in zip(centres, constraints, strict=True):
-        value = networks.value(_inputs(parts, privileged, context, constraint)).squeeze(-1)
+        value = networks.value(grid_inputs(parts, privileged, context, constraint)).squeeze(-1)
         confusion = SafetyConfusion.from_labels(
             value > threshold, truth.is_safe(context.grid_states, centre)
         )
@@ -203,7 +203,7 @@ def rollout_assignment(
     config: DubinsRecipeConfig, variant: DubinsVariant, context: EvaluationContext, eps: float
 ):
     """Centre, constraint and safe start of each rollout (seeded, shared by variants)."""
-    centres, constraints = _constraints(variant, context)
+    centres, constraints = variant_constraints(variant, context)
     index = torch.arange(config.evaluation.rollouts) % len(centres)
     generator = torch.Generator().manual_seed(config.evaluation.seed + len(centres))
     starts = sample_safe_starts(
@@ -253,11 +253,12 @@ def closed_loop(
     trivial reference policies).
     """
     centres, constraints, starts = rollout_assignment(config, variant, context, eps)
-    env = rollout_env(config, variant, parts, context, config.evaluation.rollouts)
-    if networks is None:
+    if networks is None:  # the task policies read the true state: no images, no tracking
+        env = DubinsCarEnv(config.evaluation.rollouts, from_pixels=False, **asdict(config.env))
         policy = task_policy if task_policy is not None else PursuitPolicy(centres)
         results = check_rollouts(env, policy, starts, centres, eps)
         return rollout_metrics(results), results
+    env = rollout_env(config, variant, parts, context, config.evaluation.rollouts)
     policy = shield(config, variant, parts, networks, context, eps, centres, constraints)
     switches = []
 
@@ -288,6 +289,32 @@ def calibration_name(config: DubinsRecipeConfig, eps: float) -> str:
     return "calibration.pt" if eps == config.ground_truth.eps else f"calibration-eps{eps}.pt"
 
 
+def whole_rollouts(
+    config: DubinsRecipeConfig,
+    variant: DubinsVariant,
+    parts: VariantParts,
+    networks: SafetyNetworks,
+    context: EvaluationContext,
+    eps: float,
+    pick: torch.Tensor,
+) -> TensorDictBase:
+    """The evaluation's filtered rollouts ``pick`` kept whole: images, states, values, switches."""
+    centres, constraints, starts = rollout_assignment(config, variant, context, eps)
+    env = rollout_env(config, variant, parts, context, len(pick))
+    policy = shield(
+        config, variant, parts, networks, context, eps, centres[pick], constraints[pick]
+    )
+    initial = env.reset(TensorDict(state=starts[pick], batch_size=[len(pick)]), set_state=True)
+    rollout = env.rollout(
+        config.env.max_steps,
+        policy,
+        tensordict=initial,
+        auto_reset=False,
+        break_when_any_done=False,
+    )
+    return rollout.set("centre", centres[pick][:, None].expand(-1, rollout.shape[1], -1))
+
+
 def example_rollouts(
     config: DubinsRecipeConfig,
     variant: DubinsVariant,
@@ -297,22 +324,9 @@ def example_rollouts(
     eps: float,
     count: int = 4,
 ) -> TensorDictBase:
-    """A few filtered rollouts kept whole (images, states, values, switches) for figures."""
-    centres, constraints, starts = rollout_assignment(config, variant, context, eps)
+    """A few filtered rollouts kept whole, spread over the evaluation's starts, for figures."""
     pick = torch.linspace(0, config.evaluation.rollouts - 1, count).long()
-    env = rollout_env(config, variant, parts, context, count)
-    policy = shield(
-        config, variant, parts, networks, context, eps, centres[pick], constraints[pick]
-    )
-    initial = env.reset(TensorDict(state=starts[pick], batch_size=[count]), set_state=True)
-    rollout = env.rollout(
-        config.env.max_steps,
-        policy,
-        tensordict=initial,
-        auto_reset=False,
-        break_when_any_done=False,
-    )
-    return rollout.set("centre", centres[pick][:, None].expand(-1, rollout.shape[1], -1))
+    return whole_rollouts(config, variant, parts, networks, context, eps, pick)
 
 
 def evaluation_context(
@@ -335,6 +349,14 @@ def evaluation_context(
         truths={eps: load_truth(config, eps) for eps in truth_radii(config)},
         thresholds=thresholds(config),
     )
+
+
+def load_run_context(config: DubinsRecipeConfig) -> tuple[dict, EvaluationContext]:
+    """The shared filter parts and the evaluation context of a run folder (for diagnostics)."""
+    model = load_world_model(config.run_dir / "world_model.pt")
+    dataset = OfflineDataset.load(config.run_dir / "dataset")
+    shared = filter_parts(config, model, dataset)
+    return shared, evaluation_context(config, model, dataset, shared["fixed_latent"])
 
 
 def hard_starts(config, parts, networks, context, eps) -> dict:

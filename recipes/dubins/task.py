@@ -15,7 +15,7 @@ from torchrl.envs import EnvBase
 
 from anysafe_trl.calibration import similar_pair_scores
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.modules import position_kernel_similarity
+from anysafe_trl.modules import labelled_rows, position_kernel_similarity, row_latents
 from anysafe_trl.tasks.dubins import (
     DubinsAvoidSet,
     collect_dubins_dataset,
@@ -147,8 +147,10 @@ class DubinsTask:
         """Scores of disjoint similar pairs per radius, one image per episode.
 
         Constraints are images of the kind shown at evaluation: a car in the constraint box.
+        The pairs are drawn on the labels, and only their images are encoded.
         """
-        rows = labelled_split(self, config, "calibration", label_key="state", model=model)
+        split = load_dataset(self, config)["calibration"]
+        rows = labelled_rows(split, label_key="state")
         shown = (rows["state"][:, :2].abs() <= config.filter.constraint_half_width).all(-1)
         return {
             eps: similar_pair_scores(
@@ -160,6 +162,7 @@ class DubinsTask:
                 label_key="state",
                 group_key="episode",
                 constraint_mask=shown,
+                encode=functools.partial(row_latents, model, split),
             )
             for eps in config.calibration.eps_values
         }
