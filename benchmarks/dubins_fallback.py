@@ -120,8 +120,17 @@ def main() -> None:
     parser.add_argument("--run-dir", type=Path, default=Path("runs/dubins-quick"))
     parser.add_argument("--preset", default="quick")
     parser.add_argument("--variant", default="anysafe", choices=sorted(VARIANTS))
+    parser.add_argument(
+        "--hard-starts",
+        action="store_true",
+        help="classify the hard-start rollouts (every start heads at its constraint)",
+    )
     args = parser.parse_args()
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
+    if args.hard_starts:
+        evaluation = config.evaluation
+        hard = dataclasses.replace(evaluation, facing=evaluation.hard_facing)
+        config = dataclasses.replace(config, evaluation=hard)
     shared, context = load_run_context(config)
     variant = VARIANTS[args.variant]
     parts = build_variant(config, variant, shared)

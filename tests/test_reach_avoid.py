@@ -260,3 +260,67 @@ def test_td3_loss_keeps_the_reach_avoid_target_and_hands_back_a_trained_critic()
     torch.testing.assert_close(
         critic(batch.clone())["state_action_value"], torch.ones(64, 1), atol=0.05, rtol=0
     )
+
+
+def saturated_actor_batch():
+    from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
+
+    sizes = {"hidden": (8,), "constraint_embed": 4}
+    actor = make_constraint_actor(3, 3, 1, **sizes)
+    critic = make_constraint_critic(3, 3, 1, **sizes)
+    with torch.no_grad():
+        actor.module.network.body[-1].bias.fill_(30.0)  # tanh is 1.0 in float32 here
+    step = TensorDict(
+        latent=torch.randn(16, 3),
+        constraint=torch.randn(16, 3),
+        margin=torch.randn(16, 1),
+        done=torch.zeros(16, 1, dtype=torch.bool),
+        terminated=torch.zeros(16, 1, dtype=torch.bool),
+        batch_size=[16],
+    )
+    batch = TensorDict(
+        latent=torch.randn(16, 3),
+        constraint=torch.randn(16, 3),
+        action=torch.rand(16, 1) * 2 - 1,
+        next=step,
+        batch_size=[16],
+    )
+    return actor, critic, batch
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "td3"])
+def test_saturation_penalty_gives_a_saturated_actor_back_its_gradient(algorithm):
+    from torchrl.data import Bounded
+
+    from anysafe_trl.objectives import ReachAvoidTD3Loss
+
+    actor, critic, batch = saturated_actor_batch()
+    if algorithm == "td3":
+        loss = ReachAvoidTD3Loss(
+            actor, critic, action_spec=Bounded(-1, 1, (1,)), saturation_penalty=1e-3
+        )
+    else:
+        loss = ReachAvoidDDPGLoss(actor, critic, saturation_penalty=1e-3)
+    losses = loss(batch)
+    pre_squash = actor(batch.select("latent", "constraint"))["action_pre_squash"]
+    torch.testing.assert_close(losses["loss_actor_saturation"], 1e-3 * pre_squash.pow(2).mean())
+    params = list(loss.actor_network_params.values(True, True))
+    actor_grads = torch.autograd.grad(losses["loss_actor"], params, allow_unused=True)
+    assert all(g is None or g.abs().max() == 0 for g in actor_grads)  # -Q has no gradient left
+    penalty_grads = torch.autograd.grad(losses["loss_actor_saturation"], params, allow_unused=True)
+    bias_grad = penalty_grads[[p.shape for p in params].index(torch.Size([1]))]
+    assert bias_grad.item() > 0  # a descent step lowers the output towards tanh's slope
+
+
+def test_saturation_penalty_is_left_out_by_default_and_checks_its_inputs():
+    actor, critic, batch = saturated_actor_batch()
+    assert "loss_actor_saturation" not in ReachAvoidDDPGLoss(actor, critic)(batch).keys()
+    with pytest.raises(ValueError, match=">= 0"):
+        ReachAvoidDDPGLoss(actor, critic, saturation_penalty=-1.0)
+    plain = TensorDictModule(
+        torch.nn.Sequential(torch.nn.Linear(6, 1), torch.nn.Tanh()),
+        in_keys=["latent", "constraint"],
+        out_keys=["action"],
+    )
+    with pytest.raises(ValueError, match="action_pre_squash"):
+        ReachAvoidDDPGLoss(plain, critic, saturation_penalty=1e-3)

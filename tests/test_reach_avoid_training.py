@@ -315,3 +315,39 @@ def test_a_replay_transform_that_breaks_the_batch_is_caught_on_the_sample(tmp_pa
             replay_transform=DropMargin(),
             progress=False,
         )
+
+
+def test_the_saturation_penalty_trains_a_saturated_actor_back_into_range(tmp_path):
+    from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
+
+    def saturated_networks():
+        torch.manual_seed(0)
+        sizes = {"hidden": (16, 16), "constraint_embed": 8}
+        actor = make_constraint_actor(10, 10, 1, **sizes)
+        with torch.no_grad():
+            actor.module.network.body[-1].bias.fill_(30.0)  # tanh is 1.0 in float32 here
+        return actor, make_constraint_critic(10, 10, 1, **sizes)
+
+    states = imagination_env().reset()
+    pre_squash = {}
+    for penalty in (0.0, 1.0):
+        actor, critic = saturated_networks()
+        config = dataclasses.replace(CONFIG, actor_lr=0.05, saturation_penalty=penalty)
+        path = tmp_path / f"penalty-{penalty}.pt"
+        train_reach_avoid(
+            imagination_env(), config, path, actor=actor, critic=critic, progress=False
+        )
+        pre_squash[penalty] = actor(states.clone())["action_pre_squash"]
+    assert pre_squash[0.0].min() > 29  # -Q alone has no gradient at a saturated tanh
+    assert pre_squash[1.0].max() < pre_squash[0.0].min() - 1
+
+
+def test_a_saturation_penalty_needs_an_actor_that_writes_its_pre_squash_output(tmp_path):
+    env = imagination_env()
+    env.append_transform(Concatenate())
+    actor, critic = user_networks()
+    config = dataclasses.replace(CONFIG, saturation_penalty=1e-3)
+    with pytest.raises(ValueError, match="action_pre_squash"):
+        train_reach_avoid(
+            env, config, tmp_path / "f.pt", actor=actor, critic=critic, progress=False
+        )

@@ -61,6 +61,11 @@ class ConstraintConditionedMLP(nn.Module):
 
     def forward(self, *inputs: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
         """Outputs for the concatenated ``inputs`` under ``constraint``."""
+        out = self.pre_squash(*inputs, constraint=constraint)
+        return out.tanh() if self.squash else out
+
+    def pre_squash(self, *inputs: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
+        """The outputs before ``tanh`` (the same as `forward` without ``squash``)."""
         expected = self.constraint_encoder.in_features
         if constraint.shape[-1] != expected:
             raise ValueError(
@@ -73,9 +78,7 @@ class ConstraintConditionedMLP(nn.Module):
                 f"ConstraintConditionedMLP: the inputs have {size} entries in all, the network "
                 f"was built for {self.input_dim}."
             )
-        features = torch.cat((*inputs, self.constraint_encoder(constraint)), -1)
-        out = self.body(features)
-        return out.tanh() if self.squash else out
+        return self.body(torch.cat((*inputs, self.constraint_encoder(constraint)), -1))
 
 
 class _Critic(nn.Module):
@@ -90,12 +93,18 @@ class _Critic(nn.Module):
 
 
 class _Actor(nn.Module):
-    def __init__(self, network: ConstraintConditionedMLP) -> None:
+    """``tanh`` of the network's output, and optionally that output before the squashing."""
+
+    def __init__(self, network: ConstraintConditionedMLP, *, with_pre_squash: bool) -> None:
         super().__init__()
         self.network = network
+        self.with_pre_squash = with_pre_squash
 
-    def forward(self, latent: torch.Tensor, constraint: torch.Tensor) -> torch.Tensor:
-        return self.network(latent, constraint=constraint)
+    def forward(
+        self, latent: torch.Tensor, constraint: torch.Tensor
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        pre_squash = self.network.pre_squash(latent, constraint=constraint)
+        return (pre_squash.tanh(), pre_squash) if self.with_pre_squash else pre_squash.tanh()
 
 
 def make_constraint_actor(
@@ -108,8 +117,13 @@ def make_constraint_actor(
     latent_key: str = "latent",
     constraint_key: str = "constraint",
     action_key: str = "action",
+    pre_squash_key: str | None = "action_pre_squash",
 ) -> TensorDictModule:
     """The actor ``pi(z; c)`` in ``[-1, 1]^action_dim`` as a TensorDict module.
+
+    The action is ``tanh`` of the network's output; that output is also written to
+    ``pre_squash_key``, which the losses' ``saturation_penalty`` reads (see
+    [`ReachAvoidDDPGLoss`][anysafe_trl.objectives.ReachAvoidDDPGLoss]).
 
     Args:
         latent_dim: size of ``z``.
@@ -120,14 +134,18 @@ def make_constraint_actor(
         latent_key: key of ``z``.
         constraint_key: key of ``c``.
         action_key: key the action is written to.
+        pre_squash_key: key the output before ``tanh`` is written to (``None``: not written).
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> actor = make_constraint_actor(12, 12, 2, hidden=(16, 16), constraint_embed=8)
         >>> z, c = torch.randn(5, 12), torch.randn(5, 12)
-        >>> actor(TensorDict(latent=z, constraint=c, batch_size=[5]))["action"].abs().max() <= 1
+        >>> out = actor(TensorDict(latent=z, constraint=c, batch_size=[5]))
+        >>> out["action"].abs().max() <= 1
         tensor(True)
+        >>> torch.equal(out["action"], out["action_pre_squash"].tanh())
+        True
     """
     network = ConstraintConditionedMLP(
         latent_dim,
@@ -135,10 +153,12 @@ def make_constraint_actor(
         action_dim,
         hidden=hidden,
         constraint_embed=constraint_embed,
-        squash=True,
     )
+    out_keys = [action_key] if pre_squash_key is None else [action_key, pre_squash_key]
     return TensorDictModule(
-        _Actor(network), in_keys=[latent_key, constraint_key], out_keys=[action_key]
+        _Actor(network, with_pre_squash=pre_squash_key is not None),
+        in_keys=[latent_key, constraint_key],
+        out_keys=out_keys,
     )
 
 

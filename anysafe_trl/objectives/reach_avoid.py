@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import DDPGLoss, LossModule, TD3Loss
 from torchrl.objectives.value import TD0Estimator
@@ -87,9 +87,31 @@ class ReachAvoidTD0Estimator(TD0Estimator):
 class _ReachAvoidTarget:
     """What both reach-avoid losses add to their torchrl parent.
 
-    The target stays reach-avoid, and a batch without the keys the loss reads is refused with
-    their names.
+    The target stays reach-avoid, a batch without the keys the loss reads is refused with
+    their names, and an optional penalty keeps the actor's ``tanh`` out of saturation.
     """
+
+    def _use_saturation_penalty(self, weight: float, pre_squash_key: NestedKey) -> None:
+        if weight < 0:
+            raise ValueError(
+                f"{type(self).__name__}: saturation_penalty must be >= 0, got {weight}."
+            )
+        if weight > 0 and pre_squash_key not in self.actor_network.out_keys:
+            raise ValueError(
+                f"{type(self).__name__}: saturation_penalty needs the actor to write its "
+                f"output before tanh to {pre_squash_key!r}; it writes "
+                f"{self.actor_network.out_keys} (make_constraint_actor writes "
+                "'action_pre_squash'), or set pre_squash_key."
+            )
+        self.saturation_penalty = float(weight)
+        self.pre_squash_key = pre_squash_key
+
+    def saturation_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``saturation_penalty`` times the actor's mean squared output before ``tanh``."""
+        inputs = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network):
+            pre_squash = self.actor_network(inputs).get(self.pre_squash_key)
+        return self.saturation_penalty * pre_squash.pow(2).sum(-1).mean()
 
     def _reach_avoid_value_network(self) -> TensorDictModuleBase | None:
         raise NotImplementedError
@@ -143,9 +165,16 @@ class _ReachAvoidTarget:
         return self
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The parent loss on a batch of transitions, once its keys are checked."""
+        """The parent loss on a batch of transitions, once its keys are checked.
+
+        With a ``saturation_penalty``, the output also holds ``"loss_actor_saturation"``
+        (``saturation_loss``).
+        """
         self._check_inputs(tensordict)
-        return super().forward(tensordict)
+        losses = super().forward(tensordict)
+        if self.saturation_penalty:
+            losses.set("loss_actor_saturation", self.saturation_loss(tensordict))
+        return losses
 
     def _check_inputs(self, tensordict: TensorDictBase) -> None:
         margin = self.tensor_keys.reward
@@ -182,6 +211,14 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
             can change it).
         margin_key: key of the margin.
         next_margin: see [`ReachAvoidTD0Estimator`][].
+        saturation_penalty: weight of the actor's squared output before ``tanh``, averaged
+            over the batch and returned as ``"loss_actor_saturation"`` (sum every
+            ``"loss_*"`` entry, as for any torchrl loss); 0 leaves it out. Where ``tanh``
+            saturates, ``-Q(z, pi(z))`` has no gradient left and the actor can stay at one
+            constant full action whatever the critic learns; the term pulls it back to where
+            ``tanh`` still responds. It trains the actor only.
+        pre_squash_key: where the actor writes that output
+            ([`make_constraint_actor`][anysafe_trl.modules.make_constraint_actor] writes it).
         **kwargs: passed to `DDPGLoss`.
 
     Examples:
@@ -214,10 +251,13 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
         gamma: float = 0.99,
         margin_key: str = "margin",
         next_margin: bool = True,
+        saturation_penalty: float = 0.0,
+        pre_squash_key: NestedKey = "action_pre_squash",
         **kwargs: Any,
     ) -> None:
         super().__init__(actor_network, value_network, **kwargs)
         self._use_reach_avoid_target(gamma, margin_key, next_margin)
+        self._use_saturation_penalty(saturation_penalty, pre_squash_key)
 
     def _reach_avoid_value_network(self) -> TensorDictModuleBase:
         return self.actor_critic
@@ -245,6 +285,9 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
         gamma: the initial discount (0.99 by default).
         margin_key: key of the margin.
         next_margin: see [`ReachAvoidTD0Estimator`][].
+        saturation_penalty: weight of the penalty on the actor's output before ``tanh``
+            (see [`ReachAvoidDDPGLoss`][]).
+        pre_squash_key: where the actor writes that output.
         **kwargs: passed to `TD3Loss` (``policy_noise``,
             ``noise_clip``, ``num_qvalue_nets``, ...).
 
@@ -278,11 +321,14 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
         gamma: float = 0.99,
         margin_key: str = "margin",
         next_margin: bool = True,
+        saturation_penalty: float = 0.0,
+        pre_squash_key: NestedKey = "action_pre_squash",
         **kwargs: Any,
     ) -> None:
         super().__init__(actor_network, qvalue_network, action_spec=action_spec, **kwargs)
         self._critic_module = qvalue_network
         self._use_reach_avoid_target(gamma, margin_key, next_margin)
+        self._use_saturation_penalty(saturation_penalty, pre_squash_key)
 
     def _reach_avoid_value_network(self) -> None:
         return None  # TD3 computes the next value itself and hands it to the estimator.

@@ -81,6 +81,9 @@ class ReachAvoidTrainingConfig:
         td3_policy_noise: std of TD3's target-action smoothing noise (action units).
         td3_noise_clip: TD3's clip of that noise.
         td3_policy_delay: TD3's critic updates per actor update.
+        saturation_penalty: weight of the actor's mean squared output before ``tanh`` (the
+            losses' ``saturation_penalty``): it keeps the actor from settling on one constant
+            full action where ``tanh`` has no gradient left.
         compile: ``torch.compile`` the loss computation.
         exact_resume: checkpoints also hold the replay buffer, the collector's current
             transition and the env's random generators, so that a resumed run continues
@@ -121,6 +124,7 @@ class ReachAvoidTrainingConfig:
     td3_policy_noise: float = 0.2
     td3_noise_clip: float = 0.5
     td3_policy_delay: int = 2
+    saturation_penalty: float = 0.0
     compile: bool = False
     exact_resume: bool = False
     checkpoint_every: int = 1000
@@ -442,7 +446,9 @@ def train_reach_avoid(
                     losses = compute_losses(sample)
                     critic_optimizer.zero_grad(set_to_none=True)
                     actor_optimizer.zero_grad(set_to_none=True)
-                    (losses[value_loss] + losses["loss_actor"]).backward()
+                    sum(
+                        value for key, value in losses.items() if key.startswith("loss_")
+                    ).backward()
                     torch.nn.utils.clip_grad_norm_(
                         critic_optimizer.param_groups[0]["params"], config.grad_clip
                     )
@@ -623,6 +629,7 @@ def _make_loss(actor, critic, config, margin_key, action_spec) -> LossModule:
         "next_margin": config.next_margin,
         "delay_actor": True,
         "loss_function": "l2",
+        "saturation_penalty": config.saturation_penalty,
     }
     if config.algorithm == "td3":
         return ReachAvoidTD3Loss(
