@@ -102,6 +102,8 @@ def lost_rollouts(config, variant, parts, networks, context) -> dict[str, float]
             fallback_lost += 1
     actions = rollout["action"].squeeze(-1)[filtered]
     away = -torch.sign(bearing_to(centres[:, None], rollout["state"]))[filtered]
+    start_values = truth.value(rollout["state"][lost, 0], centres[lost])
+    lost_turns = rollout["action"].squeeze(-1)[lost][filtered[lost]].abs()
     return {
         "rollouts": len(every),
         "lost": int(lost.sum()),
@@ -111,6 +113,11 @@ def lost_rollouts(config, variant, parts, networks, context) -> dict[str, float]
         "filtered_steps": int(filtered.sum()),
         "fallback_action_mean": actions.mean().item(),
         "fallback_turns_away": (torch.sign(actions) == away).float().mean().item(),
+        "lost_start_value_median": start_values.median().item(),
+        "lost_starts_within_0.05": int((start_values <= 0.05).sum()),
+        "lost_filtered_steps": lost_turns.numel(),
+        "lost_turn_median": lost_turns.median().item(),
+        "lost_full_turn_share": (lost_turns >= 0.99).float().mean().item(),
     }
 
 
@@ -152,6 +159,14 @@ def main() -> None:
         f"fallback's mean action is {loop['fallback_action_mean']:+.3f} and it turns away from "
         f"the constraint on {loop['fallback_turns_away']:.3f}"
     )
+    if loop["lost"]:
+        print(
+            f"lost rollouts: median true value at the start {loop['lost_start_value_median']:.3f} "
+            f"({loop['lost_starts_within_0.05']} within 0.05); on their "
+            f"{loop['lost_filtered_steps']} filtered steps the median |action| is "
+            f"{loop['lost_turn_median']:.3f}, a full turn (>= 0.99) on "
+            f"{loop['lost_full_turn_share']:.3f}"
+        )
 
 
 if __name__ == "__main__":
