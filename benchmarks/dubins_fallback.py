@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import load_safety_networks
 from recipes.common.stages import filter_path
 from recipes.dubins.config import PRESETS
@@ -33,7 +34,7 @@ from recipes.dubins.evaluate import (
     variant_constraints,
     whole_rollouts,
 )
-from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.dubins.filters import VARIANTS, build_variant, fixed_classifier
 
 NEAR = (0.6, 1.2)
 HEADING = (0.1, 1.0)
@@ -132,14 +133,26 @@ def main() -> None:
         action="store_true",
         help="classify the hard-start rollouts (every start heads at its constraint)",
     )
+    parser.add_argument(
+        "--fallback-candidates",
+        type=int,
+        default=None,
+        help="turn rates the critic may pick over the actor's (0: the actor alone); the preset's "
+        "by default",
+    )
     args = parser.parse_args()
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
+    evaluation = config.evaluation
     if args.hard_starts:
-        evaluation = config.evaluation
-        hard = dataclasses.replace(evaluation, facing=evaluation.hard_facing)
-        config = dataclasses.replace(config, evaluation=hard)
+        evaluation = dataclasses.replace(evaluation, facing=evaluation.hard_facing)
+    if args.fallback_candidates is not None:
+        evaluation = dataclasses.replace(evaluation, fallback_candidates=args.fallback_candidates)
+    config = dataclasses.replace(config, evaluation=evaluation)
     shared, context = load_run_context(config)
     variant = VARIANTS[args.variant]
+    if variant.name == "latent_fix":  # its margin is a failure classifier of the fixed disk
+        dataset = OfflineDataset.load(config.run_dir / "dataset")
+        shared["classifier"] = fixed_classifier(config, context.world_model, dataset)
     parts = build_variant(config, variant, shared)
     networks = load_safety_networks(filter_path(config, variant))
     print(f"{args.variant} on {args.run_dir}")

@@ -13,7 +13,10 @@ weights: the cost does not depend on them), and times one control step at batch 
 
 Each is timed eager and under ``torch.compile``; the table gives the median and the 99th
 percentile of the whole step in milliseconds and the tracker's share of the median. By
-default torch runs on one thread, as one core of a robot's computer would give it.
+default torch runs on one thread, as one core of a robot's computer would give it. With
+``--fallback-candidates K`` every setting is timed twice, with the actor as the fallback and
+with a `CriticRefinedActor` over ``K`` candidate actions (``K + 1`` critic evaluations in one
+batch; the candidates' values do not change the cost).
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from anysafe_trl.modules import (
+    CriticRefinedActor,
     LeastRestrictiveFilter,
     make_constraint_actor,
     make_constraint_critic,
@@ -109,8 +113,13 @@ def time_steps(
     return totals, tracker
 
 
-def build(config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int):
-    """The world model and the filter, sized as the recipes train them."""
+def build(
+    config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int, candidates: int = 0
+):
+    """The world model and the filter, sized as the recipes train them.
+
+    With ``candidates``, the fallback is a `CriticRefinedActor` over that many actions.
+    """
     encoded = min(image_size, LARGEST_ENCODED)
     model = RSSMWorldModel(
         dataclasses.replace(
@@ -125,8 +134,12 @@ def build(config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int
     task = TensorDictModule(
         lambda latent: torch.zeros(*latent.shape[:-1], action_dim), ["latent"], ["action"]
     )
+    fallback = actor
+    if candidates:
+        turns = torch.linspace(-1.0, 1.0, candidates)[:, None].expand(-1, action_dim)
+        fallback = CriticRefinedActor(actor, critic, turns)
     shield = LeastRestrictiveFilter(
-        task, actor, critic, threshold=0.0, constraint=torch.zeros(latent_dim)
+        task, fallback, critic, threshold=0.0, constraint=torch.zeros(latent_dim)
     )
     return model, shield
 
@@ -134,8 +147,9 @@ def build(config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int
 def compiled(model: RSSMWorldModel, shield: LeastRestrictiveFilter):
     """The same parts with the world model's observe step and the networks compiled."""
     model.observe = torch.compile(model.observe)
-    shield.actor.module = torch.compile(shield.actor.module)
-    shield.critic.module = torch.compile(shield.critic.module)
+    actor = shield.actor.actor if isinstance(shield.actor, CriticRefinedActor) else shield.actor
+    actor.module = torch.compile(actor.module)
+    shield.critic.module = torch.compile(shield.critic.module)  # the refined actor's critic too
     return model, shield
 
 
@@ -152,28 +166,37 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--warmup", type=int, default=30)
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument(
+        "--fallback-candidates",
+        type=int,
+        default=0,
+        help="also time a CriticRefinedActor fallback over this many candidate actions",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), batch 1")
-    print("| task | image | mode | median ms | p99 ms | tracker share of median |")
-    print("|---|---|---|---|---|---|")
+    print("| task | image | mode | fallback | median ms | p99 ms | tracker share of median |")
+    print("|---|---|---|---|---|---|---|")
     modes = ("eager",) if args.no_compile else ("eager", "compile")
+    fallbacks = (0, args.fallback_candidates) if args.fallback_candidates else (0,)
     for task, (config, proprio_dim, action_dim, image_sizes) in TASKS.items():
         for image_size in image_sizes:
             for mode in modes:
-                model, shield = build(config, proprio_dim, action_dim, image_size)
-                if mode == "compile":
-                    model, shield = compiled(model, shield)
-                totals, tracker = time_steps(
-                    model, shield, image_size, proprio_dim, args.steps, args.warmup
-                )
-                median = statistics.median(totals)
-                print(
-                    f"| {task} | {image_size} px | {mode} | {1e3 * median:.2f} | "
-                    f"{1e3 * percentile(totals, 0.99):.2f} | "
-                    f"{statistics.median(tracker) / median:.2f} |"
-                )
+                for candidates in fallbacks:
+                    model, shield = build(config, proprio_dim, action_dim, image_size, candidates)
+                    if mode == "compile":
+                        model, shield = compiled(model, shield)
+                    totals, tracker = time_steps(
+                        model, shield, image_size, proprio_dim, args.steps, args.warmup
+                    )
+                    median = statistics.median(totals)
+                    fallback = f"refined, {candidates} candidates" if candidates else "actor"
+                    print(
+                        f"| {task} | {image_size} px | {mode} | {fallback} | "
+                        f"{1e3 * median:.2f} | {1e3 * percentile(totals, 0.99):.2f} | "
+                        f"{statistics.median(tracker) / median:.2f} |"
+                    )
 
 
 if __name__ == "__main__":

@@ -92,6 +92,7 @@ def test_an_unknown_preset_lists_the_presets(tmp_path):
         (["--ground-truth.eps", "0.45"], "must include the ground truth's eps 0.45"),
         (["--world-model.training.steps", "0"], "steps must be an int >= 1"),
         (["--collect.test-episodes", "0"], "test_episodes must be an int >= 1"),
+        (["--evaluation.fallback-candidates", "1"], "fallback_candidates must be 0"),
     ],
 )
 def test_bad_settings_stop_the_recipe_before_any_stage(tmp_path, capsys, override, message):

@@ -11,7 +11,7 @@ from torchrl.envs import TransformedEnv
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import DatasetError, OfflineDataset
-from anysafe_trl.modules import ImaginedFallbackValue, latent_safety_filter
+from anysafe_trl.modules import CriticRefinedActor, ImaginedFallbackValue, latent_safety_filter
 from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv
 from anysafe_trl.world_models import load_world_model
 from recipes.dubins import PRESETS, run
@@ -286,7 +286,7 @@ def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run
     from pathlib import Path
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
-    critic_check, imagined_check = [
+    critic_check, refined_fallback, imagined_check = [
         block.replace("runs/dubins-quick", str(finished_smoke_run))
         for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
         if "latent_safety_filter(" in block
@@ -295,6 +295,9 @@ def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run
     exec(critic_check, namespace)
     rollout = namespace["rollout"]
     assert rollout["filtered"].dtype == torch.bool and rollout.batch_size[0] == 4
-    exec(imagined_check, namespace)  # continues the first snippet
+    exec(refined_fallback, namespace)  # continues the first snippet
+    assert isinstance(namespace["shield"].actor, CriticRefinedActor)
+    assert namespace["rollout"]["filtered"].dtype == torch.bool
+    exec(imagined_check, namespace)  # likewise
     assert isinstance(namespace["shield"].critic, ImaginedFallbackValue)
     assert namespace["rollout"]["filtered"].dtype == torch.bool

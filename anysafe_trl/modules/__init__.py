@@ -31,11 +31,13 @@ from anysafe_trl.modules.projector_training import (
     train_projector,
 )
 from anysafe_trl.modules.prototypes import NearestPrototype, kmeans_prototypes
+from anysafe_trl.modules.refined_actor import CriticRefinedActor
 from anysafe_trl.modules.safety_filter import LeastRestrictiveFilter, latent_safety_filter
 
 __all__ = [
     "ConstraintConditionedMLP",
     "CosineMargin",
+    "CriticRefinedActor",
     "FailureClassifier",
     "FailureProjector",
     "ImaginedFallbackValue",

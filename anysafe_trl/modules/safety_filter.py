@@ -174,6 +174,7 @@ def latent_safety_filter(
     switch_margin: float = 0.0,
     imagined_horizon: int = 0,
     projector: str | os.PathLike | torch.nn.Module | None = None,
+    fallback_candidates: torch.Tensor | None = None,
 ) -> tuple[LatentTracker, LeastRestrictiveFilter]:
     """A filter for a real env from saved parts and one constraint image.
 
@@ -184,7 +185,9 @@ def latent_safety_filter(
     ``delta``. The task action is checked with the trained critic ``Q(z, a; z_c)``, or, with
     ``imagined_horizon`` steps, with [`ImaginedFallbackValue`][]: the lowest margin
     ``l(z; z_c)`` (from ``projector``) along the world model's imagination of the task action
-    followed by the fallback.
+    followed by the fallback. With ``fallback_candidates``, the fallback is the
+    [`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor] of the trained actor: its
+    action or the candidate the critic values higher.
 
     Args:
         task_policy: the policy to filter.
@@ -198,6 +201,8 @@ def latent_safety_filter(
             ``H`` imagined steps.
         projector: the failure projector (or its checkpoint) of the margin; needed with
             ``imagined_horizon``.
+        fallback_candidates: ``[K, action_dim]`` actions the fallback may take instead of the
+            actor's where the critic values one higher; the actor alone if ``None``.
 
     Returns:
         The [`LatentTracker`][anysafe_trl.transforms.LatentTracker] to append to the real env, and
@@ -232,6 +237,7 @@ def latent_safety_filter(
     from anysafe_trl.modules.imagined_value import ImaginedFallbackValue
     from anysafe_trl.modules.projector import similarity_margin
     from anysafe_trl.modules.projector_training import load_projector
+    from anysafe_trl.modules.refined_actor import CriticRefinedActor
     from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
     from anysafe_trl.transforms import LatentTracker
     from anysafe_trl.world_models import load_world_model
@@ -248,6 +254,9 @@ def latent_safety_filter(
             f"got batch size {tuple(constraint_observation.batch_size)}."
         )
     critic = networks.critic
+    fallback = networks.actor
+    if fallback_candidates is not None:
+        fallback = CriticRefinedActor(networks.actor, networks.critic, fallback_candidates)
     if imagined_horizon:
         if projector is None:
             raise ValueError(
@@ -263,7 +272,7 @@ def latent_safety_filter(
         constraint = world_model.encode_single(constraint_observation.unsqueeze(0))["latent"][0]
     shield = LeastRestrictiveFilter(
         task_policy,
-        networks.actor,
+        fallback,
         critic,
         threshold=calibration,
         switch_margin=switch_margin,

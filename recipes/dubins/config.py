@@ -141,6 +141,10 @@ class EvaluationConfig:
             their constraint (the pursuit policy alone fails every one); ``None`` skips it.
         switch_margin: margin above ``delta`` before the filter trusts the task policy (the
             paper's runtime filter uses 0.1).
+        fallback_candidates: evenly spaced turn rates in ``[-1, 1]`` the fallback takes instead
+            of the actor's action where the critic values one higher
+            ([`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor]); 0 keeps the actor
+            alone (the paper's filter), which is then also measured as a reference for AnySafe.
         seed: seed of the constraint choice.
     """
 
@@ -152,11 +156,17 @@ class EvaluationConfig:
     facing: float | None = None
     hard_facing: float | None = 0.3
     switch_margin: float = 0.1
+    fallback_candidates: int = 9
     seed: int = 0
 
     def __post_init__(self) -> None:
         require_counts(self, "constraints", "headings", "grid_resolution", "rollouts")
         require_positive(self, "half_width")
+        if self.fallback_candidates == 1 or self.fallback_candidates < 0:
+            raise ValueError(
+                "EvaluationConfig: fallback_candidates must be 0 (the actor alone) or at least 2 "
+                f"(both ends of [-1, 1]), got {self.fallback_candidates}."
+            )
 
 
 @dataclass(frozen=True)

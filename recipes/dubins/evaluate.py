@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import SafetyConfusion, rescue_rate, rollout_metrics
-from anysafe_trl.modules import LeastRestrictiveFilter
+from anysafe_trl.modules import CriticRefinedActor, LeastRestrictiveFilter
 from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
 from anysafe_trl.tasks.dubins import (
     ConstantTurnPolicy,
@@ -227,9 +227,13 @@ def shield(
     constraints: torch.Tensor,
 ) -> LeastRestrictiveFilter:
     """The variant's filter around the pursuit policy, one constraint per car."""
+    fallback = networks.actor
+    if config.evaluation.fallback_candidates:
+        turns = torch.linspace(-1.0, 1.0, config.evaluation.fallback_candidates)
+        fallback = CriticRefinedActor(networks.actor, networks.critic, turns[:, None])
     return LeastRestrictiveFilter(
         PursuitPolicy(centres),
-        networks.actor,
+        fallback,
         networks.critic,
         threshold=variant_threshold(variant, context, eps),
         switch_margin=config.evaluation.switch_margin,
@@ -375,6 +379,30 @@ def hard_starts(config, parts, networks, context, eps) -> dict:
     }
 
 
+def fallback_description(config: DubinsRecipeConfig) -> str:
+    """What the filters' fallback is, in words, for the report."""
+    count = config.evaluation.fallback_candidates
+    if not count:
+        return "the fallback is the trained actor"
+    return (
+        f"the fallback is the trained actor, or whichever of {count} evenly spaced turn rates "
+        "in [-1, 1] the critic values higher"
+    )
+
+
+def actor_fallback(config, parts, networks, context, eps, unfiltered) -> dict:
+    """AnySafe with the actor alone as its fallback (the paper's filter), on both start sets."""
+    actor_only = dataclasses.replace(
+        config, evaluation=dataclasses.replace(config.evaluation, fallback_candidates=0)
+    )
+    anysafe = VARIANTS["anysafe"]
+    metrics, results = closed_loop(actor_only, anysafe, parts, networks, context, eps)
+    metrics["rescue_rate"] = rescue_rate(results, unfiltered)
+    if config.evaluation.hard_facing is not None:
+        metrics["hard_starts"] = hard_starts(actor_only, parts, networks, context, eps)["anysafe"]
+    return metrics
+
+
 def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dict:
     """Every trained filter on the grid and in closed loop, with the protocol's references.
 
@@ -385,7 +413,8 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
     Returns:
         The metrics: per variant, the grid confusion and the closed-loop rollouts; the
         unfiltered pursuit, the hard starts and each calibration radius (for AnySafe); the
-        calibrated sets' recall on evaluation pairs; the trivial reference policies; the
+        calibrated sets' recall on evaluation pairs; the trivial reference policies; AnySafe
+        with the actor alone as its fallback, where the fallback is refined by the critic; the
         figures written to the run folder.
     """
     torch.manual_seed(config.evaluation.seed)
@@ -448,6 +477,8 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
         if name != "anysafe":  # a variant with its own constraints has its own reference
             own_alone = closed_loop(config, VARIANTS[name], its_parts, None, context, eps)[1]
         metrics["variants"][name]["rescue_rate"] = rescue_rate(results[name], own_alone)
+    if "anysafe" in loaded and config.evaluation.fallback_candidates:
+        metrics["actor_fallback"] = actor_fallback(config, *loaded["anysafe"], context, eps, alone)
     metrics.update(
         run_dir=str(config.run_dir),
         table_i=list(TABLE_I),
@@ -459,7 +490,7 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
             f"{config.evaluation.headings} headings (k pi/4), images rendered and encoded; "
             f"{config.evaluation.rollouts} closed-loop rollouts from ground-truth-safe starts "
             "under a pursuit task policy, latents tracked from the real images every step, "
-            f"switch margin {config.evaluation.switch_margin}."
+            f"switch margin {config.evaluation.switch_margin}; {fallback_description(config)}."
         ),
     )
     return metrics

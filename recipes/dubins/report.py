@@ -134,6 +134,10 @@ def _protocol_section(metrics: dict) -> list[str]:
         (f"{NAMES[variant]} (filtered pursuit)", values)
         for variant, values in metrics["variants"].items()
     ]
+    if metrics.get("actor_fallback"):
+        rows.append(
+            ("AnySafe, the actor alone as fallback (filtered pursuit)", metrics["actor_fallback"])
+        )
     rows += [
         ("pursuit alone", metrics["no_filter"]),
         ("straight (no filter)", references["straight"]),
@@ -195,17 +199,22 @@ def report_lines(metrics: dict) -> list[str]:
         lines.append("")
     if metrics.get("hard_starts"):
         hard = metrics["hard_starts"]
-        lines += [
-            "## Harder rollouts: every start heads at its constraint",
-            "",
+        paragraph = (
             f"Starts drawn as above but heading at the constraint (error at most "
             f"{hard['facing']} rad), so the pursuit policy alone fails every one "
             f"(unfiltered safe rate {hard['no_filter']['safe_rate']:.3f}). AnySafe: safe rate "
             f"{hard['anysafe']['safe_rate']:.3f}, mean minimum distance "
             f"{hard['anysafe']['mean_min_distance']:.3f}, interventions "
-            f"{hard['anysafe']['intervention_rate']:.3f}.",
-            "",
-        ]
+            f"{hard['anysafe']['intervention_rate']:.3f}."
+        )
+        actor_only = metrics.get("actor_fallback", {}).get("hard_starts")
+        if actor_only:
+            paragraph += (
+                f" With the actor alone as its fallback: safe rate {actor_only['safe_rate']:.3f}, "
+                f"mean minimum distance {actor_only['mean_min_distance']:.3f}, interventions "
+                f"{actor_only['intervention_rate']:.3f}."
+            )
+        lines += ["## Harder rollouts: every start heads at its constraint", "", paragraph, ""]
     if metrics.get("calibration"):
         lines += [
             "## Table III: thresholds calibrated at several radii (the AnySafe filter)",
