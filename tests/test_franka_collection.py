@@ -42,7 +42,7 @@ def test_every_worker_count_collects_the_same_dataset(parallel_datasets):
             assert torch.equal(one[split][key], two[split][key]), (split, key)
     assert one.metadata["seeding"] == two.metadata["seeding"] == "per_episode"
     assert one.fingerprint == two.fingerprint
-    # Five episodes over two workers: the last wave has a spare worker, whose rows are dropped.
+    # Five episodes over two workers, three and two each: the rows come back in episode order.
     assert two["test"]["episode"].unique().tolist() == [3, 4]
 
 

@@ -11,9 +11,8 @@ from typing import Literal
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from torchrl.envs import GymEnv, ParallelEnv
-from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 import anysafe_trl
@@ -274,9 +273,10 @@ def collect_franka_sweep_dataset(
     ``seeding="stream"`` plays the episodes one after the other on one env, all drawing from
     one random stream seeded by ``seed``. With ``seeding="per_episode"`` episode ``k`` draws
     from its own stream, seeded by ``(seed, k)``, so any process can play any episode:
-    ``workers=N`` plays ``N`` at once on a torchrl `ParallelEnv` of ``N`` processes, and
-    every ``N`` writes the same dataset (another one than the single stream's; the metadata
-    records ``"seeding": "per_episode"``).
+    ``workers=N`` shares them among the ``N`` processes of a torchrl `ParallelEnv`, each of
+    which plays whole episodes and sends back their rows, and every ``N`` writes the same
+    dataset (another one than the single stream's; the metadata records
+    ``"seeding": "per_episode"``).
 
     Args:
         path: destination folder (must not exist); written atomically.
@@ -387,23 +387,62 @@ def _play_in_process(
     try:
         for _, episode, scripted in schedule:
             rng = stream if seeding == "stream" else np.random.default_rng([seed, episode])
-            rows = simulate_sweep_episode(env, steps, scripted=scripted, rng=rng)
-            played.append(rows.set("episode", torch.full((rows.shape[0],), episode)))
+            played.append(_numbered_episode(env, steps, episode, scripted, rng))
             bar.update()
     finally:
         env.close()
     return played
 
 
-def _sweep_gym_env(config: FrankaSweepConfig, steps: int) -> GymEnv:
-    """The registered env behind torchrl's `GymEnv`: the factory each worker process runs.
+def _numbered_episode(
+    env: FrankaSweepEnv, steps: int, episode: int, scripted: bool, rng: np.random.Generator
+) -> TensorDict:
+    """One episode's rows, with its id under ``"episode"``."""
+    rows = simulate_sweep_episode(env, steps, scripted=scripted, rng=rng)
+    return rows.set("episode", torch.full((rows.shape[0],), episode))
 
-    Mesa's software renderer is kept to one thread in the worker, so that the workers, one
-    per core, do not contend for the cores.
+
+class _SweepEpisodeWorker(GymEnv):
+    """torchrl's `GymEnv` of the sweep env, which also plays whole dataset episodes where it runs.
+
+    A `ParallelEnv` forwards a method call to every worker's env and returns their results, so
+    ``parallel_env.play_share(episodes, seed)`` plays ``episodes[worker::workers]`` in every
+    worker at once, each episode from its own stream, and sends back the finished rows: one
+    exchange per call instead of one per step. Mesa's software renderer is kept to one thread,
+    so that the workers, one per core, do not contend for the cores.
+
+    Args:
+        config: env settings.
+        steps: actions per episode.
+        worker: this worker's index.
+        workers: the number of workers sharing the episodes.
+        **kwargs: passed on to `GymEnv` (a `ParallelEnv` adds settings of its own).
     """
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    register_envs()
-    return GymEnv(FRANKA_SWEEP_ID, config=config, max_episode_steps=steps)
+
+    def __init__(
+        self, config: FrankaSweepConfig, steps: int, worker: int, workers: int, **kwargs
+    ) -> None:
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+        torch.set_num_threads(1)
+        register_envs()
+        super().__init__(FRANKA_SWEEP_ID, config=config, max_episode_steps=steps, **kwargs)
+        self.steps = steps
+        self.worker = worker
+        self.workers = workers
+
+    def play_share(self, episodes: list[tuple[str, int, bool]], seed: int) -> list[TensorDict]:
+        """The rows of this worker's share of ``episodes`` (split, id, scripted), in order."""
+        sweep = self._env.unwrapped  # the FrankaSweepEnv that the in-process collection steps
+        return [
+            _numbered_episode(
+                sweep, self.steps, episode, scripted, np.random.default_rng([seed, episode])
+            )
+            for _, episode, scripted in episodes[self.worker :: self.workers]
+        ]
+
+
+# Episodes each worker plays per exchange: few enough to keep the progress bar moving.
+_EPISODES_PER_EXCHANGE = 8
 
 
 def _play_in_workers(
@@ -414,65 +453,26 @@ def _play_in_workers(
     workers: int,
     bar,
 ) -> list[TensorDict]:
-    """The episodes of ``schedule`` ``workers`` at a time on a `ParallelEnv`, each its own stream.
+    """The episodes of ``schedule`` shared by the ``workers`` processes of a `ParallelEnv`.
 
-    A wave resets every worker with its episode's reset seed and steps all of them ``steps``
-    times; an episode that terminates early keeps only its rows up to the termination. The last
-    wave's spare workers replay a copy of its first episode, and their rows are dropped.
+    Each worker plays whole episodes, each from its own stream, so every episode is the one the
+    in-process collection plays (`_SweepEpisodeWorker`).
     """
-    # Without shared buffers the actions reach the workers as the float64 the in-process
-    # episodes step with (a shared buffer casts them to the spec's float32), and the workers
-    # describe the env themselves (no copy of it is built in this process).
     env = ParallelEnv(
         workers,
-        functools.partial(_sweep_gym_env, config, steps),
+        functools.partial(_SweepEpisodeWorker, config, steps),
+        create_env_kwargs=[{"worker": i, "workers": workers} for i in range(workers)],
         use_buffers=False,
-        metadata_from_workers=True,
     )
     played = []
     try:
-        for start in range(0, len(schedule), workers):
-            wave = schedule[start : start + workers]
-            padded = wave + [wave[0]] * (workers - len(wave))
-            scripts = [
-                SweepEpisodeScript(
-                    np.random.default_rng([seed, episode]),
-                    scripted=scripted,
-                    step_size=config.step_size,
-                )
-                for _, episode, scripted in padded
-            ]
-            state = env.reset(list_of_kwargs=[{"seed": script.reset_seed} for script in scripts])
-            current = [_numpy_observation(state[i]) for i in range(workers)]
-            observations = [[obs] for obs in current[: len(wave)]]
-            actions = [[np.zeros(3)] for _ in wave]
-            ended = [False] * len(wave)
-            for _ in range(steps):
-                if all(ended):
-                    break
-                action = [script.action(obs) for script, obs in zip(scripts, current, strict=True)]
-                state["action"] = torch.from_numpy(np.stack(action))  # float64, as in process
-                state = env.step(state)
-                current = [_numpy_observation(state["next"][i]) for i in range(workers)]
-                terminated = state["next", "terminated"]
-                for i in range(len(wave)):
-                    if not ended[i]:
-                        observations[i].append(current[i])
-                        actions[i].append(action[i])
-                        ended[i] = bool(terminated[i])
-                state = step_mdp(state)
-            for i, (_, episode, scripted) in enumerate(wave):
-                rows = _episode_rows(observations[i], actions[i], ended[i], scripted)
-                played.append(rows.set("episode", torch.full((rows.shape[0],), episode)))
-            bar.update(len(wave))
+        env.start()
+        exchange = workers * _EPISODES_PER_EXCHANGE
+        for start in range(0, len(schedule), exchange):
+            chunk = schedule[start : start + exchange]
+            shares = env.play_share(chunk, seed)
+            played += [shares[k % workers][k // workers] for k in range(len(chunk))]
+            bar.update(len(chunk))
     finally:
         env.close()
     return played
-
-
-_OBSERVATION_KEYS = ("pixels", "proprio", "object_positions", "object_pixels")
-
-
-def _numpy_observation(state: TensorDictBase) -> dict[str, np.ndarray]:
-    """One worker's observation as the gymnasium env returns it."""
-    return {key: state[key].numpy() for key in _OBSERVATION_KEYS}
