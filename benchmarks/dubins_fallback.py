@@ -24,7 +24,6 @@ from pathlib import Path
 
 import torch
 
-from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import load_safety_networks
 from recipes.common.stages import filter_path
 from recipes.dubins.config import PRESETS
@@ -34,7 +33,7 @@ from recipes.dubins.evaluate import (
     variant_constraints,
     whole_rollouts,
 )
-from recipes.dubins.filters import VARIANTS, build_variant, fixed_classifier
+from recipes.dubins.filters import VARIANTS, build_variant
 
 NEAR = (0.6, 1.2)
 HEADING = (0.1, 1.0)
@@ -148,11 +147,8 @@ def main() -> None:
     if args.fallback_candidates is not None:
         evaluation = dataclasses.replace(evaluation, fallback_candidates=args.fallback_candidates)
     config = dataclasses.replace(config, evaluation=evaluation)
-    shared, context = load_run_context(config)
+    shared, context = load_run_context(config, args.variant)
     variant = VARIANTS[args.variant]
-    if variant.name == "latent_fix":  # its margin is a failure classifier of the fixed disk
-        dataset = OfflineDataset.load(config.run_dir / "dataset")
-        shared["classifier"] = fixed_classifier(config, context.world_model, dataset)
     parts = build_variant(config, variant, shared)
     networks = load_safety_networks(filter_path(config, variant))
     print(f"{args.variant} on {args.run_dir}")

@@ -144,7 +144,8 @@ class EvaluationConfig:
         fallback_candidates: evenly spaced turn rates in ``[-1, 1]`` the fallback takes instead
             of the actor's action where the critic values one higher
             ([`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor]); 0 keeps the actor
-            alone (the paper's filter), which is then also measured as a reference for AnySafe.
+            alone (the paper's filter). With candidates, AnySafe with the actor alone is also
+            measured, as a reference.
         seed: seed of the constraint choice.
     """
 

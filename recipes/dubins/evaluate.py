@@ -355,12 +355,20 @@ def evaluation_context(
     )
 
 
-def load_run_context(config: DubinsRecipeConfig) -> tuple[dict, EvaluationContext]:
-    """The shared filter parts and the evaluation context of a run folder (for diagnostics)."""
+def load_run_context(
+    config: DubinsRecipeConfig, variant: str = "anysafe"
+) -> tuple[dict, EvaluationContext]:
+    """The shared filter parts and the evaluation context of a run folder (for diagnostics).
+
+    The parts include what ``variant`` needs beyond them (Latent-Fix's failure classifier).
+    """
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset")
     shared = filter_parts(config, model, dataset)
-    return shared, evaluation_context(config, model, dataset, shared["fixed_latent"])
+    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
+    if variant == "latent_fix":
+        shared["classifier"] = fixed_classifier(config, model, dataset)
+    return shared, context
 
 
 def hard_starts(config, parts, networks, context, eps) -> dict:
