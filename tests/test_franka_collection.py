@@ -1,5 +1,7 @@
 """The Franka dataset seeded per episode: one dataset in process or on torchrl's ParallelEnv."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -30,20 +32,21 @@ def parallel_datasets(tmp_path_factory):
             workers=workers,
             progress=False,
         )
-        for workers in (1, 2)
+        for workers in (1, 2, 3)
     }
 
 
-def test_every_worker_count_collects_the_same_dataset(parallel_datasets):
-    one, two = parallel_datasets[1], parallel_datasets[2]
+@pytest.mark.parametrize("workers", [2, 3])
+def test_every_worker_count_collects_the_same_dataset(parallel_datasets, workers):
+    one, many = parallel_datasets[1], parallel_datasets[workers]
     for split in EPISODES:
-        assert set(one[split].keys()) == set(two[split].keys())
+        assert set(one[split].keys()) == set(many[split].keys())
         for key in one[split].keys():
-            assert torch.equal(one[split][key], two[split][key]), (split, key)
-    assert one.metadata["seeding"] == two.metadata["seeding"] == "per_episode"
-    assert one.fingerprint == two.fingerprint
-    # Five episodes over two workers, three and two each: the rows come back in episode order.
-    assert two["test"]["episode"].unique().tolist() == [3, 4]
+            assert torch.equal(one[split][key], many[split][key]), (split, key)
+    assert one.metadata["seeding"] == many.metadata["seeding"] == "per_episode"
+    assert one.fingerprint == many.fingerprint
+    # The processes play chunks of episodes in any order; the rows come back in episode order.
+    assert many["test"]["episode"].unique().tolist() == [3, 4]
 
 
 def test_a_parallel_episode_is_the_episode_its_own_seed_plays_on_one_env(parallel_datasets):
@@ -58,6 +61,22 @@ def test_a_parallel_episode_is_the_episode_its_own_seed_plays_on_one_env(paralle
         env.close()
     for key in ("pixels", "proprio", "object_positions", "prev_action", "terminated"):
         assert torch.equal(episode[key], alone[key]), key
+
+
+def test_a_parallel_collection_leaves_the_callers_thread_settings_as_they_were(
+    tmp_path, monkeypatch
+):
+    monkeypatch.delenv("LP_NUM_THREADS", raising=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # a ParallelEnv of one worker would lower it to one
+    try:
+        collect_franka_sweep_dataset(
+            tmp_path / "d", {"train": 2}, steps=2, seeding="per_episode", workers=2, progress=False
+        )
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert "LP_NUM_THREADS" not in os.environ
 
 
 def test_one_stream_records_no_per_episode_seeding(tmp_path):

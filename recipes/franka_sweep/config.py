@@ -42,9 +42,10 @@ class SweepCollectConfig:
         seeding: ``"stream"``: every episode draws from one random stream (the dataset the
             docs' figures come from); ``"per_episode"``: each from its own, so that episodes
             can be played in parallel (`collect_franka_sweep_dataset`).
-        workers: processes of a torchrl ``ParallelEnv`` that share the episodes, each playing
-            whole ones; more than one needs ``seeding="per_episode"``. A bookkeeping setting:
-            every count writes the same dataset.
+        workers: processes that share the episodes, each playing whole ones: the recipe's
+            own and ``workers - 1`` of a torchrl ``ParallelEnv``; more than one needs
+            ``seeding="per_episode"``. A bookkeeping setting: every count writes the same
+            dataset.
     """
 
     train_episodes: int = 300

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import os
+import threading
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from typing import Literal
 
@@ -273,10 +276,10 @@ def collect_franka_sweep_dataset(
     ``seeding="stream"`` plays the episodes one after the other on one env, all drawing from
     one random stream seeded by ``seed``. With ``seeding="per_episode"`` episode ``k`` draws
     from its own stream, seeded by ``(seed, k)``, so any process can play any episode:
-    ``workers=N`` shares them among the ``N`` processes of a torchrl `ParallelEnv`, each of
-    which plays whole episodes and sends back their rows, and every ``N`` writes the same
-    dataset (another one than the single stream's; the metadata records
-    ``"seeding": "per_episode"``).
+    ``workers=N`` shares them, a chunk of episodes at a time, between this process and the
+    ``N - 1`` workers of a torchrl `ParallelEnv`, which play whole episodes and send back their
+    rows, and every ``N`` writes the same dataset (another one than the single stream's; the
+    metadata records ``"seeding": "per_episode"``).
 
     Args:
         path: destination folder (must not exist); written atomically.
@@ -286,8 +289,8 @@ def collect_franka_sweep_dataset(
         scripted_fraction: share of scripted episodes, in ``[0, 1]``.
         seed: seed of the whole collection.
         seeding: ``"stream"`` or ``"per_episode"`` (see above).
-        workers: episodes played at once, each in its own process; more than one needs
-            ``seeding="per_episode"``. One plays them in this process.
+        workers: processes that play episodes at once, this one included; more than one
+            needs ``seeding="per_episode"``. One plays them all in this process.
         progress: show a tqdm bar.
 
     Returns:
@@ -402,47 +405,85 @@ def _numbered_episode(
     return rows.set("episode", torch.full((rows.shape[0],), episode))
 
 
+def _play_seeded_episodes(
+    env: FrankaSweepEnv, steps: int, seed: int, episodes: list[tuple[str, int, bool]]
+) -> list[TensorDict]:
+    """The rows of ``episodes`` (split, id, scripted), each from its own stream ``(seed, id)``."""
+    return [
+        _numbered_episode(env, steps, episode, scripted, np.random.default_rng([seed, episode]))
+        for _, episode, scripted in episodes
+    ]
+
+
 class _SweepEpisodeWorker(GymEnv):
     """torchrl's `GymEnv` of the sweep env, which also plays whole dataset episodes where it runs.
 
     A `ParallelEnv` forwards a method call to every worker's env and returns their results, so
-    ``parallel_env.play_share(episodes, seed)`` plays ``episodes[worker::workers]`` in every
-    worker at once, each episode from its own stream, and sends back the finished rows: one
-    exchange per call instead of one per step. Mesa's software renderer is kept to one thread,
-    so that the workers, one per core, do not contend for the cores.
+    ``parallel_env.play_share(shares, seed)`` plays ``shares[worker]`` in every worker at once,
+    each episode from its own stream, and sends back the finished rows: one exchange per call
+    instead of one per step. torch (the `ParallelEnv`'s ``num_sub_threads``) and Mesa's software
+    renderer are kept to one thread each, so that the processes, one per core, do not contend
+    for the cores.
 
     Args:
         config: env settings.
         steps: actions per episode.
-        worker: this worker's index.
-        workers: the number of workers sharing the episodes.
+        worker: this worker's index in the `ParallelEnv`.
         **kwargs: passed on to `GymEnv` (a `ParallelEnv` adds settings of its own).
     """
 
-    def __init__(
-        self, config: FrankaSweepConfig, steps: int, worker: int, workers: int, **kwargs
-    ) -> None:
-        os.environ.setdefault("LP_NUM_THREADS", "1")
-        torch.set_num_threads(1)
+    def __init__(self, config: FrankaSweepConfig, steps: int, worker: int, **kwargs) -> None:
         register_envs()
         super().__init__(FRANKA_SWEEP_ID, config=config, max_episode_steps=steps, **kwargs)
         self.steps = steps
         self.worker = worker
-        self.workers = workers
 
-    def play_share(self, episodes: list[tuple[str, int, bool]], seed: int) -> list[TensorDict]:
-        """The rows of this worker's share of ``episodes`` (split, id, scripted), in order."""
-        sweep = self._env.unwrapped  # the FrankaSweepEnv that the in-process collection steps
-        return [
-            _numbered_episode(
-                sweep, self.steps, episode, scripted, np.random.default_rng([seed, episode])
-            )
-            for _, episode, scripted in episodes[self.worker :: self.workers]
-        ]
+    def play_share(self, shares: list[list[tuple[str, int, bool]]], seed: int) -> list[TensorDict]:
+        """The rows of the episodes (split, id, scripted) in ``shares[worker]``, in order."""
+        # The unwrapped env is the FrankaSweepEnv that the in-process collection steps.
+        with _one_renderer_thread():
+            return _play_seeded_episodes(self._env.unwrapped, self.steps, seed, shares[self.worker])
 
 
-# Episodes each worker plays per exchange: few enough to keep the progress bar moving.
-_EPISODES_PER_EXCHANGE = 8
+@contextlib.contextmanager
+def _one_renderer_thread():
+    """Mesa's software renderer on one thread, if this process first renders in this block.
+
+    Mesa reads ``LP_NUM_THREADS`` once, when a process first renders, so the count holds for
+    every later render in the process too. A value the user set is kept.
+    """
+    unset = "LP_NUM_THREADS" not in os.environ
+    if unset:
+        os.environ["LP_NUM_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        if unset:
+            del os.environ["LP_NUM_THREADS"]
+
+
+# Episodes a process plays per chunk: few enough to keep the progress bar moving and to share
+# the last ones evenly.
+_EPISODES_PER_CHUNK = 8
+
+
+class _ChunkQueue:
+    """Chunks of episode positions, handed to whichever process asks first, until stopped."""
+
+    def __init__(self, chunks: list[list[int]]) -> None:
+        self._chunks = iter(chunks)
+        self._lock = threading.Lock()
+        self._stopped = False
+
+    def take(self) -> list[int]:
+        """The next chunk; empty once every chunk is out or the queue is stopped."""
+        with self._lock:
+            return [] if self._stopped else next(self._chunks, [])
+
+    def stop(self) -> None:
+        """Hand out no more chunks (a process failed)."""
+        with self._lock:
+            self._stopped = True
 
 
 def _play_in_workers(
@@ -453,26 +494,60 @@ def _play_in_workers(
     workers: int,
     bar,
 ) -> list[TensorDict]:
-    """The episodes of ``schedule`` shared by the ``workers`` processes of a `ParallelEnv`.
+    """The episodes of ``schedule``, played by this process and ``workers - 1`` others.
 
-    Each worker plays whole episodes, each from its own stream, so every episode is the one the
-    in-process collection plays (`_SweepEpisodeWorker`).
+    The others are the workers of a `ParallelEnv` (`_SweepEpisodeWorker`), driven from a
+    thread of this process. The episodes go out a chunk at a time to whichever process is
+    free, so this process plays while the workers start, and the last chunks go to whichever
+    finishes first. Each worker's first chunk is kept for it, so that every process plays.
+    Every episode draws from its own stream, so it is the episode the in-process collection
+    plays wherever it runs.
     """
-    env = ParallelEnv(
-        workers,
-        functools.partial(_SweepEpisodeWorker, config, steps),
-        create_env_kwargs=[{"worker": i, "workers": workers} for i in range(workers)],
-        use_buffers=False,
-    )
-    played = []
-    try:
-        env.start()
-        exchange = workers * _EPISODES_PER_EXCHANGE
-        for start in range(0, len(schedule), exchange):
-            chunk = schedule[start : start + exchange]
-            shares = env.play_share(chunk, seed)
-            played += [shares[k % workers][k // workers] for k in range(len(chunk))]
-            bar.update(len(chunk))
-    finally:
-        env.close()
+    size = min(_EPISODES_PER_CHUNK, -(-len(schedule) // workers))
+    chunks = [list(range(k, min(k + size, len(schedule)))) for k in range(0, len(schedule), size)]
+    kept = chunks[1:workers] + [[]] * (workers - len(chunks))
+    queue = _ChunkQueue(chunks[:1] + chunks[workers:])
+    played: list[TensorDict | None] = [None] * len(schedule)
+    recording = threading.Lock()
+
+    def record(positions: list[int], rows: list[TensorDict]) -> None:
+        with recording:
+            for position, episode_rows in zip(positions, rows, strict=True):
+                played[position] = episode_rows
+            bar.update(len(positions))
+
+    def drive_workers() -> None:
+        try:
+            env = ParallelEnv(
+                workers - 1,
+                functools.partial(_SweepEpisodeWorker, config, steps),
+                create_env_kwargs=[{"worker": i} for i in range(workers - 1)],
+                use_buffers=False,
+                metadata_from_workers=True,  # starts the workers; builds no env in this process
+            )
+            try:
+                shares = kept
+                while any(shares):
+                    rows = env.play_share([[schedule[k] for k in share] for share in shares], seed)
+                    for share, share_rows in zip(shares, rows, strict=True):
+                        record(share, share_rows)
+                    shares = [queue.take() for _ in shares]
+            finally:
+                env.close()
+        except BaseException:
+            queue.stop()
+            raise
+
+    with ThreadPoolExecutor(max_workers=1) as pool, _one_renderer_thread():
+        others = pool.submit(drive_workers)
+        env = FrankaSweepEnv(config)
+        try:
+            while chunk := queue.take():
+                record(chunk, _play_seeded_episodes(env, steps, seed, [schedule[k] for k in chunk]))
+        except BaseException:
+            queue.stop()
+            raise
+        finally:
+            env.close()
+        others.result()
     return played
