@@ -11,8 +11,11 @@ weights: the cost does not depend on them), and times one control step at batch 
   runs the critic on the task action and the fallback actor on every step, whichever action
   it executes.
 
-Each is timed eager and under ``torch.compile``; the table gives the median and the 99th
-percentile of the whole step in milliseconds and the tracker's share of the median. By
+Each is timed eager, under ``torch.compile`` and as the `torch.export` program that
+`export_safety_filter` writes, loaded back from its file (the tracker and the filter in one
+program; a camera image above 128 px is resized before it). The table gives the median and the
+99th percentile of the whole step in milliseconds and the tracker's share of the median (``-``
+for the exported step, whose parts are not timed apart). By
 default torch runs on one thread, as one core of a robot's computer would give it. With
 ``--fallback-candidates K`` every setting is timed twice, with the actor as the fallback and
 with a `CriticRefinedActor` over ``K`` candidate actions (``K + 1`` critic evaluations in one
@@ -23,9 +26,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -35,10 +41,13 @@ from tensordict.nn import TensorDictModule
 from anysafe_trl.modules import (
     CriticRefinedActor,
     LeastRestrictiveFilter,
+    export_safety_filter,
+    load_exported_filter,
     make_constraint_actor,
     make_constraint_critic,
 )
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 from recipes.dubins import PRESETS as DUBINS_PRESETS
 from recipes.franka_sweep import PRESETS as FRANKA_PRESETS
@@ -52,23 +61,26 @@ TASKS = {
 }
 
 
+def resize_to_encoded(pixels: torch.Tensor) -> torch.Tensor:
+    """``[N, 3, H, W]`` camera images resized to 128 px (antialiased bilinear)."""
+    size = (LARGEST_ENCODED, LARGEST_ENCODED)
+    smaller = F.interpolate(pixels.float(), size, mode="bilinear", antialias=True)
+    return smaller.round().clamp(0, 255).to(torch.uint8)
+
+
 def control_step(model: RSSMWorldModel, shield: LeastRestrictiveFilter) -> Callable:
     """One tracked-and-filtered step: ``(state, window) -> (state, action, tracker seconds)``.
 
-    Camera images above 128 px are first resized to 128 px (antialiased bilinear), which the
-    tracker's time includes.
+    Camera images above 128 px are first resized to 128 px, which the tracker's time includes.
     """
-
-    def resize(pixels: torch.Tensor) -> torch.Tensor:
-        size = (LARGEST_ENCODED, LARGEST_ENCODED)
-        smaller = F.interpolate(pixels.float(), size, mode="bilinear", antialias=True)
-        return smaller.round().clamp(0, 255).to(torch.uint8)
 
     def step(previous: TensorDict, window: TensorDict) -> tuple[TensorDict, torch.Tensor, float]:
         start = time.perf_counter()
         pixels = window["pixels"]
         if pixels.shape[-1] > LARGEST_ENCODED:
-            window["pixels"] = resize(pixels.flatten(0, 1)).unflatten(0, pixels.shape[:2])
+            window["pixels"] = resize_to_encoded(pixels.flatten(0, 1)).unflatten(
+                0, pixels.shape[:2]
+            )
         latents = model.observe(window, previous, sample=False).squeeze(-1)
         tracked = time.perf_counter()
         td = TensorDict(latent=latents["latent"], batch_size=[1])
@@ -79,17 +91,49 @@ def control_step(model: RSSMWorldModel, shield: LeastRestrictiveFilter) -> Calla
     return step
 
 
+def exported_step(model: RSSMWorldModel, shield: LeastRestrictiveFilter) -> Callable:
+    """The same step as the program `export_safety_filter` writes, loaded back from its file.
+
+    The tracker and the filter are one program, so the tracker's time is not measured apart.
+    """
+    with tempfile.TemporaryDirectory() as folder:
+        written = export_safety_filter(LatentTracker(model), shield, Path(folder) / "step.pt2")
+        program = load_exported_filter(written)
+    later = torch.zeros(1, 1, dtype=torch.bool)
+    task_action = torch.zeros(1, model.config.action_dim)
+    constraint = shield.constraint[None]
+
+    def step(previous: TensorDict, window: TensorDict) -> tuple[TensorDict, torch.Tensor, float]:
+        pixels = window["pixels"][:, 0]
+        if pixels.shape[-1] > LARGEST_ENCODED:
+            pixels = resize_to_encoded(pixels)
+        proprio = window["proprio"][:, 0] if "proprio" in window.keys() else None
+        out = program(
+            pixels,
+            proprio,
+            window["prev_action"][:, 0],
+            previous["state"],
+            previous["belief"],
+            later,
+            task_action,
+            constraint,
+        )
+        state = TensorDict(state=out["state"], belief=out["belief"], batch_size=[1])
+        return state, out["action"], float("nan")
+
+    return step
+
+
 @torch.no_grad()
 def time_steps(
+    step: Callable,
     model: RSSMWorldModel,
-    shield: LeastRestrictiveFilter,
     image_size: int,
     proprio_dim: int,
     steps: int,
     warmup: int,
 ) -> tuple[list[float], list[float]]:
-    """Wall time of ``steps`` control steps and the tracker's part of each, in seconds."""
-    step = control_step(model, shield)
+    """Wall time of ``steps`` calls of ``step`` and the tracker's part of each, in seconds."""
     generator = torch.Generator().manual_seed(0)
     images = torch.randint(
         0, 256, (16, 1, 1, 3, image_size, image_size), dtype=torch.uint8, generator=generator
@@ -178,7 +222,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), batch 1")
     print("| task | image | mode | fallback | median ms | p99 ms | tracker share of median |")
     print("|---|---|---|---|---|---|---|")
-    modes = ("eager",) if args.no_compile else ("eager", "compile")
+    modes = ("eager", "export") if args.no_compile else ("eager", "compile", "export")
     fallbacks = (0, args.fallback_candidates) if args.fallback_candidates else (0,)
     for task, (config, proprio_dim, action_dim, image_sizes) in TASKS.items():
         for image_size in image_sizes:
@@ -187,15 +231,22 @@ def main() -> None:
                     model, shield = build(config, proprio_dim, action_dim, image_size, candidates)
                     if mode == "compile":
                         model, shield = compiled(model, shield)
+                    make_step = exported_step if mode == "export" else control_step
                     totals, tracker = time_steps(
-                        model, shield, image_size, proprio_dim, args.steps, args.warmup
+                        make_step(model, shield),
+                        model,
+                        image_size,
+                        proprio_dim,
+                        args.steps,
+                        args.warmup,
                     )
                     median = statistics.median(totals)
                     fallback = f"refined, {candidates} candidates" if candidates else "actor"
+                    share = statistics.median(tracker) / median
                     print(
                         f"| {task} | {image_size} px | {mode} | {fallback} | "
                         f"{1e3 * median:.2f} | {1e3 * percentile(totals, 0.99):.2f} | "
-                        f"{statistics.median(tracker) / median:.2f} |"
+                        f"{'-' if math.isnan(share) else f'{share:.2f}'} |"
                     )
 
 

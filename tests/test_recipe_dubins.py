@@ -301,3 +301,26 @@ def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run
     exec(imagined_check, namespace)  # likewise
     assert isinstance(namespace["shield"].critic, ImaginedFallbackValue)
     assert namespace["rollout"]["filtered"].dtype == torch.bool
+
+
+def test_the_filter_page_export_snippet_runs_the_program_it_writes(
+    finished_smoke_run, tmp_path, monkeypatch
+):
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
+    blocks = [
+        block.replace("runs/dubins-quick", str(finished_smoke_run))
+        for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
+    ]
+    critic_check = next(block for block in blocks if "latent_safety_filter(" in block)
+    (export,) = [block for block in blocks if "export_safety_filter(" in block]
+    monkeypatch.chdir(tmp_path)  # the snippet writes its program to the working folder
+    namespace = {}
+    exec(critic_check, namespace)
+    exec(export, namespace)  # continues the first snippet
+    assert (tmp_path / "anysafe_dubins.pt2").is_file()
+    out = namespace["out"]
+    assert out["action"].shape == (4, 1) and out["filtered"].dtype == torch.bool
+    assert torch.isfinite(out["latent"]).all()

@@ -11,6 +11,11 @@ from anysafe_trl.modules.conditioned import (
     make_constraint_actor,
     make_constraint_critic,
 )
+from anysafe_trl.modules.exported_step import (
+    SafetyFilterStep,
+    export_safety_filter,
+    load_exported_filter,
+)
 from anysafe_trl.modules.imagined_value import ImaginedFallbackValue
 from anysafe_trl.modules.projector import (
     CosineMargin,
@@ -45,6 +50,8 @@ __all__ = [
     "NearestPrototype",
     "OccupancyFeatures",
     "ProjectorTrainingConfig",
+    "SafetyFilterStep",
+    "export_safety_filter",
     "nearest_object_distance",
     "object_occupancy_similarity",
     "position_kernel_similarity",
@@ -52,6 +59,7 @@ __all__ = [
     "labelled_latents",
     "labelled_rows",
     "latent_safety_filter",
+    "load_exported_filter",
     "load_projector",
     "make_constraint_actor",
     "make_constraint_critic",

@@ -245,7 +245,8 @@ class RSSMWorldModel(nn.Module):
                 )
             parts.append(self.proprio_encoder(proprio))
         embedding = torch.cat(parts, -1)
-        if not torch.isfinite(embedding).all():
+        # An exported program cannot raise on values: there a NaN latent makes a filter stop.
+        if not torch.compiler.is_exporting() and not torch.isfinite(embedding).all():
             raise ValueError("RSSMWorldModel: observations contain NaN or inf.")
         return embedding
 
