@@ -13,6 +13,7 @@ from anysafe_trl.tasks.franka_sweep import (  # noqa: E402
     FrankaSweepEnv,
     SweepEpisodeScript,
     collect_franka_sweep_dataset,
+    merge_franka_sweep_shards,
     simulate_sweep_episode,
 )
 
@@ -104,3 +105,56 @@ def test_a_script_draws_its_reset_seed_goal_and_drift_first():
     script = SweepEpisodeScript(np.random.default_rng(3), scripted=True)
     assert script.reset_seed == int(rng.integers(2**31))
     assert script.goal.shape == (2,) and script.drift.shape == (3,)
+
+
+def collect_shard(folder, index, count=2, **kwargs):
+    settings = dict(steps=STEPS, seeding="per_episode", progress=False) | kwargs
+    return collect_franka_sweep_dataset(
+        folder / f"shard{index}-{count}", EPISODES, shard=(index, count), **settings
+    )
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("shards")
+    # One shard on two local workers: shards and workers compose.
+    return [collect_shard(folder, 0, workers=2), collect_shard(folder, 1)]
+
+
+def test_merged_shards_are_the_dataset_of_one_collection(parallel_datasets, shards, tmp_path):
+    assert shards[0].episode_ids("train") == [0, 2] and shards[1].episode_ids("test") == [4]
+    merged = merge_franka_sweep_shards([shard.path for shard in reversed(shards)], tmp_path / "m")
+    whole = parallel_datasets[1]
+    assert merged.fingerprint == whole.fingerprint
+    for split in EPISODES:
+        for key in whole[split].keys():
+            assert torch.equal(merged[split][key], whole[split][key]), (split, key)
+
+
+def test_an_incomplete_or_mixed_set_of_shards_is_refused(parallel_datasets, shards, tmp_path):
+    with pytest.raises(ValueError, match=r"has 2 shards; \[1\] missing"):
+        merge_franka_sweep_shards([shards[0].path], tmp_path / "m")
+    with pytest.raises(ValueError, match="are both shard 0"):
+        merge_franka_sweep_shards([shards[0].path, shards[0].path], tmp_path / "m")
+    other = collect_shard(tmp_path, 1, seed=1)
+    with pytest.raises(ValueError, match=r"another collection .* differ in \['seed'\]"):
+        merge_franka_sweep_shards([shards[0].path, other.path], tmp_path / "m")
+    with pytest.raises(ValueError, match="is not a shard"):
+        merge_franka_sweep_shards([shards[0].path, parallel_datasets[1].path], tmp_path / "m")
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize(
+    "shard, seeding, match",
+    [
+        ((2, 2), "per_episode", "0 <= index < count"),
+        ((0,), "per_episode", "0 <= index < count"),
+        ((0, 3), "per_episode", "need >= 3 episodes per split"),
+        ((0, 2), "stream", "a shard needs seeding='per_episode'"),
+    ],
+)
+def test_a_bad_shard_is_refused_by_name(tmp_path, shard, seeding, match):
+    with pytest.raises(ValueError, match=match):
+        collect_franka_sweep_dataset(
+            tmp_path / "d", EPISODES, steps=STEPS, seeding=seeding, shard=shard, progress=False
+        )
