@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import shutil
 import statistics
 import tempfile
 import time
@@ -33,7 +34,11 @@ from recipes.franka_sweep import PRESETS
 
 
 def timed_collection(preset: str, folder: Path, episodes: int, workers: int):
-    """The dataset's fingerprint, its environment steps and the seconds collecting it took."""
+    """The dataset's fingerprint, its environment steps and the seconds collecting it took.
+
+    The dataset is deleted once measured: the paper's takes 5.7 GB, and a run collects it
+    twice per round.
+    """
     config = PRESETS[preset][1]
     start = time.perf_counter()
     data = collect_franka_sweep_dataset(
@@ -48,7 +53,10 @@ def timed_collection(preset: str, folder: Path, episodes: int, workers: int):
     )
     seconds = time.perf_counter() - start
     frames = data["train"].shape[0] - episodes  # every row but an episode's first is a step
-    return data.fingerprint, frames, seconds
+    fingerprint = data.fingerprint
+    del data
+    shutil.rmtree(folder)
+    return fingerprint, frames, seconds
 
 
 def in_fresh_process(*args):

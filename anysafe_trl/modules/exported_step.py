@@ -162,7 +162,8 @@ def export_safety_filter(
 ) -> Path:
     """Export one control step ([`SafetyFilterStep`][]) with `torch.export` and save it.
 
-    The program is traced at a fixed ``batch`` and the world model's image size, and written
+    The program is traced at a fixed ``batch`` and the world model's image size, with the
+    filter's networks in eval mode (as the tracker puts the world model), and written
     atomically. It runs with torch alone: ``torch.export.load(path).module()`` takes the
     step's inputs in order and returns its outputs (a dict), with no import of this library,
     tensordict or torchrl ([`load_exported_filter`][] does the same with clearer errors).
