@@ -17,12 +17,16 @@ def require_entries(rows: TensorDictBase, keys: Iterable[str], caller: str) -> N
             )
 
 
+def require_count(value: object, name: str, caller: str) -> None:
+    """Raise a ``ValueError`` naming ``name`` unless ``value`` is an int >= 1."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{caller}: {name} must be an int >= 1, got {value!r}.")
+
+
 def require_counts(config: object, *names: str) -> None:
     """Raise a ``ValueError`` naming the first field of ``config`` that is not an int >= 1."""
     for name in names:
-        value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{type(config).__name__}: {name} must be an int >= 1, got {value!r}.")
+        require_count(getattr(config, name), name, type(config).__name__)
 
 
 def require_positive(config: object, *names: str) -> None:

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from anysafe_trl._checks import require_count
 from anysafe_trl.modules.safety_filter import LeastRestrictiveFilter
 
 if TYPE_CHECKING:
@@ -205,8 +206,7 @@ def export_safety_filter(
         >>> out["action"].shape, out["filtered"].dtype
         (torch.Size([1, 1]), torch.bool)
     """
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"export_safety_filter: batch must be an int >= 1, got {batch!r}.")
+    require_count(batch, "batch", "export_safety_filter")
     step = SafetyFilterStep(tracker, shield).eval()
     config = step.world_model.config
     state, belief = step.initial_state(batch)
@@ -261,14 +261,7 @@ def load_exported_filter(path: str | os.PathLike) -> torch.nn.Module:
 def _constraint_dim(shield: LeastRestrictiveFilter, constraint_dim: int | None) -> int:
     """The constraint's size: as given, else the filter's own constraint's."""
     if constraint_dim is not None:
-        if (
-            isinstance(constraint_dim, bool)
-            or not isinstance(constraint_dim, int)
-            or constraint_dim < 1
-        ):
-            raise ValueError(
-                f"export_safety_filter: constraint_dim must be an int >= 1, got {constraint_dim!r}."
-            )
+        require_count(constraint_dim, "constraint_dim", "export_safety_filter")
         return constraint_dim
     if shield.constraint is None:
         raise ValueError(

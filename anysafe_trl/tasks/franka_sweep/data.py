@@ -19,6 +19,7 @@ from torchrl.envs import GymEnv, ParallelEnv
 from tqdm.auto import tqdm
 
 import anysafe_trl
+from anysafe_trl._checks import require_count
 from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
 from anysafe_trl.envs.registration import FRANKA_SWEEP_ID, register_envs
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig
@@ -327,10 +328,7 @@ def collect_franka_sweep_dataset(
             f"collect_franka_sweep_dataset: seeding must be 'stream' or 'per_episode', "
             f"got {seeding!r}."
         )
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(
-            f"collect_franka_sweep_dataset: workers must be an int >= 1, got {workers!r}."
-        )
+    require_count(workers, "workers", "collect_franka_sweep_dataset")
     if workers > 1 and seeding == "stream":
         raise ValueError(
             f"collect_franka_sweep_dataset: workers={workers} needs seeding='per_episode': "
