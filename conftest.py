@@ -1,6 +1,7 @@
 """Test-session set-up shared by the test suite and the doctests."""
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -10,20 +11,63 @@ import pytest
 # torchrl.envs) before anysafe_trl sets its headless default.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+# Floats of a smoke run drift in the sixth digit between CPUs (vector width, BLAS kernels): the
+# largest drift seen was 1.3e-5 relative, so 1e-4 leaves a margin and still catches any change
+# a refactor makes to what is computed. ABS_TOL covers values that should be zero.
+REL_TOL = 1e-4
+ABS_TOL = 1e-9
+
+
+def metric_differences(measured, recorded, path: str = "") -> list[str]:
+    """Every leaf where two JSON trees differ, as ``"path: measured X, recorded Y"`` lines.
+
+    Keys, strings, booleans, integers and ``None`` must be equal; floats must agree within
+    ``REL_TOL`` (relative) or ``ABS_TOL``; a NaN matches only a NaN.
+    """
+    where = path or "<root>"
+    if isinstance(recorded, dict) and isinstance(measured, dict):
+        lines = [f"{path}.{k}: missing" for k in sorted(recorded.keys() - measured.keys())]
+        lines += [f"{path}.{k}: not recorded" for k in sorted(measured.keys() - recorded.keys())]
+        for key in sorted(recorded.keys() & measured.keys()):
+            lines += metric_differences(measured[key], recorded[key], f"{path}.{key}")
+        return lines
+    if isinstance(recorded, list) and isinstance(measured, list):
+        if len(recorded) != len(measured):
+            return [f"{where}: {len(measured)} items, recorded {len(recorded)}"]
+        lines = []
+        for index, (got, want) in enumerate(zip(measured, recorded, strict=True)):
+            lines += metric_differences(got, want, f"{path}[{index}]")
+        return lines
+    if isinstance(recorded, float) and isinstance(measured, float):
+        if math.isnan(recorded) or math.isnan(measured):
+            same = math.isnan(recorded) and math.isnan(measured)
+        else:
+            same = math.isclose(measured, recorded, rel_tol=REL_TOL, abs_tol=ABS_TOL)
+    else:
+        same = type(measured) is type(recorded) and measured == recorded
+    return [] if same else [f"{where}: measured {measured!r}, recorded {recorded!r}"]
+
 
 @pytest.fixture
-def smoke_metrics_match():
-    """``match(metrics, recipe)``: whether a smoke run's metrics equal the recorded ones.
+def check_smoke_metrics():
+    """``check(metrics, recipe)``: fail, naming every leaf that differs from the recorded run.
 
     The files in ``tests/data`` hold what the smoke presets measured when they were written
-    (timings and the run folder aside), so a refactor that changes a number fails. A change
-    meant to change the numbers rewrites them from ``python -m recipes.RECIPE smoke --threads
-    2``'s ``metrics.json``, without ``seconds`` and ``run_dir``.
+    (timings and the run folder aside), so a refactor that changes a number fails; floats are
+    compared with a relative tolerance (``REL_TOL``), so another CPU passes. A change meant to
+    change the numbers rewrites them from ``python -m recipes.RECIPE smoke --threads 2``'s
+    ``metrics.json``, without ``seconds`` and ``run_dir``.
     """
 
-    def match(metrics: dict, recipe: str) -> bool:
+    def check(metrics: dict, recipe: str) -> None:
         recorded = Path(__file__).parent / "tests" / "data" / f"{recipe}_smoke_metrics.json"
         measured = {k: v for k, v in metrics.items() if k not in ("seconds", "run_dir")}
-        return measured == json.loads(recorded.read_text())
+        differences = metric_differences(measured, json.loads(recorded.read_text()))
+        if differences:
+            pytest.fail(
+                f"{len(differences)} smoke metric(s) of {recipe} differ from {recorded.name}:\n"
+                + "\n".join(differences),
+                pytrace=False,
+            )
 
-    return match
+    return check

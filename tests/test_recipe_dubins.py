@@ -62,7 +62,7 @@ def test_presets_scale_up():
     assert PRESETS["paper"][1].env.image_size == 128
 
 
-def test_command_line_runs_the_smoke_preset(tmp_path, smoke_metrics_match):
+def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics):
     result = subprocess.run(
         [
             sys.executable,
@@ -95,7 +95,7 @@ def test_command_line_runs_the_smoke_preset(tmp_path, smoke_metrics_match):
     ]
     assert "[filter] anysafe trained" in result.stdout and "[report] wrote" in result.stdout
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert smoke_metrics_match(metrics, "dubins")  # the numbers of the recorded smoke run
+    check_smoke_metrics(metrics, "dubins")  # the numbers of the recorded smoke run
     anysafe = metrics["variants"]["anysafe"]
     assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
     assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]

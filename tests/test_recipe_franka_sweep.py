@@ -26,7 +26,7 @@ def smoke(tmp_path, **changes):
 
 
 def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
-    tmp_path, capsys, smoke_metrics_match
+    tmp_path, capsys, check_smoke_metrics
 ):
     config = smoke(tmp_path)
     paths = run(config)
@@ -58,7 +58,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
         "fixed2.pt",
     ]
     metrics = json.loads(paths["evaluate"].read_text())
-    assert smoke_metrics_match(metrics, "franka_sweep")  # the numbers of the recorded smoke run
+    check_smoke_metrics(metrics, "franka_sweep")  # the numbers of the recorded smoke run
     assert metrics["sweeps"] == 2
     assert set(metrics["filters"]) == {
         "unfiltered",

@@ -15,7 +15,7 @@ def smoke(tmp_path, **changes):
 
 
 def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
-    tmp_path, capsys, smoke_metrics_match
+    tmp_path, capsys, check_smoke_metrics
 ):
     config = smoke(tmp_path)
     paths = RECIPE.run(config)
@@ -28,7 +28,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     assert metrics["always_safe"]["recall"] == 1.0 and metrics["always_safe"]["fpr"] == 1.0
     assert set(metrics) >= {"delta", "filter", "failure_set", "seconds"}
     assert "| filter |" in (tmp_path / "report.md").read_text()
-    assert smoke_metrics_match(metrics, "point_mass")
+    check_smoke_metrics(metrics, "point_mass")
     capsys.readouterr()
     RECIPE.run(config)
     printed = capsys.readouterr().out
