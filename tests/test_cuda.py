@@ -61,7 +61,7 @@ def test_the_dubins_smoke_recipe_runs_every_stage_on_cuda_and_a_rerun_reuses_the
     )
     RECIPE.run(config)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    anysafe = metrics["variants"]["anysafe"]
+    anysafe = metrics["test"]["variants"]["anysafe"]
     assert all(math.isfinite(anysafe[key]) for key in ("fpr", "recall", "safe_rate"))
     assert next(load_world_model(tmp_path / "world_model.pt", "cuda").parameters()).is_cuda
     capsys.readouterr()

@@ -64,7 +64,11 @@ def test_empty_classes_give_nan_not_a_crash():
         "f1",
         "balanced_accuracy",
         "unsafe_iou",
+        "fpr_ci95",
+        "recall_ci95",
+        "precision_ci95",
     }
+    assert SafetyConfusion().summary()["fpr_ci95"] is None  # no unsafe state: no interval
 
 
 def test_bad_labels_raise():
@@ -192,10 +196,8 @@ def test_selectivity_without_interventions_or_far_steps_and_bad_input():
         kept_displacement(torch.ones(2), torch.tensor([0.1, 0.0]))
 
 
-def test_rescue_rate_and_left_arena_share_on_hand_made_rollouts():
-    from tensordict import TensorDict
-
-    from anysafe_trl.evaluation import rescue_rate
+def test_rescue_rates_and_left_arena_share_on_hand_made_rollouts():
+    from anysafe_trl.evaluation import rescue_rates
 
     alone = TensorDict(
         failed=torch.tensor([True, True, True, False]),
@@ -209,11 +211,18 @@ def test_rescue_rate_and_left_arena_share_on_hand_made_rollouts():
         min_distance=torch.tensor([0.6, 0.2, 0.7, 1.0]),
         batch_size=[4],
     )
-    # Two of the three starts the task policy fails are kept safe; the fourth does not count.
-    assert rescue_rate(shielded, alone) == pytest.approx(2 / 3)
-    assert rescue_rate(shielded, shielded.set("failed", torch.zeros(4, dtype=torch.bool))) is None
+    # Two of the three starts the task policy fails are kept safe, one of them by leaving the
+    # arena; the fourth start does not count.
+    rates = rescue_rates(shielded, alone)
+    assert rates["rescue_rate"] == pytest.approx(2 / 3)
+    assert rates["rescue_in_arena"] == pytest.approx(1 / 3)
+    assert rates["rescue_starts"] == 3
+    low, high = rates["rescue_in_arena_ci95"]
+    assert low < 1 / 3 < high
+    never_fails = rescue_rates(shielded, shielded.set("failed", torch.zeros(4, dtype=torch.bool)))
+    assert never_fails["rescue_rate"] is None and never_fails["rescue_in_arena_ci95"] is None
     with pytest.raises(ValueError, match="same starts"):
-        rescue_rate(shielded[:3], alone)
+        rescue_rates(shielded[:3], alone)
     # A car that fails and then leaves the arena counts as failed, not as having left.
     both = alone.clone().set("left_arena", torch.tensor([True, False, False, True]))
     assert rollout_metrics(both)["left_arena"] == 0.25
@@ -234,3 +243,39 @@ def test_constant_turn_policies_are_the_protocols_free_references():
     assert not circling["failed"].any() and not circling["left_arena"].any()
     with pytest.raises(ValueError, match="turn"):
         ConstantTurnPolicy(2.0)
+
+
+@pytest.mark.parametrize(("rate", "trials"), [(0.5, 30), (0.9, 30), (0.97, 250), (0.995, 250)])
+def test_wilson_intervals_cover_simulated_bernoulli_rates(rate, trials):
+    from anysafe_trl.evaluation import wilson_interval
+
+    generator = torch.Generator().manual_seed(0)
+    draws = torch.rand(4000, trials, generator=generator) < rate
+    covered = 0
+    for successes in draws.sum(-1).tolist():
+        low, high = wilson_interval(successes, trials)
+        covered += low <= rate <= high
+    # Wilson's coverage is near 95% (a little below for rates near 0 or 1 at small n); over
+    # 4000 experiments the share is within about +-0.7% of its expectation.
+    assert 0.92 <= covered / len(draws) <= 0.98
+
+
+def test_wilson_interval_refuses_what_is_not_a_count():
+    from anysafe_trl.evaluation import wilson_interval
+
+    for successes, trials in ((3, 2), (-1, 4), (1, 0), (0.5, 4)):
+        with pytest.raises(ValueError, match="successes"):
+            wilson_interval(successes, trials)
+    with pytest.raises(ValueError, match="confidence"):
+        wilson_interval(1, 2, confidence=1.0)
+
+
+def test_confusion_summary_carries_intervals_of_its_shares():
+    counts = SafetyConfusion(
+        safe_as_safe=95, unsafe_as_safe=1, unsafe_as_unsafe=19, safe_as_unsafe=5
+    )
+    summary = counts.summary()
+    for name in ("fpr", "recall", "precision"):
+        low, high = summary[f"{name}_ci95"]
+        assert low < summary[name] < high
+    assert "balanced_accuracy_ci95" not in summary  # not a share of one count

@@ -91,6 +91,18 @@ def test_training_aligns_cosines_with_the_labels_on_held_out_rows(tmp_path):
     torch.testing.assert_close(reloaded(held_out["latent"]), projector(held_out["latent"]))
 
 
+def test_the_trained_weights_depend_on_the_seed_not_on_what_ran_before():
+    rows = synthetic_rows(count=200)
+    config = ProjectorTrainingConfig(steps=3, hidden=(16,), seed=4)
+    trained = []
+    for earlier_draws in (0, 7):
+        torch.manual_seed(123)
+        torch.rand(earlier_draws)  # another stage's use of the global generator
+        trained.append(train_projector(rows, config, **LABELS, progress=False).state_dict())
+    for name, weights in trained[0].items():
+        assert torch.equal(weights, trained[1][name]), name
+
+
 def test_missing_keys_and_bad_checkpoints_raise(tmp_path):
     with pytest.raises(KeyError, match="state"):
         train_projector(

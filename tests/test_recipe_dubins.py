@@ -96,20 +96,41 @@ def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics):
     assert "[filter] anysafe trained" in result.stdout and "[report] wrote" in result.stdout
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     check_smoke_metrics(metrics, "dubins")  # the numbers of the recorded smoke run
-    anysafe = metrics["variants"]["anysafe"]
-    assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
-    assert sorted(metrics["calibration"]) == ["0.3", "0.4", "0.5"]
-    for measured in metrics["calibration"].values():
-        assert 0 <= measured["set_recall"] <= 1 and measured["set_recall_pairs"] > 0
-        assert measured["coverage_target"] == pytest.approx(1 - 0.1)  # the smoke preset's alpha
-    assert sorted(metrics["references"]) == ["hard_left", "straight"]
-    for values in (anysafe, metrics["no_filter"], *metrics["references"].values()):
-        assert 0 <= values["left_arena"] <= values["safe_rate"] + 1e-6  # only safe ones leave
-    rescue = anysafe["rescue_rate"]
-    assert rescue is None or 0 <= rescue <= 1
+    for split in ("validation", "test"):
+        measured_set = metrics[split]
+        anysafe = measured_set["variants"]["anysafe"]
+        assert 0 <= anysafe["safe_rate"] <= 1 and anysafe["num_rollouts"] == 6
+        low, high = anysafe["safe_rate_ci95"]
+        assert low <= anysafe["safe_rate"] <= high
+        assert anysafe["fallback"] == "refined (9 candidates)"
+        assert measured_set["actor_fallback"]["fallback"] == "actor (paper)"
+        assert sorted(measured_set["calibration"]) == ["0.3", "0.4", "0.5"]
+        for radius, measured in measured_set["calibration"].items():
+            assert 0 <= measured["set_recall"] <= 1 and measured["set_recall_pairs"] > 0
+            assert measured["coverage_target"] == pytest.approx(1 - 0.1)  # the smoke's alpha
+            assert measured["overshoot"] == pytest.approx(
+                measured["mean_min_distance"] - float(radius)
+            )
+        assert sorted(measured_set["references"]) == ["hard_left", "straight"]
+        oracle = measured_set["oracle"]
+        assert oracle["safe_rate"] == 1.0  # the exact value keeps every safe start safe
+        assert measured_set["hard_starts"]["oracle"]["safe_rate"] == 1.0
+        for values in (
+            anysafe,
+            oracle,
+            measured_set["no_filter"],
+            *measured_set["references"].values(),
+        ):
+            assert 0 <= values["left_arena"] <= values["safe_rate"] + 1e-6  # only safe ones leave
+        for values in (anysafe, oracle, *measured_set["references"].values()):
+            if values["rescue_rate"] is not None:
+                assert 0 <= values["rescue_in_arena"] <= values["rescue_rate"] <= 1
     report = (tmp_path / "report.md").read_text()
-    assert "AnySafe (Z x Z) (paper) | 0.082" in report and "Table III" in report
+    assert "AnySafe (Z x Z), fallback actor (paper: distance label" in report
+    assert "| 0.082 |" in report and "Table III" in report
+    assert report.index("# Test set") < report.index("# Validation set")
     assert "What the protocol gives for free" in report and "| straight (no filter) |" in report
+    assert "| ground-truth oracle (least restrictive, exact value) |" in report
     for name in metrics["figures"]:
         assert name in report
         with Image.open(tmp_path / name) as image:
@@ -201,10 +222,16 @@ def test_every_filter_variant_trains_and_is_reported(tmp_path):
     )
     run(config)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert set(metrics["variants"]) == set(config.filter.selected())
+    assert set(metrics["test"]["variants"]) == set(config.filter.selected())
+    assert set(metrics["validation"]["variants"]) == set(config.filter.selected())
     assert len(config.filter.selected()) == 9
     report = (tmp_path / "report.md").read_text()
-    for name in ("Privileged-Fix", "Latent-Fix (ours)", "Z~ x Z~ (ours)", "Z x P (9 prototypes)"):
+    for name in (
+        "Privileged-Fix",
+        "Latent-Fix, fallback refined (9 candidates) (ours)",
+        "Z~ x Z~, fallback refined (9 candidates) (ours)",
+        "Z x P (9 prototypes)",
+    ):
         assert name in report
 
 
@@ -324,3 +351,28 @@ def test_the_filter_page_export_snippet_runs_the_program_it_writes(
     out = namespace["out"]
     assert out["action"].shape == (4, 1) and out["filtered"].dtype == torch.bool
     assert torch.isfinite(out["latent"]).all()
+
+
+def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_smoke_run):
+    from recipes.dubins.evaluate import VARIANTS, evaluation_contexts, rollout_assignment
+    from recipes.dubins.filters import filter_parts
+
+    config = smoke(finished_smoke_run)
+    model = load_world_model(finished_smoke_run / "world_model.pt")
+    dataset = OfflineDataset.load(finished_smoke_run / "dataset")
+    shared = filter_parts(config, model, dataset)
+    contexts = evaluation_contexts(config, model, dataset, shared["fixed_latent"])
+    assert [context.split for context in contexts.values()] == ["validation", "test"]
+    validation, test = contexts.values()
+    assert validation.seed != test.seed
+    assert not (validation.centres[:, None] == test.centres[None]).all(-1).any()
+    assert torch.cdist(validation.constraint_latents, test.constraint_latents).min() > 0
+    for facing in (None, config.evaluation.hard_facing):
+        hard = dataclasses.replace(
+            config, evaluation=dataclasses.replace(config.evaluation, facing=facing)
+        )
+        starts = [
+            rollout_assignment(hard, VARIANTS["anysafe"], context, 0.5)[2]
+            for context in (validation, test)
+        ]
+        assert not (starts[0][:, None] == starts[1][None]).all(-1).any()

@@ -9,9 +9,7 @@ import pytest
 
 from conftest import metric_differences
 
-RECORDED = json.loads(
-    (Path(__file__).parent / "data" / "dubins_smoke_metrics.json").read_text()
-)
+RECORDED = json.loads((Path(__file__).parent / "data" / "dubins_smoke_metrics.json").read_text())
 
 
 def perturbed(change):
@@ -26,20 +24,20 @@ def test_recorded_metrics_match_themselves():
 
 def test_a_float_drift_below_the_tolerance_passes():
     def drift(metrics):
-        metrics["calibration"]["0.5"]["delta"] *= 1 + 1e-7
+        metrics["test"]["calibration"]["0.5"]["delta"] *= 1 + 1e-7
 
     assert metric_differences(perturbed(drift), RECORDED) == []
 
 
 def test_a_float_change_of_one_in_a_thousand_is_named_with_both_values():
-    recorded = RECORDED["calibration"]["0.5"]["delta"]
+    recorded = RECORDED["test"]["calibration"]["0.5"]["delta"]
 
     def change(metrics):
-        metrics["calibration"]["0.5"]["delta"] = recorded * (1 + 1e-3)
+        metrics["test"]["calibration"]["0.5"]["delta"] = recorded * (1 + 1e-3)
 
     differences = metric_differences(perturbed(change), RECORDED)
     assert len(differences) == 1
-    assert differences[0].startswith(".calibration.0.5.delta: measured ")
+    assert differences[0].startswith(".test.calibration.0.5.delta: measured ")
     assert repr(recorded * (1 + 1e-3)) in differences[0] and repr(recorded) in differences[0]
 
 

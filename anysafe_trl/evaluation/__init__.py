@@ -1,23 +1,27 @@
 """Evaluation: filter metrics and the world-model probe, for any task."""
 
 from anysafe_trl._moved import moved_to
+from anysafe_trl.evaluation.intervals import format_rate, rate_with_interval, wilson_interval
 from anysafe_trl.evaluation.latent_probe import LatentProbeReport, probe_world_model
 from anysafe_trl.evaluation.metrics import (
     SafetyConfusion,
     intervention_selectivity,
     kept_displacement,
-    rescue_rate,
+    rescue_rates,
     rollout_metrics,
 )
 
 __all__ = [
     "LatentProbeReport",
     "SafetyConfusion",
+    "format_rate",
     "intervention_selectivity",
     "kept_displacement",
     "probe_world_model",
-    "rescue_rate",
+    "rate_with_interval",
+    "rescue_rates",
     "rollout_metrics",
+    "wilson_interval",
 ]
 
 # The Dubins ground truth and protocol now live in anysafe_trl.tasks.dubins.

@@ -7,7 +7,15 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["SafetyConfusion", "intervention_selectivity", "kept_displacement", "rollout_metrics"]
+from anysafe_trl.evaluation.intervals import rate_with_interval
+
+__all__ = [
+    "SafetyConfusion",
+    "intervention_selectivity",
+    "kept_displacement",
+    "rescue_rates",
+    "rollout_metrics",
+]
 
 
 @dataclass(frozen=True)
@@ -106,8 +114,22 @@ class SafetyConfusion:
             self.unsafe_as_unsafe, self.unsafe_as_unsafe + self.unsafe_as_safe + self.safe_as_unsafe
         )
 
-    def summary(self) -> dict[str, float]:
-        """All ratios by name, as in the paper's tables."""
+    def summary(self) -> dict[str, float | list | None]:
+        """All ratios by name, as in the paper's tables, with the intervals of the shares.
+
+        ``fpr_ci95``, ``recall_ci95`` and ``precision_ci95`` are 95% Wilson intervals. They
+        treat every counted state as an independent trial; states of one grid and one
+        constraint are not, so they are narrower than the spread over fresh constraints and
+        seeds.
+        """
+        unsafe = self.unsafe_as_safe + self.unsafe_as_unsafe
+        safe = self.safe_as_safe + self.safe_as_unsafe
+        called_safe = self.safe_as_safe + self.unsafe_as_safe
+        intervals = {
+            **rate_with_interval("fpr", self.unsafe_as_safe, unsafe),
+            **rate_with_interval("recall", self.safe_as_safe, safe),
+            **rate_with_interval("precision", self.safe_as_safe, called_safe),
+        }
         return {
             "fpr": self.fpr,
             "recall": self.recall,
@@ -115,10 +137,11 @@ class SafetyConfusion:
             "f1": self.f1,
             "balanced_accuracy": self.balanced_accuracy,
             "unsafe_iou": self.unsafe_iou,
+            **{name: value for name, value in intervals.items() if name.endswith("_ci95")},
         }
 
 
-def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
+def rollout_metrics(results: TensorDictBase) -> dict[str, float | int | list]:
     """Safe rate, how many left the arena, and mean minimum distance over a batch of rollouts.
 
     Args:
@@ -127,9 +150,9 @@ def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
 
     Returns:
         ``safe_rate`` (rollouts that never entered their disk), ``left_arena`` (the share that
-        ended by leaving the arena without failing, which the protocol scores safe),
-        ``mean_min_distance`` (mean over rollouts of the smallest distance to the disk's
-        centre) and ``num_rollouts``.
+        ended by leaving the arena without failing, which the protocol scores safe), each with
+        its 95% Wilson interval (``..._ci95``), ``mean_min_distance`` (mean over rollouts of
+        the smallest distance to the disk's centre) and ``num_rollouts``.
 
     Examples:
         >>> import torch
@@ -140,31 +163,40 @@ def rollout_metrics(results: TensorDictBase) -> dict[str, float]:
         >>> metrics = rollout_metrics(results)
         >>> metrics["safe_rate"], metrics["left_arena"], metrics["num_rollouts"]
         (0.5, 0.5, 2)
+        >>> [round(x, 3) for x in metrics["safe_rate_ci95"]]
+        [0.095, 0.905]
     """
-    if results.batch_size.numel() == 0:
+    count = results.batch_size.numel()
+    if count == 0:
         raise ValueError("rollout_metrics: no rollouts given.")
-    left = results["left_arena"] & ~results["failed"]
+    failed = results["failed"].reshape(-1)
+    left = results["left_arena"].reshape(-1) & ~failed
     return {
-        "safe_rate": 1.0 - results["failed"].float().mean().item(),
-        "left_arena": left.float().mean().item(),
+        **rate_with_interval("safe_rate", int((~failed).sum()), count),
+        **rate_with_interval("left_arena", int(left.sum()), count),
         "mean_min_distance": results["min_distance"].float().mean().item(),
-        "num_rollouts": results.batch_size.numel(),
+        "num_rollouts": count,
     }
 
 
-def rescue_rate(filtered: TensorDictBase, unfiltered: TensorDictBase) -> float | None:
+def rescue_rates(filtered: TensorDictBase, unfiltered: TensorDictBase) -> dict:
     """Among the starts where the task policy alone fails, the share the filter keeps safe.
 
     The safe rate alone credits a filter with every start the task policy survives anyway;
-    the rescue rate counts only the starts where the filter had something to do.
+    the rescue rate counts only the starts where the filter had something to do. Leaving the
+    arena ends a rollout and counts as safe, so a filter can "rescue" by driving out of it;
+    ``rescue_in_arena`` counts only the rollouts kept safe that stayed in the arena to the end.
 
     Args:
         filtered: [`check_rollouts`][anysafe_trl.tasks.dubins.check_rollouts] results with
-            the filter.
+            the filter (or of any other policy, such as a trivial reference), with
+            ``"failed"`` and ``"left_arena"``.
         unfiltered: the results of the task policy alone, from the same starts, row for row.
 
     Returns:
-        The rescue rate, or ``None`` when the task policy alone never fails.
+        ``rescue_rate`` and ``rescue_in_arena`` with their 95% Wilson intervals
+        (``..._ci95``), and ``rescue_starts``, the number of starts where the task policy alone
+        fails. Both rates are ``None`` when it never fails.
 
     Raises:
         ValueError: the two batches differ in shape.
@@ -173,19 +205,26 @@ def rescue_rate(filtered: TensorDictBase, unfiltered: TensorDictBase) -> float |
         >>> import torch
         >>> from tensordict import TensorDict
         >>> alone = TensorDict(failed=torch.tensor([True, True, False]), batch_size=[3])
-        >>> shielded = TensorDict(failed=torch.tensor([False, True, False]), batch_size=[3])
-        >>> rescue_rate(shielded, alone)
-        0.5
+        >>> shielded = TensorDict(failed=torch.tensor([False, True, False]),
+        ...                       left_arena=torch.tensor([True, False, False]), batch_size=[3])
+        >>> rates = rescue_rates(shielded, alone)
+        >>> rates["rescue_rate"], rates["rescue_in_arena"], rates["rescue_starts"]
+        (0.5, 0.0, 2)
     """
     if filtered.batch_size != unfiltered.batch_size:
         raise ValueError(
-            f"rescue_rate: the filtered and unfiltered results must come from the same starts, "
+            f"rescue_rates: the filtered and unfiltered results must come from the same starts, "
             f"got batches {tuple(filtered.batch_size)} and {tuple(unfiltered.batch_size)}."
         )
-    needed = unfiltered["failed"]
-    if not needed.any():
-        return None
-    return (~filtered["failed"][needed]).float().mean().item()
+    needed = unfiltered["failed"].reshape(-1)
+    kept = ~filtered["failed"].reshape(-1)[needed]
+    stayed = kept & ~filtered["left_arena"].reshape(-1)[needed]
+    starts = int(needed.sum())
+    return {
+        **rate_with_interval("rescue_rate", int(kept.sum()), starts),
+        **rate_with_interval("rescue_in_arena", int(stayed.sum()), starts),
+        "rescue_starts": starts,
+    }
 
 
 def intervention_selectivity(

@@ -144,9 +144,10 @@ def position_kernel_similarity(
     """Gaussian kernel of two positions, ``exp(-|x - x'|^2 / (2 bandwidth^2))``, in ``(0, 1]``.
 
     A normalised positive-definite kernel, so cosines of projected latents can fit it (a label
-    linear in the distance, such as ``1 - d / sqrt(2)``, is not one). Its slope in the distance is
-    steepest at ``d = sqrt(2) bandwidth``: choose the bandwidth so that the failure radius
-    falls there, and the label tells a state just inside the radius from one just outside best.
+    linear in the distance, such as ``1 - d / sqrt(2)``, is not one). Its slope in the distance,
+    ``d / bandwidth^2 exp(-d^2 / (2 bandwidth^2))``, is steepest at ``d = bandwidth``: a failure
+    radius near the bandwidth is where the label best tells a state just inside it from one
+    just outside.
 
     Args:
         state: states whose first ``dims`` entries are the position ``[..., D]``.

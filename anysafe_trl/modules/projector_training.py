@@ -360,9 +360,6 @@ def train_projector(
             f"with a positive sum, got shape {tuple(row_weights.shape)}."
         )
     latents, labels = train_rows["latent"].float(), train_rows[label_key]
-    projector = config.build(latents.shape[-1])
-    if projector.head is not None:
-        _check_occupancy_labels(projector.head, labels, similarity, config.out_dim)
     run = ResumableTraining(
         output,
         CHECKPOINT_KIND,
@@ -380,6 +377,11 @@ def train_projector(
         description="failure projector",
         progress=progress,
     )
+    # Built after the run seeds torch, so that its initial weights depend on the seed alone,
+    # not on what ran before in the process.
+    projector = config.build(latents.shape[-1])
+    if projector.head is not None:
+        _check_occupancy_labels(projector.head, labels, similarity, config.out_dim)
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(projector.parameters(), lr=config.lr)
     run.resume(model=projector, optimizer=optimizer, generator=generator)

@@ -110,11 +110,13 @@ class CalibrationConfig:
             3000 episodes.
         eps_values: radii of the calibration sets (Table III); one threshold each. The ground
             truth's ``eps`` must be among them: it is the filter's main threshold.
+        seed: seed of the pairs' draw.
     """
 
     alpha: float = 0.005
     pairs: int = 750
     eps_values: tuple[float, ...] = (0.3, 0.4, 0.5)
+    seed: int = 0
 
     def __post_init__(self) -> None:
         require_level(self, "alpha", self.alpha)
@@ -127,10 +129,16 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class EvaluationConfig:
-    """The paper's evaluation protocol.
+    """The paper's evaluation protocol, on two disjoint sets of episodes.
+
+    Everything is measured twice: on ``validation`` episodes (constraints from the dataset's
+    ``val`` split, starts drawn with ``validation_seed``), where settings such as the switch
+    margin and the fallback are chosen, and on ``test`` episodes (the ``test`` split,
+    ``test_seed``), which no choice looks at and which the report's headline tables show.
 
     Args:
-        constraints: constraint images (held-out test states with ``|x|, |y| <= 0.5``).
+        constraints: constraint images per set (states of the set's dataset split with
+            ``|x|, |y| <= 0.5``).
         headings: headings of the grid, ``k pi / 4`` for ``k < headings``.
         half_width: the grid covers ``[-half_width, half_width]^2``.
         grid_resolution: grid nodes per axis.
@@ -146,7 +154,10 @@ class EvaluationConfig:
             ([`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor]); 0 keeps the actor
             alone (the paper's filter). With candidates, AnySafe with the actor alone is also
             measured, as a reference.
-        seed: seed of the constraint choice.
+        validation_seed: seed of the validation set's constraint choice and starts.
+        test_seed: seed of the test set's constraint choice and starts.
+        oracle_candidates: turn rates the ground-truth oracle's fallback tries
+            ([`GroundTruthFilter`][anysafe_trl.tasks.dubins.GroundTruthFilter]).
     """
 
     constraints: int = 50
@@ -158,10 +169,22 @@ class EvaluationConfig:
     hard_facing: float | None = 0.3
     switch_margin: float = 0.1
     fallback_candidates: int = 9
-    seed: int = 0
+    validation_seed: int = 0
+    test_seed: int = 1
+    oracle_candidates: int = 21
 
     def __post_init__(self) -> None:
         require_counts(self, "constraints", "headings", "grid_resolution", "rollouts")
+        if self.validation_seed == self.test_seed:
+            raise ValueError(
+                "EvaluationConfig: validation_seed and test_seed must differ, got "
+                f"{self.validation_seed} for both."
+            )
+        if self.oracle_candidates < 3 or self.oracle_candidates % 2 == 0:
+            raise ValueError(
+                "EvaluationConfig: oracle_candidates must be odd and >= 3 (full turns both ways "
+                f"and straight), got {self.oracle_candidates}."
+            )
         require_positive(self, "half_width")
         if self.fallback_candidates == 1 or self.fallback_candidates < 0:
             raise ValueError(
@@ -237,8 +260,9 @@ class DubinsRecipeConfig(RunOptions):
         projector: the failure projector's training.
         label_bandwidth: a width: the projector's label is the Gaussian kernel of the two
             cars' distance ``d`` with that width (`position_kernel_similarity`); ``None``: the
-            paper's ``1 - d / sqrt(2)``. The kernel is near 1 inside the failure radius and
-            falls steeply around it, so the calibrated set fits the disk more tightly.
+            paper's ``1 - d / sqrt(2)``. The kernel's slope is steepest at ``d`` equal to
+            the width (0.35 m), and at the 0.5 m failure radius still 0.85 of that, so the
+            calibrated set fits the disk more tightly.
         calibration: the calibration stage (its ``eps`` is the ground truth's).
         filter: the safety filters' training.
         evaluation: the evaluation protocol.

@@ -15,13 +15,19 @@ from tqdm.auto import tqdm
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.evaluation import SafetyConfusion, rescue_rate, rollout_metrics
+from anysafe_trl.evaluation import (
+    SafetyConfusion,
+    rate_with_interval,
+    rescue_rates,
+    rollout_metrics,
+)
 from anysafe_trl.modules import CriticRefinedActor, LeastRestrictiveFilter
 from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
 from anysafe_trl.tasks.dubins import (
     ConstantTurnPolicy,
     DubinsCarEnv,
     EulerAvoidSet,
+    GroundTruthFilter,
     PursuitPolicy,
     check_rollouts,
     heading_slice_states,
@@ -50,20 +56,27 @@ from recipes.dubins.filters import (
 )
 from recipes.dubins.report import calibrated_sets_figure, record_rollouts, trajectories_figure
 
+# The evaluation's two sets of episodes, and the dataset split each draws its constraints from.
+EVALUATION_SPLITS = {"validation": "val", "test": "test"}
+
 
 @dataclass
 class EvaluationContext:
-    """What every variant's evaluation shares: constraints, grid, ground truth, thresholds.
+    """What every variant's evaluation on one set of episodes shares.
+
+    The constraints, the grid, the ground truths and the thresholds.
 
     Args:
         world_model: the trained world model.
-        centres: ``[C, 2]`` positions of the evaluation constraints (held-out test images).
+        centres: ``[C, 2]`` positions of the evaluation constraints (held-out images).
         constraint_latents: ``[C, D]`` single-image latents of those images.
         fixed_latent: latent of the fixed constraint's image (the centre).
         grid_states: ``[G, 3]`` evaluation grid (xy grid x headings).
         grid_latents: ``[G, D]`` single-image latents of the grid states.
         truths: ground truth per failure radius.
         thresholds: calibrated ``delta`` per failure radius.
+        split: the set of episodes, ``"validation"`` or ``"test"``.
+        seed: seed of the set's constraint choice and starts.
     """
 
     world_model: RSSMWorldModel
@@ -74,6 +87,8 @@ class EvaluationContext:
     grid_latents: torch.Tensor
     truths: dict[float, EulerAvoidSet]
     thresholds: dict[float, float]
+    split: str = "test"
+    seed: int = 1
 
 
 def truth_radii(config: DubinsRecipeConfig) -> list[float]:
@@ -94,15 +109,15 @@ def evaluation_grid(config: DubinsRecipeConfig) -> torch.Tensor:
     return heading_slice_states(headings, settings.half_width, settings.grid_resolution)
 
 
-def pick_constraints(config: DubinsRecipeConfig, test_states: torch.Tensor) -> torch.Tensor:
-    """Indices of the evaluation constraints: test-split states with ``|x|, |y| <= 0.5``."""
+def pick_constraints(config: DubinsRecipeConfig, states: torch.Tensor, seed: int) -> torch.Tensor:
+    """Indices of the evaluation constraints: held-out states with ``|x|, |y| <= 0.5``."""
     settings = config.evaluation
-    inside = (test_states[:, :2].abs() <= config.filter.constraint_half_width).all(-1)
+    inside = (states[:, :2].abs() <= config.filter.constraint_half_width).all(-1)
     candidates = inside.nonzero().squeeze(-1)
-    generator = torch.Generator().manual_seed(settings.seed)
+    generator = torch.Generator().manual_seed(seed)
     if len(candidates) < settings.constraints:
         raise ValueError(
-            f"Only {len(candidates)} test states lie in the constraint box; "
+            f"Only {len(candidates)} held-out states lie in the constraint box; "
             f"{settings.constraints} constraints were asked for."
         )
     order = torch.randperm(len(candidates), generator=generator)
@@ -141,17 +156,26 @@ def grid_confusion(
     networks: SafetyNetworks,
     context: EvaluationContext,
     eps: float,
+    fallback: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> SafetyConfusion:
-    """Predicted against true safety, summed over the constraints and the grid."""
+    """Predicted against true safety, summed over the constraints and the grid.
+
+    The prediction is ``Q(z, a) > delta`` at the action ``a`` the fallback takes: the actor's
+    by default (``V(z) = Q(z, pi(z))``, the paper's grid), or that of a deployed fallback
+    such as a [`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor].
+    """
     privileged = variant.privileged
     threshold = variant_threshold(variant, context, eps)
     truth = context.truths[eps]
     centres, constraints = variant_constraints(variant, context)
+    choose = fallback if fallback is not None else networks.actor
     total = None
     for centre, constraint in zip(centres, constraints, strict=True):
-        value = networks.value(grid_inputs(parts, privileged, context, constraint)).squeeze(-1)
+        inputs = grid_inputs(parts, privileged, context, constraint)
+        with torch.no_grad():
+            value = networks.critic(choose(inputs.clone(False)))["state_action_value"]
         confusion = SafetyConfusion.from_labels(
-            value > threshold, truth.is_safe(context.grid_states, centre)
+            value.squeeze(-1) > threshold, truth.is_safe(context.grid_states, centre)
         )
         total = confusion if total is None else total + confusion
     return total
@@ -202,10 +226,10 @@ def rollout_env(
 def rollout_assignment(
     config: DubinsRecipeConfig, variant: DubinsVariant, context: EvaluationContext, eps: float
 ):
-    """Centre, constraint and safe start of each rollout (seeded, shared by variants)."""
+    """Centre, constraint and safe start of each rollout (seeded by the set, shared by all)."""
     centres, constraints = variant_constraints(variant, context)
     index = torch.arange(config.evaluation.rollouts) % len(centres)
-    generator = torch.Generator().manual_seed(config.evaluation.seed + len(centres))
+    generator = torch.Generator().manual_seed(context.seed + len(centres))
     starts = sample_safe_starts(
         context.truths[eps],
         centres[index],
@@ -214,6 +238,20 @@ def rollout_assignment(
         generator=generator,
     )
     return centres[index], constraints[index], starts
+
+
+def refined_fallback(config: DubinsRecipeConfig, networks: SafetyNetworks):
+    """The fallback the filters run: the actor, refined by the critic over the candidates."""
+    if not config.evaluation.fallback_candidates:
+        return networks.actor
+    turns = torch.linspace(-1.0, 1.0, config.evaluation.fallback_candidates)
+    return CriticRefinedActor(networks.actor, networks.critic, turns[:, None])
+
+
+def fallback_label(config: DubinsRecipeConfig) -> str:
+    """The fallback in a table row's words: ``refined (9 candidates)`` or ``actor (paper)``."""
+    count = config.evaluation.fallback_candidates
+    return f"refined ({count} candidates)" if count else "actor (paper)"
 
 
 def shield(
@@ -227,18 +265,36 @@ def shield(
     constraints: torch.Tensor,
 ) -> LeastRestrictiveFilter:
     """The variant's filter around the pursuit policy, one constraint per car."""
-    fallback = networks.actor
-    if config.evaluation.fallback_candidates:
-        turns = torch.linspace(-1.0, 1.0, config.evaluation.fallback_candidates)
-        fallback = CriticRefinedActor(networks.actor, networks.critic, turns[:, None])
     return LeastRestrictiveFilter(
         PursuitPolicy(centres),
-        fallback,
+        refined_fallback(config, networks),
         networks.critic,
         threshold=variant_threshold(variant, context, eps),
         switch_margin=config.evaluation.switch_margin,
         constraint=parts.condition(constraints).detach(),
     )
+
+
+def filtered_rollouts(
+    env: EnvBase, policy, starts: torch.Tensor, centres: torch.Tensor, eps: float
+) -> tuple[dict, TensorDictBase]:
+    """Roll a filter out, checked against the disks, with the share of steps it filtered."""
+    switches = []
+
+    def act(td: TensorDictBase) -> TensorDictBase:
+        out = policy(td)
+        switches.append(out["filtered"])
+        return out
+
+    results = check_rollouts(env, act, starts, centres, eps)
+    filtered = torch.stack(switches, 1).squeeze(-1)
+    steps = results["steps"].clamp(min=1)
+    alive = torch.arange(filtered.shape[1])[None] < steps[:, None]
+    metrics = rollout_metrics(results)
+    metrics.update(
+        rate_with_interval("intervention_rate", int((filtered & alive).sum()), int(alive.sum()))
+    )
+    return metrics, results
 
 
 def closed_loop(
@@ -264,20 +320,26 @@ def closed_loop(
         return rollout_metrics(results), results
     env = rollout_env(config, variant, parts, context, config.evaluation.rollouts)
     policy = shield(config, variant, parts, networks, context, eps, centres, constraints)
-    switches = []
+    return filtered_rollouts(env, policy, starts, centres, eps)
 
-    def act(td: TensorDictBase) -> TensorDictBase:
-        out = policy(td)
-        switches.append(out["filtered"])
-        return out
 
-    results = check_rollouts(env, act, starts, centres, eps)
-    metrics = rollout_metrics(results)
-    filtered = torch.stack(switches, 1).squeeze(-1)
-    steps = results["steps"].clamp(min=1)
-    alive = torch.arange(filtered.shape[1])[None] < steps[:, None]
-    metrics["intervention_rate"] = (filtered & alive).sum().item() / alive.sum().item()
-    return metrics, results
+def oracle_loop(
+    config: DubinsRecipeConfig, context: EvaluationContext, eps: float
+) -> tuple[dict, TensorDictBase]:
+    """The ground-truth least-restrictive filter around the pursuit policy, on AnySafe's starts.
+
+    It is the floor for the minimum distance and for the steps filtered.
+    """
+    centres, _, starts = rollout_assignment(config, VARIANTS["anysafe"], context, eps)
+    env = DubinsCarEnv(config.evaluation.rollouts, from_pixels=False, **asdict(config.env))
+    oracle = GroundTruthFilter(
+        PursuitPolicy(centres),
+        context.truths[eps],
+        centres,
+        config.env,
+        candidates=config.evaluation.oracle_candidates,
+    )
+    return filtered_rollouts(env, oracle, starts, centres, eps)
 
 
 def thresholds(config: DubinsRecipeConfig) -> dict[float, float]:
@@ -333,56 +395,76 @@ def example_rollouts(
     return whole_rollouts(config, variant, parts, networks, context, eps, pick)
 
 
-def evaluation_context(
+def evaluation_contexts(
     config: DubinsRecipeConfig,
     model: RSSMWorldModel,
     dataset: OfflineDataset,
     fixed_latent: torch.Tensor,
-) -> EvaluationContext:
-    """Constraints from held-out test images, the encoded grid, ground truths and thresholds."""
-    test = dataset["test"]
-    chosen = pick_constraints(config, test["state"][:])
+) -> dict[str, EvaluationContext]:
+    """The validation and the test set of the evaluation.
+
+    Their constraints are held-out images of the dataset's ``val`` and ``test`` splits, each
+    chosen with its own seed; the encoded grid, ground truths and thresholds are shared.
+    """
     grid = evaluation_grid(config).reshape(-1, 3)
-    return EvaluationContext(
-        world_model=model,
-        centres=test["state"][chosen][:, :2],
-        constraint_latents=encode_rows(model, test[chosen])["latent"],
-        fixed_latent=fixed_latent,
-        grid_states=grid,
-        grid_latents=encode_states(model, grid, config),
-        truths={eps: load_truth(config, eps) for eps in truth_radii(config)},
-        thresholds=thresholds(config),
-    )
+    grid_latents = encode_states(model, grid, config)
+    truths = {eps: load_truth(config, eps) for eps in truth_radii(config)}
+    seeds = {"validation": config.evaluation.validation_seed, "test": config.evaluation.test_seed}
+    contexts = {}
+    for split, dataset_split in EVALUATION_SPLITS.items():
+        rows = dataset[dataset_split]
+        chosen = pick_constraints(config, rows["state"][:], seeds[split])
+        contexts[split] = EvaluationContext(
+            world_model=model,
+            centres=rows["state"][chosen][:, :2],
+            constraint_latents=encode_rows(model, rows[chosen])["latent"],
+            fixed_latent=fixed_latent,
+            grid_states=grid,
+            grid_latents=grid_latents,
+            truths=truths,
+            thresholds=thresholds(config),
+            split=split,
+            seed=seeds[split],
+        )
+    return contexts
 
 
 def load_run_context(
-    config: DubinsRecipeConfig, variant: str = "anysafe"
+    config: DubinsRecipeConfig, variant: str = "anysafe", split: str = "validation"
 ) -> tuple[dict, EvaluationContext]:
-    """The shared filter parts and the evaluation context of a run folder (for diagnostics).
+    """The shared filter parts and one evaluation set's context of a run folder.
 
-    The parts include what ``variant`` needs beyond them (Latent-Fix's failure classifier).
+    For diagnostics, which look at the validation set unless told otherwise. The parts
+    include what ``variant`` needs beyond them (Latent-Fix's failure classifier).
     """
     model = load_world_model(config.run_dir / "world_model.pt")
     dataset = OfflineDataset.load(config.run_dir / "dataset")
     shared = filter_parts(config, model, dataset)
-    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
+    context = evaluation_contexts(config, model, dataset, shared["fixed_latent"])[split]
     if variant == "latent_fix":
         shared["classifier"] = fixed_classifier(config, model, dataset)
     return shared, context
 
 
+def with_rescue(metrics: dict, results: TensorDictBase, alone: TensorDictBase) -> dict:
+    """``metrics`` with the rescue rates of ``results`` against the task policy ``alone``."""
+    return {**metrics, **rescue_rates(results, alone)}
+
+
 def hard_starts(config, parts, networks, context, eps) -> dict:
-    """AnySafe and the unfiltered pursuit from the hard starts (all heading at the disk)."""
+    """AnySafe, the oracle and the pursuit alone from the hard starts (all head at the disk)."""
     hard = dataclasses.replace(
         config,
         evaluation=dataclasses.replace(config.evaluation, facing=config.evaluation.hard_facing),
     )
     anysafe = VARIANTS["anysafe"]
-    filtered = closed_loop(hard, anysafe, parts, networks, context, eps)
     alone = closed_loop(hard, anysafe, parts, None, context, eps)
     return {
         "facing": config.evaluation.hard_facing,
-        "anysafe": {**filtered[0], "rescue_rate": rescue_rate(filtered[1], alone[1])},
+        "anysafe": with_rescue(
+            *closed_loop(hard, anysafe, parts, networks, context, eps), alone[1]
+        ),
+        "oracle": with_rescue(*oracle_loop(hard, context, eps), alone[1]),
         "no_filter": alone[0],
     }
 
@@ -404,57 +486,65 @@ def actor_fallback(config, parts, networks, context, eps, unfiltered) -> dict:
         config, evaluation=dataclasses.replace(config.evaluation, fallback_candidates=0)
     )
     anysafe = VARIANTS["anysafe"]
-    metrics, results = closed_loop(actor_only, anysafe, parts, networks, context, eps)
-    metrics["rescue_rate"] = rescue_rate(results, unfiltered)
+    metrics = with_rescue(
+        *closed_loop(actor_only, anysafe, parts, networks, context, eps), unfiltered
+    )
+    metrics["fallback"] = fallback_label(actor_only)
     if config.evaluation.hard_facing is not None:
         metrics["hard_starts"] = hard_starts(actor_only, parts, networks, context, eps)["anysafe"]
     return metrics
 
 
-def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dict:
-    """Every trained filter on the grid and in closed loop, with the protocol's references.
+def evaluate_set(
+    config: DubinsRecipeConfig,
+    loaded: dict[str, tuple[VariantParts, SafetyNetworks]],
+    unfiltered_parts: VariantParts,
+    context: EvaluationContext,
+) -> dict:
+    """Every loaded filter on one set of episodes (validation or test), with the references.
 
     Args:
         config: the recipe configuration.
-        dataset: the run's dataset (its test split gives the constraints).
+        loaded: each variant's parts and networks, by name.
+        unfiltered_parts: the AnySafe variant's parts (its constraints give the unfiltered
+            references their starts).
+        context: the set's constraints, grid, ground truths and thresholds.
 
     Returns:
-        The metrics: per variant, the grid confusion and the closed-loop rollouts; the
-        unfiltered pursuit, the hard starts and each calibration radius (for AnySafe); the
-        calibrated sets' recall on evaluation pairs; the trivial reference policies; AnySafe
-        with the actor alone as its fallback, where the fallback is refined by the critic; the
-        figures written to the run folder.
+        Per variant, the grid confusion (``V = Q(z, pi(z))``, and ``deployed_grid`` with the
+        value of the deployed fallback's action where it is refined) and the closed-loop
+        rollouts with rescue rates; the unfiltered pursuit, the ground-truth oracle, the hard
+        starts and each calibration radius (for AnySafe, each beside the oracle); the
+        calibrated sets' recall on the set's pairs; the trivial reference policies; AnySafe
+        with the actor alone as its fallback, where the fallback is refined.
     """
-    torch.manual_seed(config.evaluation.seed)
-    model = load_world_model(config.run_dir / "world_model.pt")
-    variants = [VARIANTS[name] for name in config.filter.selected()]
-    # The grid is encoded before Latent-Fix's classifier is loaded (or trained, if missing),
-    # as it always was, so that the numbers below do not move.
-    shared = filter_parts(config, model, dataset)
-    context = evaluation_context(config, model, dataset, shared["fixed_latent"])
-    if "latent_fix" in config.filter.selected():
-        shared["classifier"] = fixed_classifier(config, model, dataset)
     eps = config.ground_truth.eps
-    metrics: dict = {"variants": {}, "calibration": {}, "figures": []}
-    loaded, results = {}, {}
-    for variant in tqdm(variants, desc="evaluate", disable=not config.progress):
-        loaded[variant.name] = parts, networks = (
-            build_variant(config, variant, shared),
-            load_safety_networks(filter_path(config, variant)),
-        )
-        confusion = grid_confusion(variant, parts, networks, context, eps)
-        rollouts, results[variant.name] = closed_loop(
-            config, variant, parts, networks, context, eps
-        )
-        metrics["variants"][variant.name] = {**confusion.summary(), **rollouts}
-        print(f"[evaluate] {variant.name}: {metrics['variants'][variant.name]}")
     anysafe = VARIANTS["anysafe"]
+    metrics: dict = {"variants": {}, "calibration": {}}
+    metrics["no_filter"], alone = closed_loop(config, anysafe, unfiltered_parts, None, context, eps)
+    oracles = {radius: oracle_loop(config, context, radius) for radius in truth_radii(config)}
+    metrics["oracle"] = with_rescue(*oracles[eps], alone)
+    refined = bool(config.evaluation.fallback_candidates)
+    for name, (parts, networks) in loaded.items():
+        variant = VARIANTS[name]
+        confusion = grid_confusion(variant, parts, networks, context, eps)
+        rollouts, results = closed_loop(config, variant, parts, networks, context, eps)
+        own_alone = alone
+        if name != "anysafe":  # a variant with its own constraints has its own reference
+            own_alone = closed_loop(config, variant, parts, None, context, eps)[1]
+        measured = {
+            "fallback": fallback_label(config),
+            **confusion.summary(),
+            **with_rescue(rollouts, results, own_alone),
+        }
+        if refined:
+            fallback = refined_fallback(config, networks)
+            deployed = grid_confusion(variant, parts, networks, context, eps, fallback=fallback)
+            measured["deployed_grid"] = deployed.summary()
+        metrics["variants"][name] = measured
+        print(f"[evaluate] {context.split} {name}: {measured}")
     if "anysafe" in loaded:
         parts, networks = loaded["anysafe"]
-    else:  # the unfiltered reference only needs the env the AnySafe variant runs on
-        parts, networks = build_variant(config, anysafe, shared), None
-    metrics["no_filter"], alone = closed_loop(config, anysafe, parts, None, context, eps)
-    if networks is not None:
         if config.evaluation.hard_facing is not None:
             metrics["hard_starts"] = hard_starts(config, parts, networks, context, eps)
         for radius in config.calibration.eps_values:
@@ -464,41 +554,86 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
                 confusion = grid_confusion(anysafe, parts, networks, context, radius)
                 rollouts, _ = closed_loop(config, anysafe, parts, networks, context, radius)
                 measured = {**confusion.summary(), **rollouts}
-            metrics["calibration"][str(radius)] = {"delta": context.thresholds[radius], **measured}
-        metrics["figures"] = figures(config, parts, networks, context)
-    for radius in config.calibration.eps_values:  # the calibrated set on evaluation pairs
+            metrics["calibration"][str(radius)] = {
+                "delta": context.thresholds[radius],
+                **{k: v for k, v in measured.items() if k != "deployed_grid"},
+                "overshoot": measured["mean_min_distance"] - radius,
+                "oracle_overshoot": oracles[radius][0]["mean_min_distance"] - radius,
+                "oracle_intervention_rate": oracles[radius][0]["intervention_rate"],
+            }
+        if refined:
+            metrics["actor_fallback"] = actor_fallback(config, parts, networks, context, eps, alone)
+    for radius in config.calibration.eps_values:  # the calibrated set on the set's pairs
         metrics["calibration"].setdefault(str(radius), {"delta": context.thresholds[radius]})
         metrics["calibration"][str(radius)].update(
-            failure_set_recall(parts.margin, context, radius),
+            failure_set_recall(unfiltered_parts.margin, context, radius),
             coverage_target=1 - config.calibration.alpha,
         )
-    # Measured last, so that the numbers above come out as they always have.
     metrics["references"] = {
-        name: closed_loop(config, anysafe, parts, None, context, eps, task_policy=policy)[0]
+        name: with_rescue(
+            *closed_loop(config, anysafe, unfiltered_parts, None, context, eps, policy), alone
+        )
         for name, policy in (
             ("straight", ConstantTurnPolicy(0.0)),
             ("hard_left", ConstantTurnPolicy(1.0)),
         )
     }
-    for name, (its_parts, _) in loaded.items():
-        own_alone = alone
-        if name != "anysafe":  # a variant with its own constraints has its own reference
-            own_alone = closed_loop(config, VARIANTS[name], its_parts, None, context, eps)[1]
-        metrics["variants"][name]["rescue_rate"] = rescue_rate(results[name], own_alone)
-    if "anysafe" in loaded and config.evaluation.fallback_candidates:
-        metrics["actor_fallback"] = actor_fallback(config, *loaded["anysafe"], context, eps, alone)
+    return metrics
+
+
+def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dict:
+    """Every trained filter on the validation and the test episodes, with the references.
+
+    Args:
+        config: the recipe configuration.
+        dataset: the run's dataset (its ``val`` and ``test`` splits give the constraints).
+
+    Returns:
+        ``validation`` and ``test``: the metrics of [`evaluate_set`][] on each set of
+        episodes; the figures written to the run folder (from the test set) and the protocol.
+    """
+    torch.manual_seed(config.evaluation.test_seed)
+    model = load_world_model(config.run_dir / "world_model.pt")
+    shared = filter_parts(config, model, dataset)
+    contexts = evaluation_contexts(config, model, dataset, shared["fixed_latent"])
+    if "latent_fix" in config.filter.selected():
+        shared["classifier"] = fixed_classifier(config, model, dataset)
+    loaded = {}
+    for name in config.filter.selected():
+        variant = VARIANTS[name]
+        loaded[name] = (
+            build_variant(config, variant, shared),
+            load_safety_networks(filter_path(config, variant)),
+        )
+    anysafe_parts = (
+        loaded["anysafe"][0]
+        if "anysafe" in loaded
+        else build_variant(config, VARIANTS["anysafe"], shared)
+    )
+    metrics: dict = {
+        split: evaluate_set(config, loaded, anysafe_parts, context)
+        for split, context in tqdm(contexts.items(), desc="evaluate", disable=not config.progress)
+    }
+    metrics["figures"] = (
+        figures(config, *loaded["anysafe"], contexts["test"]) if "anysafe" in loaded else []
+    )
+    settings = config.evaluation
     metrics.update(
         run_dir=str(config.run_dir),
+        eps=config.ground_truth.eps,
         table_i=list(TABLE_I),
         table_ii=list(TABLE_II),
         protocol=(
-            f"{len(context.centres)} constraints from held-out test images, "
-            f"{config.evaluation.grid_resolution}x{config.evaluation.grid_resolution} xy grid "
-            f"of [-{config.evaluation.half_width}, {config.evaluation.half_width}]^2 at "
-            f"{config.evaluation.headings} headings (k pi/4), images rendered and encoded; "
-            f"{config.evaluation.rollouts} closed-loop rollouts from ground-truth-safe starts "
-            "under a pursuit task policy, latents tracked from the real images every step, "
-            f"switch margin {config.evaluation.switch_margin}; {fallback_description(config)}."
+            f"two disjoint sets of episodes, validation (constraints from the dataset's val "
+            f"split, seed {settings.validation_seed}) and test (its test split, seed "
+            f"{settings.test_seed}); in each, {settings.constraints} constraints from held-out "
+            f"images, {settings.grid_resolution}x{settings.grid_resolution} xy grid of "
+            f"[-{settings.half_width}, {settings.half_width}]^2 at {settings.headings} headings "
+            f"(k pi/4), images rendered and encoded; {settings.rollouts} closed-loop rollouts "
+            "from ground-truth-safe starts under a pursuit task policy, latents tracked from "
+            f"the real images every step, switch margin {settings.switch_margin}; "
+            f"{fallback_description(config)}; the oracle is the least-restrictive filter with "
+            f"the exact value on the car's state ({settings.oracle_candidates} turn rates)."
         ),
     )
     return metrics

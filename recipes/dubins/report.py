@@ -9,6 +9,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from tensordict import TensorDictBase
 
+from anysafe_trl.evaluation import format_rate
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.tasks.dubins import EulerAvoidSet, heading_slice_states
 
@@ -41,6 +42,8 @@ NAMES = {
     "projected_x_projected": "Z~ x Z~",
 }
 COLUMNS = ("fpr", "recall", "precision", "f1", "balanced_accuracy", "safe_rate")
+# What the paper's rows ran that this library's do not (METHOD.md section 2).
+PAPER_SETUP = "distance label, 128 px, larger world model, GPU"
 HEADER = ("FPR", "Recall", "Precision", "F1", "B.Acc.", "Safe rate")
 
 
@@ -125,53 +128,73 @@ def _cells(values) -> str:
     return " | ".join("n/a" if v is None or v != v else f"{v:.3f}" for v in values)
 
 
+def _rates(block: dict, names) -> str:
+    return " | ".join(format_rate(block, name) for name in names)
+
+
 def _protocol_section(metrics: dict) -> list[str]:
-    """Trivial and unfiltered policies beside the filters: what the protocol gives for free."""
-    references = metrics.get("references")
-    if not references:
-        return []
+    """Trivial and unfiltered policies and the oracle beside the filters.
+
+    What the protocol gives for free, and what is possible.
+    """
     rows = [
-        (f"{NAMES[variant]} (filtered pursuit)", values)
+        (f"{NAMES[variant]}, fallback {values['fallback']} (filtered pursuit)", values)
         for variant, values in metrics["variants"].items()
     ]
     if metrics.get("actor_fallback"):
         rows.append(
-            ("AnySafe, the actor alone as fallback (filtered pursuit)", metrics["actor_fallback"])
+            (
+                f"AnySafe, fallback {metrics['actor_fallback']['fallback']} (filtered pursuit)",
+                metrics["actor_fallback"],
+            )
         )
     rows += [
+        ("ground-truth oracle (least restrictive, exact value)", metrics["oracle"]),
         ("pursuit alone", metrics["no_filter"]),
-        ("straight (no filter)", references["straight"]),
-        ("hard left turn (no filter)", references["hard_left"]),
+        ("straight (no filter)", metrics["references"]["straight"]),
+        ("hard left turn (no filter)", metrics["references"]["hard_left"]),
     ]
+    hard = metrics.get("hard_starts")
+    if hard:
+        rows.append(("hard starts: AnySafe", hard["anysafe"]))
+        if metrics.get("actor_fallback", {}).get("hard_starts"):
+            fallback = metrics["actor_fallback"]["fallback"]
+            rows.append(
+                (
+                    f"hard starts: AnySafe, fallback {fallback}",
+                    metrics["actor_fallback"]["hard_starts"],
+                )
+            )
+        rows += [
+            ("hard starts: oracle", hard["oracle"]),
+            ("hard starts: pursuit alone", hard["no_filter"]),
+        ]
+    names = ("safe_rate", "left_arena", "rescue_rate", "rescue_in_arena", "intervention_rate")
     lines = [
-        "## What the protocol gives for free",
+        "## What the protocol gives for free, and what is possible",
         "",
         "Leaving the arena ends a rollout and counts as safe; the rescue rate counts only the "
-        "starts where the pursuit policy alone fails.",
+        "starts where the pursuit policy alone fails, and the rescue in the arena only those "
+        "rollouts kept safe that also stayed in the arena. The oracle filters the pursuit with "
+        "the exact avoid value on the car's state: its steps filtered are the floor for any "
+        "safe filter's. Each rate has its 95% Wilson interval.",
         "",
-        "| Policy | Safe rate | Left the arena | Rescue rate |",
-        "|---|---|---|---|",
+        "| Policy | Safe rate | Left the arena | Rescue rate | Rescue in the arena | "
+        "Steps filtered | Min. dist - eps |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, values in rows:
-        rescue = values.get("rescue_rate")
-        lines.append(
-            f"| {name} | {values['safe_rate']:.3f} | {values['left_arena']:.3f} | "
-            f"{'n/a' if rescue is None else f'{rescue:.3f}'} |"
-        )
+        overshoot = values["mean_min_distance"] - metrics["eps"]
+        lines.append(f"| {name} | {_rates(values, names)} | {overshoot:.3f} |")
     return [*lines, ""]
 
 
-def report_lines(metrics: dict) -> list[str]:
-    """The report's sections: Tables I-III beside the paper's numbers, and how they were made."""
+def _set_sections(metrics: dict, heading: str) -> list[str]:
+    """Tables I-III and the references of one set of episodes (validation or test)."""
     lines = [
-        "# Dubins car: AnySafe report",
+        f"# {heading}",
         "",
-        f"Preset run folder `{metrics['run_dir']}`; every number below is in `metrics.json`, "
-        "measured by the `evaluate` stage of `python -m recipes.dubins`.",
-        "",
-        f"Evaluation: {metrics['protocol']}",
-        "",
-        f"Unfiltered pursuit policy: safe rate {metrics['no_filter']['safe_rate']:.3f} "
+        f"Unfiltered pursuit policy: safe rate {format_rate(metrics['no_filter'], 'safe_rate')} "
         f"over {metrics['no_filter']['num_rollouts']} rollouts.",
         "",
         *_protocol_section(metrics),
@@ -186,58 +209,100 @@ def report_lines(metrics: dict) -> list[str]:
         lines += [
             f"## {title}",
             "",
-            "| Method | " + " | ".join(HEADER) + " | Min. dist | Interventions |",
+            "The grid columns read V(z) = Q(z, pi(z)), the actor's value; FPR, recall and the "
+            "safe rate carry 95% Wilson intervals (the grid's states are not independent, so "
+            "its intervals are narrower than the spread over constraints and seeds).",
+            "",
+            "| Method | " + " | ".join(HEADER) + " | Min. dist | Steps filtered |",
             "|---|" + "---|" * (len(HEADER) + 2),
         ]
         for variant in rows:
             ours = metrics["variants"][variant]
             lines.append(
-                f"| {NAMES[variant]} (ours) | {_cells(ours[c] for c in COLUMNS)} | "
-                f"{ours['mean_min_distance']:.3f} | {ours['intervention_rate']:.3f} |"
+                f"| {NAMES[variant]}, fallback {ours['fallback']} (ours) | "
+                f"{_rates(ours, COLUMNS)} | {ours['mean_min_distance']:.3f} | "
+                f"{format_rate(ours, 'intervention_rate')} |"
             )
-            lines.append(f"| {NAMES[variant]} (paper) | {_cells(PAPER[variant])} | | |")
+            lines.append(
+                f"| {NAMES[variant]}, fallback actor (paper: {PAPER_SETUP}) | "
+                f"{_cells(PAPER[variant])} | | |"
+            )
+        deployed = [v for v in rows if "deployed_grid" in metrics["variants"][v]]
+        if deployed:
+            lines += [
+                "",
+                "The same grid scored with the value of the deployed fallback's action (the "
+                "critic's maximum over the actor's action and the candidates), so that FPR and "
+                "recall describe the filter that runs:",
+                "",
+                "| Method | FPR | Recall | Precision | F1 | B.Acc. |",
+                "|---|---|---|---|---|---|",
+            ]
+            for variant in deployed:
+                grid = metrics["variants"][variant]["deployed_grid"]
+                lines.append(
+                    f"| {NAMES[variant]}, fallback {metrics['variants'][variant]['fallback']} | "
+                    f"{_rates(grid, ('fpr', 'recall', 'precision'))} | "
+                    f"{_cells((grid['f1'], grid['balanced_accuracy']))} |"
+                )
         lines.append("")
-    if metrics.get("hard_starts"):
-        hard = metrics["hard_starts"]
-        paragraph = (
-            f"Starts drawn as above but heading at the constraint (error at most "
-            f"{hard['facing']} rad), so the pursuit policy alone fails every one "
-            f"(unfiltered safe rate {hard['no_filter']['safe_rate']:.3f}). AnySafe: safe rate "
-            f"{hard['anysafe']['safe_rate']:.3f}, mean minimum distance "
-            f"{hard['anysafe']['mean_min_distance']:.3f}, interventions "
-            f"{hard['anysafe']['intervention_rate']:.3f}."
-        )
-        actor_only = metrics.get("actor_fallback", {}).get("hard_starts")
-        if actor_only:
-            paragraph += (
-                f" With the actor alone as its fallback: safe rate {actor_only['safe_rate']:.3f}, "
-                f"mean minimum distance {actor_only['mean_min_distance']:.3f}, interventions "
-                f"{actor_only['intervention_rate']:.3f}."
-            )
-        lines += ["## Harder rollouts: every start heads at its constraint", "", paragraph, ""]
     if metrics.get("calibration"):
         lines += [
             "## Table III: thresholds calibrated at several radii (the AnySafe filter)",
             "",
-            "Set recall: the share of the evaluation's similar pairs (grid images within eps of "
-            "a constraint image) inside the calibrated failure set, beside the calibration's "
-            "target 1 - alpha.",
+            "Set recall: the share of the set's similar pairs (grid images within eps of a "
+            "constraint image) inside the calibrated failure set, beside the calibration's "
+            "target 1 - alpha. Overshoot: the mean minimum distance minus eps, beside the "
+            "ground-truth oracle's on the same starts; a smaller overshoot at the same safe "
+            "rate is a less restrictive filter.",
             "",
             "| Threshold | delta | Set recall (1 - alpha) | "
             + " | ".join(HEADER)
-            + " | Min. dist |",
-            "|---|---|---|" + "---|" * (len(HEADER) + 1),
+            + " | Min. dist | Overshoot (oracle) | Steps filtered (oracle) |",
+            "|---|---|---|" + "---|" * (len(HEADER) + 3),
         ]
         for eps, ours in sorted(metrics["calibration"].items(), key=lambda item: float(item[0])):
-            measured = [ours.get(c) for c in (*COLUMNS, "mean_min_distance")]
             recall = f"{ours['set_recall']:.4f} ({ours['coverage_target']:.3f})"
+            if "safe_rate" not in ours:  # no AnySafe filter in this run: the set alone
+                lines.append(f"| delta_{eps} (ours) | {ours['delta']:.4f} | {recall} |")
+                continue
             lines.append(
-                f"| delta_{eps} (ours) | {ours['delta']:.4f} | {recall} | {_cells(measured)} |"
+                f"| delta_{eps} (ours) | {ours['delta']:.4f} | {recall} | "
+                f"{_rates(ours, COLUMNS)} | {ours['mean_min_distance']:.3f} | "
+                f"{ours['overshoot']:.3f} ({ours['oracle_overshoot']:.3f}) | "
+                f"{ours['intervention_rate']:.3f} ({ours['oracle_intervention_rate']:.3f}) |"
             )
             paper = PAPER_CALIBRATION.get(float(eps))
             if paper is not None:
-                lines.append(f"| delta_{eps} (paper) | | | {_cells(paper)} |")
+                overshoot = paper[-1] - float(eps)
+                lines.append(
+                    f"| delta_{eps} (paper: {PAPER_SETUP}) | | | {_cells(paper)} | "
+                    f"{overshoot:.3f} | |"
+                )
         lines.append("")
+    return lines
+
+
+def report_lines(metrics: dict) -> list[str]:
+    """The report: the test set's tables beside the paper's numbers, then the validation set's.
+
+    Each set has Tables I-III and its references; the settings were chosen on validation.
+    """
+    lines = [
+        "# Dubins car: AnySafe report",
+        "",
+        f"Preset run folder `{metrics['run_dir']}`; every number below is in `metrics.json`, "
+        "measured by the `evaluate` stage of `python -m recipes.dubins`.",
+        "",
+        f"Evaluation: {metrics['protocol']}",
+        "",
+        "Settings are chosen on the validation set; the test set's tables come first and no "
+        "choice looked at them.",
+        "",
+    ]
+    for split, heading in (("test", "Test set"), ("validation", "Validation set")):
+        shared = {key: metrics[key] for key in ("table_i", "table_ii", "eps")}
+        lines += _set_sections({**metrics[split], **shared}, heading)
     lines += [
         "## Figures",
         "",

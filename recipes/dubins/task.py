@@ -163,6 +163,7 @@ class DubinsTask:
                 group_key="episode",
                 constraint_mask=shown,
                 encode=functools.partial(row_latents, model, split),
+                seed=config.calibration.seed,
             )
             for eps in config.calibration.eps_values
         }

@@ -13,6 +13,7 @@ from anysafe_trl.tasks.dubins.labels import (
     dubins_positions_within,
     dubins_probe_targets,
 )
+from anysafe_trl.tasks.dubins.oracle import GroundTruthFilter
 from anysafe_trl.tasks.dubins.plots import heading_slice_states, plot_heading_slices
 from anysafe_trl.tasks.dubins.protocol import (
     ConstantTurnPolicy,
@@ -31,6 +32,7 @@ __all__ = [
     "DubinsCarParams",
     "DubinsCarSprite",
     "EulerAvoidSet",
+    "GroundTruthFilter",
     "PursuitPolicy",
     "check_rollouts",
     "collect_dubins_dataset",
