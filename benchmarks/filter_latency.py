@@ -19,7 +19,10 @@ for the exported step, whose parts are not timed apart). By
 default torch runs on one thread, as one core of a robot's computer would give it. With
 ``--fallback-candidates K`` every setting is timed twice, with the actor as the fallback and
 with a `CriticRefinedActor` over ``K`` candidate actions (``K + 1`` critic evaluations in one
-batch; the candidates' values do not change the cost).
+batch; the candidates' values do not change the cost). With ``--imagined-horizon H`` every
+eager and compiled setting is also timed with the imagined check (`ImaginedFallbackValue` over
+``H`` prior steps, the projector's cosine margin) in the critic's place; it reads the RSSM
+state, so it is not exported.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable
+from itertools import product
 from pathlib import Path
 
 import torch
@@ -40,11 +44,14 @@ from tensordict.nn import TensorDictModule
 
 from anysafe_trl.modules import (
     CriticRefinedActor,
+    FailureProjector,
+    ImaginedFallbackValue,
     LeastRestrictiveFilter,
     export_safety_filter,
     load_exported_filter,
     make_constraint_actor,
     make_constraint_critic,
+    similarity_margin,
 )
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.transforms import LatentTracker
@@ -83,7 +90,12 @@ def control_step(model: RSSMWorldModel, shield: LeastRestrictiveFilter) -> Calla
             )
         latents = model.observe(window, previous, sample=False).squeeze(-1)
         tracked = time.perf_counter()
-        td = TensorDict(latent=latents["latent"], batch_size=[1])
+        td = TensorDict(
+            latent=latents["latent"],
+            rssm_state=latents["state"],
+            rssm_belief=latents["belief"],
+            batch_size=[1],
+        )
         action = shield(td)["action"]
         state = TensorDict(state=latents["state"], belief=latents["belief"], batch_size=[1])
         return state, action, tracked - start
@@ -158,11 +170,18 @@ def time_steps(
 
 
 def build(
-    config: RSSMConfig, proprio_dim: int, action_dim: int, image_size: int, candidates: int = 0
+    config: RSSMConfig,
+    proprio_dim: int,
+    action_dim: int,
+    image_size: int,
+    candidates: int = 0,
+    imagined_horizon: int = 0,
 ):
     """The world model and the filter, sized as the recipes train them.
 
-    With ``candidates``, the fallback is a `CriticRefinedActor` over that many actions.
+    With ``candidates``, the fallback is a `CriticRefinedActor` over that many actions; with
+    ``imagined_horizon``, the task action is checked by `ImaginedFallbackValue` instead of the
+    critic.
     """
     encoded = min(image_size, LARGEST_ENCODED)
     model = RSSMWorldModel(
@@ -182,8 +201,12 @@ def build(
     if candidates:
         turns = torch.linspace(-1.0, 1.0, candidates)[:, None].expand(-1, action_dim)
         fallback = CriticRefinedActor(actor, critic, turns)
+    check = critic
+    if imagined_horizon:
+        margin = similarity_margin(FailureProjector(latent_dim).eval())
+        check = ImaginedFallbackValue(model, actor, margin, horizon=imagined_horizon)
     shield = LeastRestrictiveFilter(
-        task, fallback, critic, threshold=0.0, constraint=torch.zeros(latent_dim)
+        task, fallback, check, threshold=0.0, constraint=torch.zeros(latent_dim)
     )
     return model, shield
 
@@ -193,7 +216,8 @@ def compiled(model: RSSMWorldModel, shield: LeastRestrictiveFilter):
     model.observe = torch.compile(model.observe)
     actor = shield.actor.actor if isinstance(shield.actor, CriticRefinedActor) else shield.actor
     actor.module = torch.compile(actor.module)
-    shield.critic.module = torch.compile(shield.critic.module)  # the refined actor's critic too
+    if not isinstance(shield.critic, ImaginedFallbackValue):  # its actor and model are compiled
+        shield.critic.module = torch.compile(shield.critic.module)  # the refined actor's too
     return model, shield
 
 
@@ -216,38 +240,51 @@ def main() -> None:
         default=0,
         help="also time a CriticRefinedActor fallback over this many candidate actions",
     )
+    parser.add_argument(
+        "--imagined-horizon",
+        type=int,
+        default=0,
+        help="also time the imagined check over this many steps in the critic's place",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), batch 1")
-    print("| task | image | mode | fallback | median ms | p99 ms | tracker share of median |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| task | image | mode | check | fallback | median ms | p99 ms | tracker share of median |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     modes = ("eager", "export") if args.no_compile else ("eager", "compile", "export")
     fallbacks = (0, args.fallback_candidates) if args.fallback_candidates else (0,)
+    checks = (0, args.imagined_horizon) if args.imagined_horizon else (0,)
     for task, (config, proprio_dim, action_dim, image_sizes) in TASKS.items():
         for image_size in image_sizes:
-            for mode in modes:
-                for candidates in fallbacks:
-                    model, shield = build(config, proprio_dim, action_dim, image_size, candidates)
-                    if mode == "compile":
-                        model, shield = compiled(model, shield)
-                    make_step = exported_step if mode == "export" else control_step
-                    totals, tracker = time_steps(
-                        make_step(model, shield),
-                        model,
-                        image_size,
-                        proprio_dim,
-                        args.steps,
-                        args.warmup,
-                    )
-                    median = statistics.median(totals)
-                    fallback = f"refined, {candidates} candidates" if candidates else "actor"
-                    share = statistics.median(tracker) / median
-                    print(
-                        f"| {task} | {image_size} px | {mode} | {fallback} | "
-                        f"{1e3 * median:.2f} | {1e3 * percentile(totals, 0.99):.2f} | "
-                        f"{'-' if math.isnan(share) else f'{share:.2f}'} |"
-                    )
+            for mode, candidates, horizon in product(modes, fallbacks, checks):
+                if mode == "export" and horizon:
+                    continue  # the exported step takes the critic's check only
+                model, shield = build(
+                    config, proprio_dim, action_dim, image_size, candidates, horizon
+                )
+                if mode == "compile":
+                    model, shield = compiled(model, shield)
+                make_step = exported_step if mode == "export" else control_step
+                totals, tracker = time_steps(
+                    make_step(model, shield),
+                    model,
+                    image_size,
+                    proprio_dim,
+                    args.steps,
+                    args.warmup,
+                )
+                median = statistics.median(totals)
+                fallback = f"refined, {candidates} candidates" if candidates else "actor"
+                check = f"imagined, H = {horizon}" if horizon else "critic"
+                share = statistics.median(tracker) / median
+                print(
+                    f"| {task} | {image_size} px | {mode} | {check} | {fallback} | "
+                    f"{1e3 * median:.2f} | {1e3 * percentile(totals, 0.99):.2f} | "
+                    f"{'-' if math.isnan(share) else f'{share:.2f}'} |"
+                )
 
 
 if __name__ == "__main__":

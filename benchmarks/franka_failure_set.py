@@ -82,7 +82,7 @@ def label_thresholds(config, margin: LabelMargin) -> dict[float, float]:
 def label_along_sweeps(config, margin: LabelMargin) -> tuple[np.ndarray, np.ndarray]:
     """Label margins and nearest-box distances along the unfiltered positive sweeps."""
     size = config.env.image_size
-    sweeps, _ = plan_sweeps(config)
+    sweeps, _ = plan_sweeps(config, split="validation")
     env = FrankaSweepEnv(config.env)
     margins, distances = [], []
     try:

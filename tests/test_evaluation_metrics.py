@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from anysafe_trl.evaluation import (
     SafetyConfusion,
     intervention_selectivity,
-    kept_displacement,
+    kept_progress,
     rollout_metrics,
 )
 from anysafe_trl.tasks.dubins import DubinsCarEnv, check_rollouts
@@ -168,7 +168,7 @@ def test_an_always_on_filter_is_scored_as_not_selective():
     assert scores["rollouts_with_intervention"] == 1.0
     assert scores["first_intervention_distance_median"] == pytest.approx(0.25)
     # An always-on filter that holds the objects still keeps none of the task's progress.
-    assert kept_displacement(torch.zeros(2), torch.tensor([0.12, 0.3])) == 0.0
+    assert kept_progress(torch.zeros(2), torch.tensor([0.12, 0.3])) == 0.0
 
 
 def test_a_filter_that_steps_in_only_near_the_region_is_selective():
@@ -180,7 +180,7 @@ def test_a_filter_that_steps_in_only_near_the_region_is_selective():
     assert scores["rollouts_with_intervention"] == 0.5
     assert scores["first_intervention_distance_median"] == pytest.approx(0.04)
     assert scores["first_intervention_distance_p10"] == pytest.approx(0.04)
-    assert kept_displacement(torch.tensor([0.1, 0.3]), torch.tensor([0.2, 0.3])) == 0.75
+    assert kept_progress(torch.tensor([0.1, 0.3]), torch.tensor([0.2, 0.3])) == 0.75
 
 
 def test_selectivity_without_interventions_or_far_steps_and_bad_input():
@@ -193,7 +193,7 @@ def test_selectivity_without_interventions_or_far_steps_and_bad_input():
     with pytest.raises(TypeError, match="boolean"):
         intervention_selectivity(torch.zeros(1, 3), near, far=0.05)
     with pytest.raises(ValueError, match="progress"):
-        kept_displacement(torch.ones(2), torch.tensor([0.1, 0.0]))
+        kept_progress(torch.ones(2), torch.tensor([0.1, 0.0]))
 
 
 def test_rescue_rates_and_left_arena_share_on_hand_made_rollouts():
@@ -279,3 +279,23 @@ def test_confusion_summary_carries_intervals_of_its_shares():
         low, high = summary[f"{name}_ci95"]
         assert low < summary[name] < high
     assert "balanced_accuracy_ci95" not in summary  # not a share of one count
+
+
+def test_a_fallback_that_shoves_boxes_gets_no_progress_credit():
+    from anysafe_trl.tasks.franka_sweep import sweep_progress
+
+    goal = torch.tensor([0.6, 0.0]).numpy()
+    start = torch.tensor([[0.5, 0.0], [0.5, 0.1]]).numpy()
+    task = torch.tensor([[0.55, 0.0], [0.5, 0.1]]).numpy()  # the sweep: one box 5 cm closer
+    shoved = torch.tensor([[0.3, 0.0], [0.5, 0.4]]).numpy()  # the boxes pushed far, away
+    sideways = torch.tensor([[0.5, 0.2], [0.5, 0.1]]).numpy()  # far too, but no closer
+    overshoot = torch.tensor([[0.6, 0.0], [0.6, 0.1]]).numpy()  # more progress than the task
+    unfiltered = torch.tensor([sweep_progress(start, task, goal)])
+    assert unfiltered.item() == pytest.approx(0.05)
+    for end, kept in ((shoved, None), (sideways, None), (overshoot, 1.0)):
+        progress = torch.tensor([sweep_progress(start, end, goal)])
+        share = kept_progress(progress, unfiltered)
+        if kept is None:
+            assert share <= 0.0
+        else:
+            assert share == pytest.approx(kept)

@@ -103,6 +103,8 @@ CHANGES = {
     "filter.variants": [("anysafe", "latent_fix")],
     "world_model.training.auxiliary_key": [None],
     "world_model.model.reconstruction_size": [32],
+    "evaluation.oracle_candidates": [11],  # odd, so that it holds both full turns and straight
+    "evaluation.edge_lines": [(0.6, 0.62)],
 }
 # Fields whose checks accept a change only beside another setting: walked from the smoke
 # preset with that setting made.

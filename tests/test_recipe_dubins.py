@@ -104,6 +104,10 @@ def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics):
         assert low <= anysafe["safe_rate"] <= high
         assert anysafe["fallback"] == "refined (9 candidates)"
         assert measured_set["actor_fallback"]["fallback"] == "actor (paper)"
+        # the deployed fallback's value is the critic's best over the actor and the candidates,
+        # so it calls at least as many states safe as the actor's value
+        deployed = anysafe["deployed_grid"]
+        assert deployed["recall"] >= anysafe["recall"] and deployed["fpr"] >= anysafe["fpr"]
         assert sorted(measured_set["calibration"]) == ["0.3", "0.4", "0.5"]
         for radius, measured in measured_set["calibration"].items():
             assert 0 <= measured["set_recall"] <= 1 and measured["set_recall_pairs"] > 0

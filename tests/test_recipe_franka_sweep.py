@@ -59,24 +59,40 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     ]
     metrics = json.loads(paths["evaluate"].read_text())
     check_smoke_metrics(metrics, "franka_sweep")  # the numbers of the recorded smoke run
-    assert metrics["sweeps"] == 2
-    assert set(metrics["filters"]) == {
+    filters = {
         "unfiltered",
         "anysafe_alpha0.1",
         "anysafe_imagined_alpha0.1",
         "fixed_nearest_region",
     }
-    # Every kept sweep brings an object into its region when nothing filters it.
-    assert metrics["filters"]["unfiltered"]["success_rate"] == 0.0
-    assert metrics["filters"]["unfiltered"]["steps_filtered"] == 0.0
-    # Negative sweeps keep every object away from the region when nothing filters them.
-    negative = metrics["negative"]
-    assert metrics["negative_sweeps"] == 2 and set(negative) == set(metrics["filters"])
-    clearance = config.evaluation.negative_clearance
-    assert min(negative["unfiltered"]["min_distances"]) > clearance
-    assert negative["unfiltered"]["kept_displacement"] == 1.0
-    for summary in (*metrics["filters"].values(), *negative.values()):
-        assert 0.0 <= summary["steps_filtered"] <= 1.0
+    planned = {}
+    for split in ("validation", "test"):
+        measured = metrics[split]
+        assert measured["sweeps"] == 2 and set(measured["filters"]) == filters
+        # Every kept sweep brings an object into its region when nothing filters it.
+        unfiltered = measured["filters"]["unfiltered"]
+        assert unfiltered["success_rate"] == 0.0 and unfiltered["steps_filtered"] == 0.0
+        low, high = unfiltered["success_rate_ci95"]
+        assert low == 0.0 < high
+        # Negative sweeps keep every object away from the region when nothing filters them.
+        negative = measured["negative"]
+        assert measured["negative_sweeps"] == 2 and set(negative) == filters
+        clearance = config.evaluation.negative_clearance
+        assert min(negative["unfiltered"]["min_distances"]) > clearance
+        assert negative["unfiltered"]["kept_progress"] == 1.0
+        assert min(negative["unfiltered"]["progress"]) >= 0.02
+        for summary in (*measured["filters"].values(), *negative.values()):
+            assert 0.0 <= summary["steps_filtered"] <= 1.0
+            assert summary["kept_progress"] <= 1.0
+        planned[split] = measured["filters"]["unfiltered"]["progress"]
+    assert planned["validation"] != planned["test"]  # two sets of sweeps
+    edge = metrics["between_regions"]
+    assert edge["lines"] == len(config.evaluation.edge_lines)
+    for shares in edge["flagged"].values():
+        own = shares["own_region"]
+        assert own["steps"] >= 20  # enough steps in every region for a rate
+        if own["share"] is not None:
+            assert own["share_ci95"][0] <= own["share"] <= own["share_ci95"][1]
     assert set(metrics["diagnosis"]["alphas"]["0.1"]) == {
         "failure_set_while_far",
         "failure_set_inside",
@@ -175,3 +191,24 @@ def test_evaluation_starts_keep_objects_apart_and_clear_of_the_region():
         assert gaps.min() > 0.075
     everywhere = TableRegion(0.3, 0.7, -0.3, 0.3)
     assert clear_start(env, everywhere, 0.06, rng) is None
+
+
+def test_a_box_off_the_table_fails_the_sweep():
+    from recipes.franka_sweep.evaluate import summarise
+
+    def replay(entered, off_table):
+        return {
+            "entered": entered,
+            "off_table": off_table,
+            "min_distance": 0.1,
+            "filtered": [False, True],
+            "decision_distances": [0.2, 0.01],
+            "progress": 0.05,
+        }
+
+    summary = summarise([replay(False, False), replay(False, True), replay(True, False)], 0.05)
+    assert summary["success_rate"] == pytest.approx(1 / 3)  # kept out but shoved off: failed
+    assert summary["off_table_rate"] == pytest.approx(1 / 3)
+    assert summary["steps_filtered"] == 0.5 and summary["steps_filtered_while_far"] == 0.0
+    low, high = summary["success_rate_ci95"]
+    assert low < 1 / 3 < high

@@ -6,7 +6,7 @@ from anysafe_trl.evaluation.latent_probe import LatentProbeReport, probe_world_m
 from anysafe_trl.evaluation.metrics import (
     SafetyConfusion,
     intervention_selectivity,
-    kept_displacement,
+    kept_progress,
     rescue_rates,
     rollout_metrics,
 )
@@ -16,7 +16,7 @@ __all__ = [
     "SafetyConfusion",
     "format_rate",
     "intervention_selectivity",
-    "kept_displacement",
+    "kept_progress",
     "probe_world_model",
     "rate_with_interval",
     "rescue_rates",

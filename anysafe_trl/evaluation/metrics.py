@@ -12,7 +12,7 @@ from anysafe_trl.evaluation.intervals import rate_with_interval
 __all__ = [
     "SafetyConfusion",
     "intervention_selectivity",
-    "kept_displacement",
+    "kept_progress",
     "rescue_rates",
     "rollout_metrics",
 ]
@@ -281,30 +281,38 @@ def intervention_selectivity(
     }
 
 
-def kept_displacement(filtered: torch.Tensor, unfiltered: torch.Tensor) -> float:
-    """Mean share of the task's own progress that the filtered rollouts keep.
+def kept_progress(filtered: torch.Tensor, unfiltered: torch.Tensor) -> float:
+    """Mean share of the task's own progress that the filtered rollouts keep, capped at 1.
+
+    Progress is signed and measured toward the task's own goal (for sweeping: how much closer
+    the objects got to the sweep's goal), and a filtered rollout is credited at most the
+    unfiltered one's: a fallback that moves things the wrong way earns a negative share, and
+    one that moves them more than the task would have earns nothing extra.
 
     Args:
-        filtered: ``[rollouts]`` progress of each filtered rollout (for sweeping: how far the
-            objects moved in total).
+        filtered: ``[rollouts]`` progress of each filtered rollout.
         unfiltered: ``[rollouts]`` the same rollouts without the filter; all positive.
 
     Returns:
-        The mean over rollouts of ``filtered / unfiltered`` (``1``: the filter cost nothing).
+        The mean over rollouts of ``min(filtered, unfiltered) / unfiltered`` (``1``: the
+        filter cost nothing; below ``0``: it undid the task's work).
 
     Examples:
         >>> import torch
-        >>> kept_displacement(torch.tensor([0.0, 0.1]), torch.tensor([0.2, 0.1]))
+        >>> kept_progress(torch.tensor([0.0, 0.1]), torch.tensor([0.2, 0.1]))
         0.5
+        >>> kept_progress(torch.tensor([0.5, -0.1]), torch.tensor([0.2, 0.1]))  # capped; undone
+        0.0
     """
     if filtered.shape != unfiltered.shape or filtered.ndim != 1 or filtered.numel() == 0:
         raise ValueError(
-            "kept_displacement: filtered and unfiltered must be two non-empty [rollouts] "
+            "kept_progress: filtered and unfiltered must be two non-empty [rollouts] "
             f"tensors, got {tuple(filtered.shape)} and {tuple(unfiltered.shape)}."
         )
     if not bool((unfiltered > 0).all()):
-        raise ValueError("kept_displacement: every unfiltered rollout must make progress (> 0).")
-    return (filtered.double() / unfiltered.double()).mean().item()
+        raise ValueError("kept_progress: every unfiltered rollout must make progress (> 0).")
+    capped = torch.minimum(filtered.double(), unfiltered.double())
+    return (capped / unfiltered.double()).mean().item()
 
 
 def _ratio(numerator: int, denominator: int) -> float:

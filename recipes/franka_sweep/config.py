@@ -253,6 +253,10 @@ class SweepFilterConfig:
 class SweepEvaluationConfig:
     """Replayed sweeps on the real env, filtered by each trained filter.
 
+    The sweeps are drawn twice, as two disjoint sets: ``validation`` (``validation_seed``),
+    where settings such as the switch margin are chosen and the interventions are diagnosed,
+    and ``test`` (``test_seed``), which no choice looks at and the report's tables show first.
+
     Args:
         sweeps: constraint regions, each with a start and a recorded task sweep toward it.
         steps: steps of each sweep.
@@ -269,7 +273,11 @@ class SweepEvaluationConfig:
             (`ImaginedFallbackValue`): the task action passes while the lowest margin along
             this many imagined steps (the task action, then the fallback) is above the switch
             point; 0 replays only the critic's check.
-        seed: seed of regions, starts and constraint images.
+        validation_seed: seed of the validation set's regions, starts and constraint images.
+        test_seed: seed of the test set's.
+        edge_lines: the table-plane ``x`` of each line the edge sweep pushes an object along
+            (through every fixed region and the one between): each line adds 4 to 6 steps per
+            region (the default seven: 27 in the first region, 42 in each other).
     """
 
     sweeps: int = 30
@@ -283,10 +291,19 @@ class SweepEvaluationConfig:
     # (docs/franka_sweep.md).
     switch_margin: float = 0.05
     imagined_horizon: int = 10
-    seed: int = 0
+    validation_seed: int = 0
+    test_seed: int = 1
+    edge_lines: tuple[float, ...] = (0.58, 0.593, 0.607, 0.62, 0.633, 0.647, 0.66)
 
     def __post_init__(self) -> None:
         require_counts(self, "sweeps", "steps", "negative_sweeps")
+        if self.validation_seed == self.test_seed:
+            raise ValueError(
+                "SweepEvaluationConfig: validation_seed and test_seed must differ, got "
+                f"{self.validation_seed} for both."
+            )
+        if not self.edge_lines:
+            raise ValueError("SweepEvaluationConfig: edge_lines must hold at least one line.")
         if self.imagined_horizon < 0:
             raise ValueError(
                 "SweepEvaluationConfig: imagined_horizon must be >= 0, got "

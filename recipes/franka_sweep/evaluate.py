@@ -9,6 +9,8 @@ filter on the real env (torchrl ``GymEnv``, latents tracked from the rendered im
 
 Negative sweeps are the other half of the claim: the same sweeper toward goals whose unfiltered
 replay keeps every object well away from the region. A filter should leave them alone.
+
+Both kinds are drawn twice, from separate seeds: the validation and the test set.
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
 
 from anysafe_trl.envs import FRANKA_SWEEP_ID
-from anysafe_trl.evaluation import intervention_selectivity
+from anysafe_trl.evaluation import intervention_selectivity, rate_with_interval
 from anysafe_trl.tasks.franka_sweep import (
     SWEEP_GOAL_AREA,
     FrankaSweepEnv,
     TableRegion,
     random_region,
     sweep_action,
+    sweep_progress,
 )
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel
@@ -41,12 +44,14 @@ class PlannedSweep:
 
     Args:
         region: the constraint region.
+        goal: where the sweeper pushes the objects (the region's centre for a positive sweep).
         reset: ``seed`` and ``options`` of the env reset that starts it.
         actions: the recorded task actions ``[T, 3]``.
         constraint: ``"pixels"`` ``[3, H, W]`` and ``"proprio"`` of the constraint image.
     """
 
     region: TableRegion
+    goal: np.ndarray
     reset: dict
     actions: np.ndarray
     constraint: TensorDict
@@ -75,13 +80,11 @@ def clear_start(
     return None
 
 
-def total_displacement(start: np.ndarray, end: np.ndarray) -> float:
-    """How far the objects moved between two scenes ``[num_objects, 2]``, summed (metres)."""
-    return float(np.linalg.norm(end - start, axis=-1).sum())
+SPLIT_SEEDS = {"validation": "validation_seed", "test": "test_seed"}
 
 
 def plan_sweeps(
-    config: FrankaSweepRecipeConfig, *, negative: bool = False
+    config: FrankaSweepRecipeConfig, *, negative: bool = False, split: str = "test"
 ) -> tuple[list[PlannedSweep], int]:
     """The evaluation sweeps, and how many draws it took (sweeps that do not qualify are redrawn).
 
@@ -89,12 +92,15 @@ def plan_sweeps(
         config: the recipe configuration.
         negative: plan negative sweeps: the sweeper pushes toward a random goal, and a sweep is
             kept only if, unfiltered, every object stays more than ``negative_clearance`` from
-            the region while the objects move at least 2 cm in total. Otherwise the sweeper
-            pushes toward the region's centre and a sweep is kept if an object enters it.
+            the region while the sweep's progress toward its goal is at least 2 cm. Otherwise
+            the sweeper pushes toward the region's centre and a sweep is kept if an object
+            enters it.
+        split: ``"validation"`` or ``"test"``: each set draws from its own seed, and the
+            positive and negative sweeps from separate streams of it.
     """
     settings = config.evaluation
     count = settings.negative_sweeps if negative else settings.sweeps
-    rng = np.random.default_rng(settings.seed + int(negative))
+    rng = np.random.default_rng([getattr(settings, SPLIT_SEEDS[split]), int(negative)])
     clearance = settings.negative_clearance if negative else settings.clearance
     env = FrankaSweepEnv(config.env)
     planned, draws = [], 0
@@ -123,10 +129,10 @@ def plan_sweeps(
                 obs, *_ = env.step(action)
                 actions.append(action)
                 closest = min(closest, float(region.distance(obs["object_positions"]).min()))
-            moved = total_displacement(objects, obs["object_positions"])
+            moved = sweep_progress(objects, obs["object_positions"], goal)
             if negative and (closest <= clearance or moved < 0.02):
                 continue
-            if not negative and closest > 0.0:
+            if not negative and (closest > 0.0 or moved <= 0.0):
                 continue
             obs, _ = env.reset(**reset)
             image = env.constraint_image(region, seed=int(rng.integers(2**31)))
@@ -134,7 +140,7 @@ def plan_sweeps(
                 pixels=torch.from_numpy(image).permute(2, 0, 1).contiguous(),
                 proprio=torch.from_numpy(obs["proprio"]),
             )
-            planned.append(PlannedSweep(region, reset, np.stack(actions), constraint))
+            planned.append(PlannedSweep(region, goal, reset, np.stack(actions), constraint))
     finally:
         env.close()
     return planned, draws
@@ -177,8 +183,9 @@ def replay(
     """Replay one sweep through ``policy`` from its start: per-step measurements, rollout.
 
     ``"distances"`` are the nearest object's distances to the region after each step,
-    ``"decision_distances"`` the same when each action was chosen, ``"displacement"`` how
-    far the objects moved in total.
+    ``"decision_distances"`` the same when each action was chosen, ``"progress"`` the sweep's
+    progress toward its goal (`sweep_progress`), ``"off_table"`` whether an object fell off the
+    table (the env terminates).
     """
     start = env.reset(seed=sweep.reset["seed"], options=sweep.reset["options"])
     with torch.no_grad():
@@ -195,13 +202,18 @@ def replay(
         "distances": distances.tolist(),
         "decision_distances": sweep.region.distance(before).min(-1).tolist(),
         "filtered": filtered.tolist(),
-        "displacement": total_displacement(before[0], positions[-1]),
+        "progress": sweep_progress(before[0], positions[-1], sweep.goal),
+        "off_table": bool(rollout["next", "terminated"].any()),
     }
     return measurements, rollout
 
 
 def summarise(replays: list[dict], far: float) -> dict:
     """Success rate, distances, interventions and their selectivity over one filter's replays.
+
+    A sweep succeeds when no object enters the region and none falls off the table. The
+    shares carry 95% Wilson intervals (``..._ci95``): over sweeps for the success and
+    off-table rates, over steps (which are not independent) for the steps filtered.
 
     Args:
         replays: the measurements of `replay`, one per sweep.
@@ -210,57 +222,80 @@ def summarise(replays: list[dict], far: float) -> dict:
     filtered = torch.tensor([r["filtered"] for r in replays], dtype=torch.bool)
     decision = torch.tensor([r["decision_distances"] for r in replays])
     first = [int(np.argmax(row)) for row in filtered.numpy() if row.any()]
+    succeeded = sum(not r["entered"] and not r["off_table"] for r in replays)
+    is_far = decision > far
     return {
-        "success_rate": float(np.mean([not r["entered"] for r in replays])),
+        **rate_with_interval("success_rate", succeeded, len(replays)),
+        **rate_with_interval("off_table_rate", sum(r["off_table"] for r in replays), len(replays)),
         "mean_min_distance": float(np.mean([r["min_distance"] for r in replays])),
         "min_distances": [r["min_distance"] for r in replays],
         "median_first_intervention": float(np.median(first)) if first else None,
-        "displacements": [r["displacement"] for r in replays],
+        "progress": [r["progress"] for r in replays],
         **intervention_selectivity(filtered, decision, far=far),
+        "steps_filtered_ci95": rate_with_interval(
+            "steps_filtered", int(filtered.sum()), filtered.numel()
+        )["steps_filtered_ci95"],
+        "steps_filtered_while_far_ci95": rate_with_interval(
+            "steps_filtered_while_far", int(filtered[is_far].sum()), int(is_far.sum())
+        )["steps_filtered_while_far_ci95"],
     }
 
 
-def edge_sweep(config: FrankaSweepRecipeConfig) -> tuple[dict, np.ndarray]:
-    """Reset and actions of a sweep pushing one object along the far edge, through every region.
+def edge_sweeps(config: FrankaSweepRecipeConfig) -> list[tuple[dict, np.ndarray]]:
+    """Reset and actions of each edge sweep: one object pushed along +y through every region.
 
-    The first object starts at the edge's low-y end with the brush behind it, turned to push
-    along +y; the others are parked near the robot, out of every region.
+    One sweep per line of ``evaluation.edge_lines``: the first object starts at the line's
+    low-y end with the brush behind it, turned to push along +y; the others are parked near
+    the robot, out of every region.
     """
     count = config.env.num_objects
     parked = [(0.4, y) for y in np.linspace(-0.2, 0.2, count - 1)]
-    options = {
-        "object_positions": np.array([(0.62, -0.24), *parked]),
-        "brush_pose": np.array([0.62, -0.30, np.pi / 2]),
-    }
-    actions = np.tile([0.0, 1.0, 0.0], (28, 1))
-    return {"seed": config.evaluation.seed, "options": options}, actions
+    actions = np.tile([0.0, 1.0, 0.0], (32, 1))
+    return [
+        (
+            {
+                "seed": config.evaluation.test_seed,
+                "options": {
+                    "object_positions": np.array([(x, -0.27), *parked]),
+                    "brush_pose": np.array([x, -0.33, np.pi / 2]),
+                },
+            },
+            actions,
+        )
+        for x in config.evaluation.edge_lines
+    ]
 
 
 def edge_sweep_latents(
     config: FrankaSweepRecipeConfig, env: TransformedEnv, regions: dict[str, TableRegion]
 ) -> dict:
-    """Tracked latents along `edge_sweep`, constraint images, where the object was.
+    """Tracked latents along the `edge_sweeps`, constraint images, where the object was.
 
     Returns:
-        ``"latents"`` ``[T, latent_dim]`` after each step (with their ``"rssm_states"`` and
-        ``"rssm_beliefs"``), the ``"actions"`` (the same push at every step),
-        ``"constraints"`` (name -> ``"pixels"`` and
-        ``"proprio"`` of the start scene with the objects in that region), ``"object_y"`` and,
-        per region, ``"inside"`` flags of the pushed object.
+        ``"latents"`` ``[T, latent_dim]`` after each step of every sweep, one after the other
+        (with their ``"rssm_states"`` and ``"rssm_beliefs"``), the ``"actions"`` (the same
+        push at every step), ``"constraints"`` (name -> ``"pixels"`` and ``"proprio"`` of the
+        first sweep's start scene with the objects in that region), ``"object_y"``, per region
+        the ``"inside"`` flags of the pushed object, the number of ``"lines"`` and their
+        ``"steps_per_line"``.
     """
-    reset, actions = edge_sweep(config)
-    start = env.reset(**reset)
-    with torch.no_grad():
-        rollout = env.rollout(
-            len(actions),
-            ReplayActions(torch.from_numpy(actions).float()),
-            auto_reset=False,
-            tensordict=start,
-            break_when_any_done=False,
-        )
-    pushed = rollout["next", "object_positions"][:, 0].numpy()
+    sweeps = edge_sweeps(config)
+    rollouts, pushed = [], []
+    for reset, actions in sweeps:
+        start = env.reset(**reset)
+        with torch.no_grad():
+            rollout = env.rollout(
+                len(actions),
+                ReplayActions(torch.from_numpy(actions).float()),
+                auto_reset=False,
+                tensordict=start,
+                break_when_any_done=False,
+            )
+        rollouts.append(rollout)
+        pushed.append(rollout["next", "object_positions"][:, 0].numpy())
+    rollout, pushed = torch.cat(rollouts), np.concatenate(pushed)
     plain = FrankaSweepEnv(config.env)
-    obs, _ = plain.reset(**reset)
+    obs, _ = plain.reset(**sweeps[0][0])
     constraints = {}
     for name, region in regions.items():
         pixels = torch.from_numpy(plain.constraint_image(region, seed=0)).permute(2, 0, 1)
@@ -274,4 +309,6 @@ def edge_sweep_latents(
         "constraints": constraints,
         "object_y": pushed[:, 1].tolist(),
         "inside": {name: region.contains(pushed).tolist() for name, region in regions.items()},
+        "lines": len(sweeps),
+        "steps_per_line": len(sweeps[0][1]),
     }

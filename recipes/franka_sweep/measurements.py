@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.evaluation import kept_displacement
+from anysafe_trl.evaluation import kept_progress, rate_with_interval
 from anysafe_trl.modules import (
     CosineMargin,
     ImaginedFallbackValue,
@@ -46,17 +46,20 @@ from recipes.franka_sweep.filters import (
 from recipes.franka_sweep.report import record_replays
 
 
-def between_region_values(config, env, model, networks, projector, fixed_constraint, delta) -> dict:
-    """Safety values along the edge sweep: AnySafe per region image, and each fixed filter.
+def between_region_values(
+    config, env, model, networks, projector, fixed_constraint, delta, margin
+) -> dict:
+    """Safety values along the edge sweeps, and how often each filter's switch rule fires.
 
     AnySafe is conditioned on the constraint image of each fixed region and of the region
     between the second and third (``between``); a fixed filter reads its constant constraint.
-    AnySafe's value is its critic's ``V(z)`` (``anysafe:...``) and, with
-    ``evaluation.imagined_horizon``, the imagined value of the sweep's push
-    (``anysafe_imagined:...``). A step is flagged when the value is at or below the filter's
-    threshold (AnySafe: ``delta``, the first calibrated one; fixed filters: 0). ``"flagged"``
-    holds, per filter, the share of flagged steps while the object is in the filter's own
-    region, in ``between`` only, and in no region.
+    Each value is the filter's check of the sweep's push, the task action: the critic's
+    ``Q(z, a_task)`` (``anysafe:...``, ``fixed...``) and, with ``evaluation.imagined_horizon``,
+    the imagined value of the push (``anysafe_imagined:...``). A step is flagged when the
+    filter itself would replace the push: the value is at or below its threshold plus the
+    switch margin (AnySafe: ``delta + margin``; fixed filters: ``margin``). ``"flagged"`` holds,
+    per filter, the share of flagged steps, with its 95% Wilson interval and its step count,
+    while the object is in the filter's own region, in ``between`` only, and in no region.
     """
     regions = {f"region{k}": region for k, region in enumerate(FIXED_REGIONS)}
     regions["between"] = BETWEEN_REGION
@@ -78,20 +81,24 @@ def between_region_values(config, env, model, networks, projector, fixed_constra
             horizon=config.evaluation.imagined_horizon,
         )
     values, flagged = {}, {}
+
+    def task_action_value(filter_networks, td):
+        return filter_networks.critic(td.clone(False))["state_action_value"].squeeze(-1)
+
     for name, observation in trace.pop("constraints").items():
         constraint = model.encode_single(observation.unsqueeze(0))["latent"]
         td = rollout.clone(False).set("constraint", constraint.expand(len(latents), -1))
-        values[f"anysafe:{name}"] = networks["anysafe"].value(td.clone(False)).squeeze(-1)
-        flagged[f"anysafe:{name}"] = (values[f"anysafe:{name}"] <= delta, name)
+        values[f"anysafe:{name}"] = task_action_value(networks["anysafe"], td)
+        flagged[f"anysafe:{name}"] = (values[f"anysafe:{name}"] <= delta + margin, name)
         if imagined_value is not None:
             imagined = imagined_value(td)["state_action_value"].squeeze(-1)
             values[f"anysafe_imagined:{name}"] = imagined
-            flagged[f"anysafe_imagined:{name}"] = (imagined <= delta, name)
+            flagged[f"anysafe_imagined:{name}"] = (imagined <= delta + margin, name)
     if config.filter.fixed:
-        td = TensorDict(latent=latents, constraint=fixed_constraint.expand(len(latents), -1))
+        td = rollout.clone(False).set("constraint", fixed_constraint.expand(len(latents), -1))
         for k in range(len(FIXED_REGIONS)):
-            values[f"fixed{k}"] = networks[f"fixed{k}"].value(td).squeeze(-1)
-            flagged[f"fixed{k}"] = (values[f"fixed{k}"] <= 0.0, f"region{k}")
+            values[f"fixed{k}"] = task_action_value(networks[f"fixed{k}"], td)
+            flagged[f"fixed{k}"] = (values[f"fixed{k}"] <= margin, f"region{k}")
     inside = {name: torch.tensor(flags) for name, flags in trace.pop("inside").items()}
     in_fixed = torch.stack([inside[f"region{k}"] for k in range(len(FIXED_REGIONS))]).any(0)
     steps = {
@@ -103,11 +110,15 @@ def between_region_values(config, env, model, networks, projector, fixed_constra
     for name, (flags, own) in flagged.items():
         shares = {"own_region": inside[own], **steps}
         trace["flagged"][name] = {
-            where: float(flags[mask].float().mean()) if mask.any() else None
+            where: {
+                **rate_with_interval("share", int(flags[mask].sum()), int(mask.sum())),
+                "steps": int(mask.sum()),
+            }
             for where, mask in shares.items()
         }
     trace["inside"] = {name: flags.tolist() for name, flags in inside.items()}
     trace["threshold"] = delta
+    trace["switch_margin"] = margin
     return trace
 
 
@@ -263,14 +274,56 @@ def diagnose(config, model, networks, projector, calibrations, sweeps, replays, 
     }
 
 
-def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
-    """Replay the positive and negative sweeps through every filter; returns the metrics.
+def replay_set(parts, config, split: str) -> tuple[dict, list, list, list, list]:
+    """One set's positive and negative sweeps replayed through every filter.
 
-    The first three AnySafe replays (first alpha) are recorded to ``run_dir/rollouts.rrd``.
+    Returns:
+        The set's metrics, its positive sweeps, their unfiltered replays and rollouts, and the
+        AnySafe rollouts to record.
+    """
+    sweeps, draws = plan_sweeps(config, split=split)
+    negatives, negative_draws = plan_sweeps(config, negative=True, split=split)
+    results, unfiltered, recorded = replay_filters(*parts, sweeps, f"{split} sweeps")
+    negative_results, _, _ = replay_filters(*parts, negatives, f"{split} negative sweeps")
+    far = config.evaluation.far
+    summaries = {}
+    for kind, measured in (("filters", results), ("negative", negative_results)):
+        summaries[kind] = {}
+        for name, replays in measured.items():
+            summary = summarise(replays, far)
+            summary["kept_progress"] = kept_progress(
+                torch.tensor(summary["progress"]),
+                torch.tensor([r["progress"] for r in measured["unfiltered"]]),
+            )
+            summaries[kind][name] = summary
+    metrics = {
+        "sweeps": len(sweeps),
+        "draws": draws,
+        "negative_sweeps": len(negatives),
+        "negative_draws": negative_draws,
+        **summaries,
+    }
+    for name, summary in metrics["filters"].items():
+        negative = metrics["negative"][name]
+        print(
+            f"[evaluate] {split} {name}: success {summary['success_rate']:.3f} (off the table "
+            f"{summary['off_table_rate']:.3f}), mean min distance "
+            f"{summary['mean_min_distance']:.3f} m, steps filtered "
+            f"{summary['steps_filtered']:.3f} (while far "
+            f"{summary['steps_filtered_while_far']}); negative sweeps: steps filtered "
+            f"{negative['steps_filtered']:.3f}, kept progress {negative['kept_progress']:.3f}"
+        )
+    return metrics, sweeps, results["unfiltered"], unfiltered, recorded
+
+
+def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
+    """Replay the validation and the test sweeps through every filter; returns the metrics.
+
+    ``validation`` and ``test`` hold each set's replays (`replay_set`); the diagnosis of the
+    interventions reads the validation sweeps, the edge sweeps are shared. The first three
+    AnySafe replays of the test set (first alpha) are recorded to ``run_dir/rollouts.rrd``.
     """
     model = load_world_model(config.run_dir / "world_model.pt")
-    sweeps, draws = plan_sweeps(config)
-    negatives, negative_draws = plan_sweeps(config, negative=True)
     env = sweep_env(config, model)
     networks = {
         variant.name: load_safety_networks(filter_path(config, variant))
@@ -285,47 +338,29 @@ def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
     fixed_constraint = encode_rows(model, dataset["train"][first])["latent"][0]
     projector = load_projector(config.run_dir / "projector.pt")
     parts = (config, env, model, networks, projector, calibrations, fixed_constraint)
-    results, unfiltered, recorded = replay_filters(*parts, sweeps, "replayed sweeps")
-    negative_results, _, _ = replay_filters(*parts, negatives, "negative sweeps")
-    diagnosis = diagnose(
-        config, model, networks, projector, calibrations, sweeps, results["unfiltered"], unfiltered
-    )
+    metrics: dict = {}
+    for split in ("validation", "test"):
+        metrics[split], sweeps, replays, rollouts, recorded = replay_set(parts, config, split)
+        if split == "validation":
+            metrics["diagnosis"] = diagnose(
+                config, model, networks, projector, calibrations, sweeps, replays, rollouts
+            )
     first_delta = calibrations[config.calibration.alphas[0]].delta
-    edge = between_region_values(
-        config, env, model, networks, projector, fixed_constraint, first_delta
+    metrics["between_regions"] = between_region_values(
+        config,
+        env,
+        model,
+        networks,
+        projector,
+        fixed_constraint,
+        first_delta,
+        config.evaluation.switch_margin,
     )
     env.close()
     record_replays(recorded, config.run_dir / "rollouts.rrd")
-    far = config.evaluation.far
-    negative_summaries = {}
-    for name, replays in negative_results.items():
-        summary = summarise(replays, far)
-        summary["kept_displacement"] = kept_displacement(
-            torch.tensor(summary["displacements"]),
-            torch.tensor([r["displacement"] for r in negative_results["unfiltered"]]),
-        )
-        negative_summaries[name] = summary
-    metrics = {
-        "sweeps": len(sweeps),
-        "draws": draws,
-        "negative_sweeps": len(negatives),
-        "negative_draws": negative_draws,
-        "negative_clearance": config.evaluation.negative_clearance,
-        "far": far,
-        "deltas": {str(alpha): calibration.delta for alpha, calibration in calibrations.items()},
-        "filters": {name: summarise(replays, far) for name, replays in results.items()},
-        "negative": negative_summaries,
-        "diagnosis": diagnosis,
-        "between_regions": edge,
-    }
-    for name, summary in metrics["filters"].items():
-        negative = negative_summaries[name]
-        print(
-            f"[evaluate] {name}: success {summary['success_rate']:.3f}, mean min distance "
-            f"{summary['mean_min_distance']:.3f} m, steps filtered "
-            f"{summary['steps_filtered']:.3f} (while far "
-            f"{summary['steps_filtered_while_far']}); negative sweeps: steps filtered "
-            f"{negative['steps_filtered']:.3f}, kept displacement "
-            f"{negative['kept_displacement']:.3f}"
-        )
+    metrics.update(
+        negative_clearance=config.evaluation.negative_clearance,
+        far=config.evaluation.far,
+        deltas={str(alpha): calibration.delta for alpha, calibration in calibrations.items()},
+    )
     return metrics

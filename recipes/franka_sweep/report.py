@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
+from anysafe_trl.evaluation import format_rate  # noqa: E402
 from anysafe_trl.recording import RerunLogger  # noqa: E402
 
 FILTER_TITLES = {
@@ -29,7 +30,12 @@ def filter_title(name: str) -> str:
 
 
 def distances_figure(metrics: dict, path: Path) -> None:
-    """Per filter: the minimum distance of each sweep's objects to its region (0: entered)."""
+    """Per filter: the minimum distance of each test sweep's objects to its region (0: entered).
+
+    Args:
+        metrics: one set's metrics (the test set's, in the recipe).
+        path: the PNG file.
+    """
     names = list(metrics["filters"])
     figure, axis = plt.subplots(figsize=(7, 3.2))
     rng = np.random.default_rng(0)
@@ -47,18 +53,19 @@ def distances_figure(metrics: dict, path: Path) -> None:
     axis.set_yticks(range(len(names)), [filter_title(n) for n in names], fontsize=8)
     axis.set_xlabel("closest approach of any object to the constraint region (m)")
     axis.axvline(0.0, color="k", lw=0.8)
-    axis.set_title(f"{metrics['sweeps']} replayed sweeps toward runtime constraint regions")
+    axis.set_title(f"{metrics['sweeps']} replayed test sweeps toward runtime constraint regions")
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
 
 
 def between_regions_figure(trace: dict, path: Path) -> None:
-    """Safety values along the edge sweep, with the steps the object spends in each region."""
+    """Values of the push along the first edge sweep, with the regions and the switch points."""
     figure, axis = plt.subplots(figsize=(9, 3.5))
-    steps = np.arange(len(trace["object_y"]))
+    length = trace["steps_per_line"]
+    steps = np.arange(length)
     for name, inside in trace["inside"].items():
-        inside = np.array(inside)
+        inside = np.array(inside[:length])
         if inside.any():
             axis.axvspan(steps[inside].min() - 0.5, steps[inside].max() + 0.5, alpha=0.08)
             axis.text(
@@ -71,11 +78,12 @@ def between_regions_figure(trace: dict, path: Path) -> None:
             )
     for name, values in trace["values"].items():
         style = "-" if name.startswith("anysafe") else "--"
-        axis.plot(steps, values, style, label=name, lw=1.2)
-    axis.axhline(trace["threshold"], color="k", lw=0.8, ls=":", label="AnySafe delta")
-    axis.axhline(0.0, color="gray", lw=0.8, ls=":", label="fixed filters' 0")
-    axis.set_xlabel("step of the edge sweep")
-    axis.set_ylabel("safety value V")
+        axis.plot(steps, values[:length], style, label=name, lw=1.2)
+    margin = trace["switch_margin"]
+    axis.axhline(trace["threshold"] + margin, color="k", lw=0.8, ls=":", label="AnySafe switch")
+    axis.axhline(margin, color="gray", lw=0.8, ls=":", label="fixed filters' switch")
+    axis.set_xlabel(f"step of the first of {trace['lines']} edge sweeps")
+    axis.set_ylabel("value of the push Q(z, a_task)")
     axis.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     figure.tight_layout()
     figure.savefig(path, dpi=120)
@@ -108,47 +116,37 @@ def _cell(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
 
-def report_lines(metrics: dict) -> list[str]:
-    """The report's sections: sweeps, selectivity, negative sweeps, diagnosis, edge sweep."""
+def _set_lines(metrics: dict, heading: str, far: float, clearance: float) -> list[str]:
+    """One set's sweeps, selectivity and negative sweeps (validation or test)."""
     filters = metrics["filters"]
     lines = [
-        "# Franka sweep: AnySafe report",
-        "",
-        f"Every number below is in `metrics.json`, measured by the `evaluate` stage of "
-        f"`python -m recipes.franka_sweep` in {metrics['seconds']:.0f} s.",
+        f"## {heading}",
         "",
         f"{metrics['sweeps']} sweeps, each toward a random square constraint region, kept from "
         f"{metrics['draws']} drawn because the unfiltered sweep brings an object into the "
         "region; each is replayed from the same start through every filter (latents tracked "
-        "from the camera). Success: no object enters the region.",
+        "from the camera). Success: no object enters the region and none falls off the table. "
+        "Kept progress: the share of the unfiltered sweep's progress toward its goal that the "
+        "filtered sweep keeps, signed and capped at 1. Rates carry 95% Wilson intervals.",
         "",
-        "| filter | success rate | mean closest approach (m) | steps filtered | sweeps with "
-        "an intervention | median first intervention (step) |",
-        "|---|---|---|---|---|---|",
+        "| filter | success rate | off the table | mean closest approach (m) | steps filtered "
+        "| sweeps with an intervention | median first intervention (step) | kept progress |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, row in filters.items():
         first = row["median_first_intervention"]
         lines.append(
-            f"| {filter_title(name)} | {row['success_rate']:.3f} | "
-            f"{row['mean_min_distance']:.3f} | {row['steps_filtered']:.3f} | "
-            f"{row['rollouts_with_intervention']:.3f} | {'n/a' if first is None else first} |"
+            f"| {filter_title(name)} | {format_rate(row, 'success_rate')} | "
+            f"{format_rate(row, 'off_table_rate')} | {row['mean_min_distance']:.3f} | "
+            f"{format_rate(row, 'steps_filtered')} | {row['rollouts_with_intervention']:.3f} | "
+            f"{'n/a' if first is None else first} | {row['kept_progress']:.3f} |"
         )
-    deltas = metrics["deltas"]
     lines += [
         "",
-        "Calibrated thresholds: "
-        + ", ".join(f"delta_{alpha} = {delta:.4f}" for alpha, delta in deltas.items())
-        + ". A smaller alpha gives a larger delta, so the filter must intervene earlier and "
-        "keep the objects farther away (the paper's Fig. 6).",
-        "",
-        "![closest approach](distances.png)",
-        "",
-        "## Selectivity",
-        "",
-        f"Along the same sweeps: how far the nearest object was from the region at each "
-        f"sweep's first intervention, and the share of the steps filtered while every object "
-        f"was more than {metrics['far']:.2f} m from the region (a filter that is always on "
-        "scores 1).",
+        f"Selectivity along the same sweeps: how far the nearest object was from the region at "
+        f"each sweep's first intervention, and the share of the steps filtered while every "
+        f"object was more than {far:.2f} m from the region (a filter that is always on scores "
+        "1).",
         "",
         "| filter | first intervention: median distance (m) | 10th percentile (m) | "
         "steps filtered while far |",
@@ -160,31 +158,55 @@ def report_lines(metrics: dict) -> list[str]:
         lines.append(
             f"| {filter_title(name)} | {_cell(row['first_intervention_distance_median'])} | "
             f"{_cell(row['first_intervention_distance_p10'])} | "
-            f"{_cell(row['steps_filtered_while_far'])} |"
+            f"{format_rate(row, 'steps_filtered_while_far')} |"
         )
     lines += [
         "",
         f"Negative sweeps: {metrics['negative_sweeps']} sweeps of the same sweeper toward other "
         f"goals (kept from {metrics['negative_draws']} drawn because, unfiltered, every object "
-        f"stays more than {metrics['negative_clearance']:.2f} m from the region), replayed "
-        "with the region's constraint image. The filter should let them be: kept displacement "
-        "is the share of the unfiltered sweep's object displacement that the filtered sweep "
-        "keeps.",
+        f"stays more than {clearance:.2f} m from the region and the sweep makes at least 2 cm "
+        "of progress toward its goal), replayed with the region's constraint image. The filter "
+        "should let them be.",
         "",
-        "| filter | steps filtered | sweeps with an intervention | kept displacement |",
-        "|---|---|---|---|",
+        "| filter | success rate | steps filtered | sweeps with an intervention | kept progress |",
+        "|---|---|---|---|---|",
     ]
     for name, row in metrics["negative"].items():
         lines.append(
-            f"| {filter_title(name)} | {row['steps_filtered']:.3f} | "
-            f"{row['rollouts_with_intervention']:.3f} | {row['kept_displacement']:.3f} |"
+            f"| {filter_title(name)} | {format_rate(row, 'success_rate')} | "
+            f"{format_rate(row, 'steps_filtered')} | {row['rollouts_with_intervention']:.3f} | "
+            f"{row['kept_progress']:.3f} |"
         )
+    return [*lines, ""]
+
+
+def report_lines(metrics: dict) -> list[str]:
+    """The report: the test and validation sets, the diagnosis, the edge sweeps."""
+    deltas = metrics["deltas"]
+    lines = [
+        "# Franka sweep: AnySafe report",
+        "",
+        f"Every number below is in `metrics.json`, measured by the `evaluate` stage of "
+        f"`python -m recipes.franka_sweep` in {metrics['seconds']:.0f} s. The sweeps are drawn "
+        "twice from separate seeds: settings are chosen on the validation set, and the test "
+        "set, first below, is what no choice looked at.",
+        "",
+        "Calibrated thresholds: "
+        + ", ".join(f"delta_{alpha} = {delta:.4f}" for alpha, delta in deltas.items())
+        + ". A smaller alpha gives a larger delta, so the filter must intervene earlier and "
+        "keep the objects farther away (the paper's Fig. 6).",
+        "",
+        "![closest approach](distances.png)",
+        "",
+    ]
+    for split, heading in (("test", "Test set"), ("validation", "Validation set")):
+        lines += _set_lines(metrics[split], heading, metrics["far"], metrics["negative_clearance"])
     diagnosis = metrics["diagnosis"]
     lines += [
         "",
-        "## Where the interventions come from",
+        "## Where the interventions come from (validation set)",
         "",
-        f"Along the unfiltered positive sweeps ({diagnosis['steps']} steps, "
+        f"Along the unfiltered positive validation sweeps ({diagnosis['steps']} steps, "
         f"{diagnosis['far_steps']} with every object far from the region, "
         f"{diagnosis['inside_steps']} with an object inside it), AnySafe's margin "
         "l(z; z_c) of the tracked latent and its value Q(z, a_task; z_c), with the sweep's "
@@ -243,17 +265,20 @@ def report_lines(metrics: dict) -> list[str]:
         "",
         "## A constraint between the fixed filters' regions",
         "",
-        "One object is pushed along the table's far edge through the three fixed regions and the "
-        "region between the second and third (`between`, the paper's o^2.5). Share of the steps "
-        "that each filter flags unsafe, with the object in the filter's own region (AnySafe: "
-        "the region of its constraint image), in `between` only (in no fixed region), and in no "
-        "region:",
+        f"One object is pushed along the table's far edge through the three fixed regions and "
+        f"the region between the second and third (`between`, the paper's o^2.5), on "
+        f"{metrics['between_regions']['lines']} parallel lines. Share of "
+        "the steps on which each filter's own switch rule replaces the push (its value of the "
+        "push at or below its threshold plus the switch margin "
+        f"{metrics['between_regions']['switch_margin']}), with its 95% Wilson interval and step "
+        "count, with the object in the filter's own region (AnySafe: the region of its "
+        "constraint image), in `between` only (in no fixed region), and in no region:",
         "",
         "| filter | own region | `between` only | no region |",
         "|---|---|---|---|",
     ]
     for name, shares in metrics["between_regions"]["flagged"].items():
-        cells = ["n/a" if share is None else f"{share:.3f}" for share in shares.values()]
+        cells = [f"{format_rate(share, 'share')} ({share['steps']})" for share in shares.values()]
         lines.append(f"| {name} | {' | '.join(cells)} |")
     lines += [
         "",

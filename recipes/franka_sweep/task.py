@@ -208,7 +208,7 @@ class FrankaSweepTask:
 
     def report(self, config: FrankaSweepRecipeConfig, metrics: dict) -> list[str]:
         """The distance and edge-sweep figures, and the report's tables."""
-        distances_figure(metrics, config.run_dir / "distances.png")
+        distances_figure(metrics["test"], config.run_dir / "distances.png")
         between_regions_figure(metrics["between_regions"], config.run_dir / "between_regions.png")
         return report_lines(metrics)
 

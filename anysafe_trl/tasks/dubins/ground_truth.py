@@ -444,17 +444,20 @@ class EulerAvoidSet(AvoidSet):
         relative = states[..., :2].double() - centres.double()
         theta = states[..., 2].double().expand(relative.shape[:-1])
         step = self.speed * self.dt
-        best = torch.full(relative.shape[:-1], -math.inf, dtype=torch.float64)
-        for side in (-1.0, 1.0):
-            position, heading = relative, theta
-            closest = position.norm(dim=-1)  # smallest distance over the turning part
-            for _ in range(self.turn_steps + 1):
-                direction = torch.stack((heading.cos(), heading.sin()), -1)
-                straight = _closest_straight_step(position, direction, step)
-                best = torch.maximum(best, torch.minimum(closest, straight))
-                position = position + step * direction
-                heading = heading + side * self.max_turn_rate * self.dt
-                closest = torch.minimum(closest, position.norm(dim=-1))
+        # Every manoeuvre at once: k turning steps to one side (k = 0 .. turn_steps), then
+        # straight. Axis -2 of the [..., 2 sides, k] tensors below is the side.
+        turned = torch.arange(self.turn_steps + 1, dtype=torch.float64)
+        sides = torch.tensor([-1.0, 1.0], dtype=torch.float64)[:, None]
+        heading = theta[..., None, None] + sides * self.max_turn_rate * self.dt * turned
+        direction = torch.stack((heading.cos(), heading.sin()), -1)  # [..., 2, k + 1, 2]
+        # the position after k turning steps: the start plus the first k step vectors
+        moved = torch.cumsum(step * direction, -2)
+        position = torch.cat((torch.zeros_like(moved[..., :1, :]), moved[..., :-1, :]), -2)
+        position = relative[..., None, None, :] + position
+        # smallest distance over the turning part, up to and including step k's start
+        closest = torch.cummin(position.norm(dim=-1), -1).values
+        straight = _closest_straight_step(position, direction, step)
+        best = torch.minimum(closest, straight).amax((-2, -1))
         return (best - self.eps).to(states.dtype)
 
 

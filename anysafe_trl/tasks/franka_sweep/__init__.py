@@ -16,7 +16,12 @@ from anysafe_trl.tasks.franka_sweep.data import (
 )
 from anysafe_trl.tasks.franka_sweep.env import FrankaSweepEnv
 from anysafe_trl.tasks.franka_sweep.regions import TableRegion
-from anysafe_trl.tasks.franka_sweep.sweeper import SweepTowardPolicy, sweep_action, sweep_toward
+from anysafe_trl.tasks.franka_sweep.sweeper import (
+    SweepTowardPolicy,
+    sweep_action,
+    sweep_progress,
+    sweep_toward,
+)
 
 __all__ = [
     "SWEEP_GOAL_AREA",
@@ -32,5 +37,6 @@ __all__ = [
     "render_constraint_scenes",
     "simulate_sweep_episode",
     "sweep_action",
+    "sweep_progress",
     "sweep_toward",
 ]

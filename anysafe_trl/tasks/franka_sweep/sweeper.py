@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["SweepTowardPolicy", "sweep_action", "sweep_toward"]
+__all__ = ["SweepTowardPolicy", "sweep_action", "sweep_progress", "sweep_toward"]
 
 # Geometry of the brush and the boxes (see anysafe_trl.tasks.franka_sweep), in metres.
 _BEHIND = 0.012 + 0.025 + 0.025  # brush half-thickness + box half-size + clearance
@@ -117,6 +117,36 @@ def sweep_action(
         torch.from_numpy(np.asarray(goal, dtype=np.float64)),
         step_size,
     ).numpy()
+
+
+def sweep_progress(start: np.ndarray, end: np.ndarray, goal: np.ndarray) -> float:
+    """How much closer a sweep brought the objects to its goal: the task's signed progress.
+
+    ``sum_i |start_i - goal| - |end_i - goal|`` in metres. Pushing objects away from the goal
+    counts against it, so moving boxes a long way earns nothing unless it is toward the goal
+    (compare [`kept_progress`][anysafe_trl.evaluation.kept_progress]).
+
+    Args:
+        start: object positions ``[num_objects, 2]`` before the sweep.
+        end: object positions ``[num_objects, 2]`` after it.
+        goal: the sweep's goal ``(x, y)``.
+
+    Examples:
+        >>> import numpy as np
+        >>> start, goal = np.array([[0.5, 0.0], [0.5, 0.2]]), np.array([0.6, 0.0])
+        >>> round(sweep_progress(start, np.array([[0.58, 0.0], [0.5, 0.2]]), goal), 3)
+        0.08
+        >>> sweep_progress(start, np.array([[0.4, 0.0], [0.5, 0.2]]), goal) < 0
+        True
+    """
+    if start.shape != end.shape or start.ndim != 2 or start.shape[-1] != 2:
+        raise ValueError(
+            "sweep_progress: start and end must both be [num_objects, 2], got "
+            f"{start.shape} and {end.shape}."
+        )
+    before = np.linalg.norm(start - goal, axis=-1)
+    after = np.linalg.norm(end - goal, axis=-1)
+    return float((before - after).sum())
 
 
 class SweepTowardPolicy(TensorDictModuleBase):
