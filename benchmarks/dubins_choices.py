@@ -8,9 +8,10 @@ recipe's evaluation, ``load_run_context(..., split="validation")``) and prints t
 the rescue rate in the arena, the steps filtered and the overshoot (mean minimum distance minus
 eps). The test set is never read.
 
-The rule: the least restrictive setting (fewest steps filtered on the ordinary starts) whose
-safe rate and hard-start safe rate are both at least ``--target`` (0.95) on validation. It
-prints the chosen setting; the recipe's defaults should be it.
+The rule: the least restrictive setting (fewest steps filtered on the ordinary starts, to three
+decimals) whose safe rate and hard-start safe rate are both at least ``--target`` (0.95) on
+validation; of settings that tie, the one with fewer candidates (the cheaper fallback), then
+the smaller margin. It prints the chosen setting; the recipe's defaults should be it.
 """
 
 from __future__ import annotations
@@ -84,11 +85,12 @@ def main() -> None:
                 flush=True,
             )
             if min(ordinary["safe_rate"], hard["safe_rate"]) >= args.target:
-                eligible.append((ordinary["intervention_rate"], margin, candidates))
+                steps = round(ordinary["intervention_rate"], 3)
+                eligible.append((steps, candidates, margin))
     if not eligible:
         print(f"no setting reaches a safe rate of {args.target} on both start sets")
         return
-    steps, margin, candidates = min(eligible)
+    steps, candidates, margin = min(eligible)
     print(
         f"chosen on validation: switch margin {margin}, fallback candidates {candidates} "
         f"(steps filtered {steps:.3f}, the fewest among the {len(eligible)} settings with both "

@@ -203,7 +203,7 @@ def build(
         fallback = CriticRefinedActor(actor, critic, turns)
     check = critic
     if imagined_horizon:
-        margin = similarity_margin(FailureProjector(latent_dim).eval())
+        margin = similarity_margin(FailureProjector(latent_dim).eval(), constraint_key="constraint")
         check = ImaginedFallbackValue(model, actor, margin, horizon=imagined_horizon)
     shield = LeastRestrictiveFilter(
         task, fallback, check, threshold=0.0, constraint=torch.zeros(latent_dim)
