@@ -31,15 +31,19 @@ SWITCH_MARGINS = (0.0, 0.1, 0.2)
 FALLBACK_CANDIDATES = (0, 9, 17)
 
 
-def measure(config, parts, networks, context, margin: float, candidates: int) -> dict:
-    """AnySafe's closed loop on the validation set with one switch margin and fallback."""
+def start_sets(config) -> dict:
+    """The heading error of each start set: ordinary and hard starts."""
+    return {"ordinary": config.evaluation.facing, "hard": config.evaluation.hard_facing}
+
+
+def measure(config, parts, networks, context, margin: float, candidates: int, alone) -> dict:
+    """AnySafe's closed loop on the validation set with one switch margin and fallback.
+
+    ``alone`` holds the pursuit policy's own results from each start set, for the rescue rates.
+    """
     eps = config.ground_truth.eps
-    anysafe = VARIANTS["anysafe"]
     figures = {}
-    for starts, facing in (
-        ("ordinary", config.evaluation.facing),
-        ("hard", config.evaluation.hard_facing),
-    ):
+    for starts, facing in start_sets(config).items():
         evaluation = dataclasses.replace(
             config.evaluation,
             switch_margin=margin,
@@ -47,9 +51,8 @@ def measure(config, parts, networks, context, margin: float, candidates: int) ->
             facing=facing,
         )
         setting = dataclasses.replace(config, evaluation=evaluation)
-        metrics, results = closed_loop(setting, anysafe, parts, networks, context, eps)
-        _, alone = closed_loop(setting, anysafe, parts, None, context, eps)
-        figures[starts] = {**metrics, **rescue_rates(results, alone)}
+        metrics, results = closed_loop(setting, VARIANTS["anysafe"], parts, networks, context, eps)
+        figures[starts] = {**metrics, **rescue_rates(results, alone[starts])}
     return figures
 
 
@@ -71,10 +74,16 @@ def main() -> None:
         "Steps filtered | Overshoot |"
     )
     print("|---|---|---|---|---|---|---|")
+    alone = {}  # the pursuit alone from each start set, the same for every setting
+    for starts, facing in start_sets(config).items():
+        setting = dataclasses.replace(
+            config, evaluation=dataclasses.replace(config.evaluation, facing=facing)
+        )
+        alone[starts] = closed_loop(setting, VARIANTS["anysafe"], parts, None, context, eps)[1]
     eligible = []
     for margin in SWITCH_MARGINS:
         for candidates in FALLBACK_CANDIDATES:
-            figures = measure(config, parts, networks, context, margin, candidates)
+            figures = measure(config, parts, networks, context, margin, candidates, alone)
             ordinary, hard = figures["ordinary"], figures["hard"]
             fallback = f"refined ({candidates} candidates)" if candidates else "actor"
             print(

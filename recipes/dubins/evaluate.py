@@ -451,12 +451,17 @@ def with_rescue(metrics: dict, results: TensorDictBase, alone: TensorDictBase) -
     return {**metrics, **rescue_rates(results, alone)}
 
 
-def hard_starts(config, parts, networks, context, eps) -> dict:
-    """AnySafe, the oracle and the pursuit alone from the hard starts (all head at the disk)."""
-    hard = dataclasses.replace(
+def hard_config(config: DubinsRecipeConfig) -> DubinsRecipeConfig:
+    """The configuration whose rollouts start from the hard starts (all head at the disk)."""
+    return dataclasses.replace(
         config,
         evaluation=dataclasses.replace(config.evaluation, facing=config.evaluation.hard_facing),
     )
+
+
+def hard_starts(config, parts, networks, context, eps) -> dict:
+    """AnySafe, the oracle and the pursuit alone from the hard starts (all head at the disk)."""
+    hard = hard_config(config)
     anysafe = VARIANTS["anysafe"]
     alone = closed_loop(hard, anysafe, parts, None, context, eps)
     return {
@@ -490,8 +495,12 @@ def actor_fallback(config, parts, networks, context, eps, unfiltered) -> dict:
         *closed_loop(actor_only, anysafe, parts, networks, context, eps), unfiltered
     )
     metrics["fallback"] = fallback_label(actor_only)
-    if config.evaluation.hard_facing is not None:
-        metrics["hard_starts"] = hard_starts(actor_only, parts, networks, context, eps)["anysafe"]
+    if config.evaluation.hard_facing is not None:  # the oracle's hard starts are measured once
+        hard = hard_config(actor_only)
+        _, alone = closed_loop(hard, anysafe, parts, None, context, eps)
+        metrics["hard_starts"] = with_rescue(
+            *closed_loop(hard, anysafe, parts, networks, context, eps), alone
+        )
     return metrics
 
 
