@@ -59,8 +59,11 @@ def batch(generator: torch.Generator) -> TensorDict:
     )
 
 
-def make_loss(kind: str):
-    """Networks, loss, optimisers and target updater of one kind (same seed for both)."""
+def make_loss(kind: str, *, fused: bool = False):
+    """Networks, loss, optimisers and target updater of one kind (same seed for both).
+
+    ``fused`` picks Adam's fused implementation, as the filter stage's training uses.
+    """
     torch.manual_seed(0)
     actor = make_constraint_actor(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
     critic = make_constraint_critic(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
@@ -71,8 +74,8 @@ def make_loss(kind: str):
         loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optimisers = [
-        torch.optim.Adam(loss.actor_network_params.values(True, True), 1e-4),
-        torch.optim.Adam(loss.value_network_params.values(True, True), 1e-3),
+        torch.optim.Adam(loss.actor_network_params.values(True, True), 1e-4, fused=fused),
+        torch.optim.Adam(loss.value_network_params.values(True, True), 1e-3, fused=fused),
     ]
     return loss, updater, optimisers
 

@@ -377,9 +377,11 @@ def train_reach_avoid(
         loss.qvalue_network_params if config.algorithm == "td3" else (loss.value_network_params)
     )
     actor_optimizer = torch.optim.Adam(
-        loss.actor_network_params.values(True, True), config.actor_lr
+        loss.actor_network_params.values(True, True), config.actor_lr, fused=True
     )
-    critic_optimizer = torch.optim.Adam(critic_params.values(True, True), config.critic_lr)
+    critic_optimizer = torch.optim.Adam(
+        critic_params.values(True, True), config.critic_lr, fused=True
+    )
     noise = AdditiveGaussianModule(
         env.action_spec_unbatched,
         sigma_init=config.noise_start,
@@ -450,12 +452,14 @@ def train_reach_avoid(
                         value for key, value in losses.items() if key.startswith("loss_")
                     ).backward()
                     torch.nn.utils.clip_grad_norm_(
-                        critic_optimizer.param_groups[0]["params"], config.grad_clip
+                        critic_optimizer.param_groups[0]["params"], config.grad_clip, foreach=True
                     )
                     critic_optimizer.step()
                     if _actor_step_due(config, run.step):
                         torch.nn.utils.clip_grad_norm_(
-                            actor_optimizer.param_groups[0]["params"], config.grad_clip
+                            actor_optimizer.param_groups[0]["params"],
+                            config.grad_clip,
+                            foreach=True,
                         )
                         actor_optimizer.step()
                     target_updater.step()

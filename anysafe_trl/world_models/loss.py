@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch.distributions import Normal, kl_divergence
 from torchrl.objectives import LossModule
@@ -101,14 +102,16 @@ class RSSMWorldModelLoss(LossModule):
         balanced = self.kl_balance * train_prior + (1 - self.kl_balance) * train_posterior
         reconstruction = model.decode(latents)
         targets = model.image_targets(window["pixels"])
-        squared = (reconstruction["reco_pixels"] - targets).pow(2)
+        rows = targets.shape[:-3].numel()
         if self.foreground_weight:
             background = targets.flatten(0, -4).mean(0)
-            squared = squared * (1 + self.foreground_weight * (targets - background).abs())
-        pixel_error = squared.sum((-3, -2, -1))
+            weight = 1 + self.foreground_weight * (targets - background).abs()
+            pixel_error = (weight * (reconstruction["reco_pixels"] - targets).pow(2)).sum() / rows
+        else:
+            pixel_error = F.mse_loss(reconstruction["reco_pixels"], targets, reduction="sum") / rows
         losses = TensorDict(
             loss_kl=self.kl_scale * balanced.clamp(min=self.free_nats).mean(),
-            loss_pixels=pixel_error.mean(),
+            loss_pixels=pixel_error,
             kl=train_prior.mean().detach(),
         )
         if "reco_proprio" in reconstruction.keys():

@@ -139,7 +139,7 @@ class RSSMWorldModel(nn.Module):
         colours = 1 if config.grayscale else 3
         self.image_encoder = ObsEncoder(
             channels=config.channels, num_layers=config.encoder_layers, in_channels=colours
-        )
+        ).to(memory_format=torch.channels_last)
         image_embed = config.channels * 2 ** (config.encoder_layers - 1) * 4
         proprio_embed = config.hidden_dim // 4 if config.proprio_dim else 0
         self.proprio_encoder = (
@@ -165,7 +165,7 @@ class RSSMWorldModel(nn.Module):
             rnn_hidden_dim=config.deter_dim,
             obs_embed_dim=image_embed + proprio_embed,
         )
-        self.image_decoder = ObsDecoder(
+        self.image_decoder = _ObsDecoderFromVector(
             channels=config.channels,
             num_layers=len(_DECODER_KERNELS[config.target_size]),
             kernel_sizes=_DECODER_KERNELS[config.target_size],
@@ -211,8 +211,9 @@ class RSSMWorldModel(nn.Module):
     def image_inputs(self, pixels: torch.Tensor) -> torch.Tensor:
         """What the image encoder reads: pixels scaled to ``[-0.5, 0.5]`` (gray if configured)."""
         self._check_pixels(pixels)
-        images = pixels.float() / 255.0 - 0.5
-        return images.mean(-3, keepdim=True) if self.config.grayscale else images
+        if self.config.grayscale:
+            return pixels.sum(-3, keepdim=True, dtype=torch.float32).mul_(1 / 765).sub_(0.5)
+        return pixels.to(torch.float32).mul_(1 / 255).sub_(0.5)
 
     def image_targets(self, pixels: torch.Tensor) -> torch.Tensor:
         """What the image decoder reconstructs: the inputs, area-downsampled if configured."""
@@ -233,9 +234,14 @@ class RSSMWorldModel(nn.Module):
                 f"got {pixels.dtype} {tuple(pixels.shape)}."
             )
 
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """Embeddings of ``[..., C, H, W]`` encoder inputs ([`image_inputs`][]), ``[..., E]``."""
+        flat = images.reshape(-1, *images.shape[-3:]).contiguous(memory_format=torch.channels_last)
+        return self.image_encoder(flat).reshape(*images.shape[:-3], -1)
+
     def embed(self, observations: TensorDictBase) -> torch.Tensor:
         """Embeddings of observations (``"pixels"`` and, if configured, ``"proprio"``)."""
-        parts = [self.image_encoder(self.image_inputs(_get(observations, "pixels")))]
+        parts = [self.encode_images(self.image_inputs(_get(observations, "pixels")))]
         if self.proprio_encoder is not None:
             proprio = _get(observations, "proprio")
             if proprio.shape[-1] != self.config.proprio_dim:
@@ -293,7 +299,20 @@ class RSSMWorldModel(nn.Module):
             start if start is not None else self.initial_state(torch.Size(batch), embedding.device)
         )
         state, belief = carry["state"], carry["belief"]
-        outputs = []
+        # Only the GRU and the posterior depend on the previous step. The posterior's first layer
+        # reads [belief | embedding]: its embedding half, and the prior's head (which nothing in
+        # the recursion reads), run once over the whole window instead of once per step.
+        posterior_first, *posterior_rest = self.posterior.obs_rnn_to_post_projector
+        belief_weight, embedding_weight = posterior_first.weight.split(
+            [self.config.deter_dim, embedding.shape[-1]], dim=-1
+        )
+        embedded = F.linear(embedding, embedding_weight, posterior_first.bias)
+        noise = (
+            torch.randn(steps, *batch, self.config.stoch_dim, device=embedding.device)
+            if sample
+            else None
+        )
+        beliefs, states, post_means, post_stds = [], [], [], []
         for t in range(steps):
             action = actions[..., t, :]
             if t == 0 and start is None:
@@ -301,18 +320,26 @@ class RSSMWorldModel(nn.Module):
             if restart is not None:
                 keep = (~restart[..., t, :]).to(state.dtype)
                 state, belief, action = state * keep, belief * keep, action * keep
-            prior_mean, prior_std, _, belief = self.prior(
-                state, belief, action, noise=self._no_noise(state)
-            )
-            noise = None if sample else self._no_noise(state)
-            post_mean, post_std, state = self.posterior(belief, embedding[..., t, :], noise=noise)
-            outputs.append((state, belief, post_mean, post_std, prior_mean, prior_std))
-        names = ("state", "belief", "post_mean", "post_std", "prior_mean", "prior_std")
-        columns = zip(*outputs, strict=True)
-        stacked = {
-            name: torch.stack(values, -2) for name, values in zip(names, columns, strict=True)
-        }
-        out = TensorDict(stacked, batch_size=window.batch_size, device=embedding.device)
+            projected = self.prior.action_state_projector(torch.cat((state, action), -1))
+            belief = self.prior.rnn(projected, belief)
+            hidden = F.linear(belief, belief_weight) + embedded[..., t, :]
+            for layer in posterior_rest:
+                hidden = layer(hidden)
+            post_mean, post_std = hidden
+            state = post_mean if noise is None else post_mean + noise[t] * post_std
+            beliefs.append(belief)
+            states.append(state)
+            post_means.append(post_mean)
+            post_stds.append(post_std)
+        out = TensorDict(
+            state=torch.stack(states, -2),
+            belief=torch.stack(beliefs, -2),
+            post_mean=torch.stack(post_means, -2),
+            post_std=torch.stack(post_stds, -2),
+            batch_size=window.batch_size,
+            device=embedding.device,
+        )
+        out["prior_mean"], out["prior_std"] = self.prior.rnn_to_prior_projector(out["belief"])
         out["latent"] = torch.cat((out["post_mean"], out["belief"]), -1)
         return out
 
@@ -374,7 +401,7 @@ class RSSMWorldModel(nn.Module):
         """
         state, belief = _get(tensordict, "state"), _get(tensordict, "belief")
         out = TensorDict(
-            reco_pixels=self.image_decoder(state, belief), batch_size=tensordict.batch_size
+            reco_pixels=self.decode_images(state, belief), batch_size=tensordict.batch_size
         )
         if self.proprio_decoder is not None:
             out["reco_proprio"] = self.proprio_decoder(torch.cat((state, belief), -1))
@@ -382,6 +409,10 @@ class RSSMWorldModel(nn.Module):
             standardised = self.auxiliary_decoder(torch.cat((state, belief), -1))
             out["reco_auxiliary"] = self.auxiliary_mean + self.auxiliary_std * standardised
         return out
+
+    def decode_images(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """Reconstructed images ``[..., C, S, S]`` of ``[..., stoch]`` states and beliefs."""
+        return self.image_decoder(state, belief)
 
     @torch.no_grad()
     def observe_episodes(self, rows: TensorDictBase, *, episodes_per_chunk: int = 64) -> TensorDict:
@@ -454,6 +485,55 @@ class RSSMImagination(TensorDictModuleBase):
         """Advance ``tensordict`` by one imagined step."""
         step = self.world_model.imagine(tensordict, sample=self.sample)
         return tensordict.update(step.select(*self.out_keys))
+
+
+class _ObsDecoderFromVector(ObsDecoder):
+    """torchrl's `ObsDecoder` with the same parameters, computed faster on the CPU.
+
+    - The first transposed convolution reads a 1 x 1 input: it is one matrix product of the
+      input with the kernel.
+    - The middle ones run on channels-last memory, where oneDNN's convolutions are fastest.
+    - The last one has as many output channels as the image (1 or 3), which oneDNN computes
+      slowly: it runs as a 3 x 3 convolution with four times as many outputs, one per phase of
+      the stride, and a pixel shuffle ([`_stride_two_transposed`][]).
+    """
+
+    def forward(self, state: torch.Tensor, rnn_hidden: torch.Tensor) -> torch.Tensor:
+        hidden = self.state_to_latent(torch.cat((state, rnn_hidden), -1))
+        first, *middle, last = self.decoder
+        images = hidden.reshape(-1, hidden.shape[-1]) @ first.weight.flatten(1)
+        images = images.view(-1, *first.weight.shape[1:]) + first.bias.view(-1, 1, 1)
+        images = images.contiguous(memory_format=torch.channels_last)
+        for layer in middle:
+            images = layer(images)
+        images = _stride_two_transposed(images, last.weight, last.bias)
+        return images.reshape(*hidden.shape[:-1], *images.shape[1:])
+
+
+def _stride_two_transposed(
+    inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+) -> torch.Tensor:
+    """``F.conv_transpose2d(inputs, weight, bias, stride=2)`` as a convolution and a shuffle.
+
+    Output pixel ``(2i + a, 2j + b)`` sums the inputs at ``(i - u, j - v)`` weighted by
+    ``weight[..., 2u + a, 2v + b]``: for each phase ``(a, b)`` that is a correlation with the
+    flipped sub-kernel, padded by its size minus one. An odd kernel is padded by a zero row and
+    column, and the extra output row and column are cut off.
+    """
+    inputs_channels, outputs, size, _ = weight.shape
+    odd = size % 2
+    weight = F.pad(weight, (0, odd, 0, odd))
+    half = (size + odd) // 2
+    phases = (
+        weight.view(inputs_channels, outputs, half, 2, half, 2)
+        .permute(1, 3, 5, 0, 2, 4)
+        .flip(-2, -1)
+        .reshape(4 * outputs, inputs_channels, half, half)
+    )
+    images = F.pixel_shuffle(
+        F.conv2d(inputs, phases, bias.repeat_interleave(4), padding=half - 1), 2
+    )
+    return images[..., : images.shape[-2] - odd, : images.shape[-1] - odd]
 
 
 def _pad_rows(rows: TensorDictBase, length: int) -> TensorDictBase:

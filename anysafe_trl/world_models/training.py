@@ -133,7 +133,7 @@ def train_world_model(
     )
     if training.auxiliary_key is not None:
         model.set_auxiliary_statistics(dataset[split][training.auxiliary_key])
-    optimizer = torch.optim.Adam(model.parameters(), lr=training.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=training.lr, fused=True)
     run.resume(model=model, optimizer=optimizer)
     if run.complete:
         return model.eval()

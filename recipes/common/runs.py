@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from anysafe_trl._io import remove_staging
+from anysafe_trl.allocator import reuse_freed_memory
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
@@ -143,6 +144,7 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
             print(f"[run] removed {leftover}, left by an interrupted write")
         threads = use_threads(config.threads, interval=THREAD_CHECK_SECONDS)
         print(f"[run] torch uses {threads} thread(s) of {usable_cores()} usable core(s)")
+        reuse_freed_memory()
         started = time.perf_counter()
         artefacts, seconds = {}, {}
         try:
@@ -233,6 +235,7 @@ def filters_to_train(
 
 def _one_torch_thread() -> None:
     torch.set_num_threads(1)
+    reuse_freed_memory()
 
 
 def run_in_processes(function: Callable[[Any], Any], jobs: Sequence[Any], workers: int) -> list:
