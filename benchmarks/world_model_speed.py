@@ -6,9 +6,10 @@ filter stage's reach-avoid update (`benchmarks.reach_avoid_update`'s networks an
 one and two torch threads, it prints the FLOPs of one step, the steps per second, the FLOP/s
 achieved and their share of the CPU's fp32 peak.
 
-- FLOPs are those of the matrix products and convolutions of the reference step, counted by
-  torch's ``FlopCounterMode``: elementwise work and the optimiser are not counted, and a faster
-  step that computes the same thing is credited with the same FLOPs.
+- FLOPs are those of the matrix products and convolutions of the reference step, counted with
+  the formulas of torch's ``FlopCounterMode`` ([`FlopCount`][]): elementwise work and the
+  optimiser are not counted, and a faster step that computes the same thing is credited with
+  the same FLOPs.
 - The peak is cores x fp32 FLOPs per cycle and core x the clock ``/proc/cpuinfo`` reports,
   with FLOPs per cycle from the CPU's family ([`cpu_peak`][]).
 - ``--compare`` times the *reference* step against today's in fresh processes, alternating
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -36,7 +38,8 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.modules import ObsDecoder
 
@@ -180,17 +183,40 @@ def workload_step(workload: str, variant: str):
     return training_step(model, batch, length, fused=variant == "current")
 
 
+class FlopCount(TorchDispatchMode):
+    """Counts the FLOPs of the operators torch has a formula for (``flop_registry``).
+
+    ``FlopCounterMode`` counts the same, but it also tracks modules, which fails on the
+    parameter tensordicts a torchrl loss swaps into its networks.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.flops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None:
+            self.flops += formula(*args, **kwargs, out_val=out)
+        return out
+
+
 def flops_per_step(workload: str) -> int:
     """Matrix-product and convolution FLOPs of the reference step of ``workload``."""
     step = workload_step(workload, "reference")
-    with FlopCounterMode(display=False) as counter:
+    with FlopCount() as counter:
         step()
-    return counter.get_total_flops()
+    return counter.flops
 
 
-def seconds_per_step(workload: str, variant: str, threads: int, steps: int) -> float:
-    """Median seconds of a step after two warm-up steps, in this process (filter updates are
-    timed in runs of ``FILTER_UPDATES_PER_STEP``)."""
+def seconds_per_step(workload: str, variant: str, threads: int, steps: int) -> dict[str, float]:
+    """Median seconds of a step after two warm-up steps, and the page faults of a step.
+
+    Filter updates are timed in runs of ``FILTER_UPDATES_PER_STEP``. ``"faults"`` counts the
+    minor page faults: pages the kernel had to map and zero for memory the step touched.
+    """
     torch.set_num_threads(threads)
     if variant == "current":
         reuse_freed_memory()
@@ -199,21 +225,23 @@ def seconds_per_step(workload: str, variant: str, threads: int, steps: int) -> f
     for _ in range(2 * repeats):
         step()
     times = []
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(steps):
         start = time.perf_counter()
         for _ in range(repeats):
             step()
         times.append((time.perf_counter() - start) / repeats)
-    return statistics.median(times)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+    return {"seconds": statistics.median(times), "faults": faults / (steps * repeats)}
 
 
-def timed_in_child(workload: str, variant: str, threads: int, steps: int) -> float:
+def timed_in_child(workload: str, variant: str, threads: int, steps: int) -> dict[str, float]:
     """[`seconds_per_step`][] in a fresh Python process."""
     command = [sys.executable, "-m", "benchmarks.world_model_speed", "--child"]
     command += [workload, variant, str(threads), str(steps)]
     root = Path(__file__).resolve().parent.parent
     result = subprocess.run(command, capture_output=True, text=True, check=True, cwd=root)
-    return json.loads(result.stdout.strip().splitlines()[-1])["seconds"]
+    return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 @dataclass(frozen=True)
@@ -330,21 +358,21 @@ def profile_kinds(workload: str, threads: int) -> dict[str, float]:
             (kind for kind, names in _KINDS.items() if any(n in event.key for n in names)),
             "elementwise, reductions and copies",
         )
-        kinds[kind] += event.self_cpu_time_total / 1e3 / threads
+        kinds[kind] += event.self_cpu_time_total / 1e3
     kinds["Python, autograd and tensordict"] = wall - sum(kinds.values())
     return kinds
 
 
-def _print_speeds(threads: list[int], steps: int) -> None:
+def _print_speeds(workloads: list[str], threads: list[int], steps: int) -> None:
     peak = cpu_peak()
     print(f"CPU: {peak.model}, {peak.ghz:.2f} GHz, {peak.flops_per_cycle} fp32 FLOPs per cycle")
     print(f"  and core ({peak.basis}); torch {torch.__version__}")
     print("| workload | threads | GFLOP per step | steps/s | GFLOP/s | peak GFLOP/s | share |")
     print("|---|---|---|---|---|---|---|")
-    for workload in WORKLOADS:
+    for workload in workloads:
         flops = flops_per_step(workload)
         for count in threads:
-            seconds = timed_in_child(workload, "current", count, steps)
+            seconds = timed_in_child(workload, "current", count, steps)["seconds"]
             achieved = flops / seconds / 1e9
             print(
                 f"| {workload} | {count} | {flops / 1e9:.2f} | {1 / seconds:.2f} | "
@@ -352,35 +380,36 @@ def _print_speeds(threads: list[int], steps: int) -> None:
             )
 
 
-def _print_comparison(threads: list[int], steps: int, rounds: int) -> None:
-    print("| workload | threads | reference s/step | current s/step | speed-up | rounds |")
-    print("|---|---|---|---|---|---|")
-    for workload in WORKLOADS:
+def _print_comparison(workloads: list[str], threads: list[int], steps: int, rounds: int) -> None:
+    print(
+        "| workload | threads | reference s/step | current s/step | speed-up | rounds "
+        "| page faults per step, reference and current |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for workload in workloads:
         for count in threads:
-            times = {variant: [] for variant in VARIANTS}
+            runs = {variant: [] for variant in VARIANTS}
             for _ in range(rounds):
                 for variant in VARIANTS:
-                    times[variant].append(timed_in_child(workload, variant, count, steps))
+                    runs[variant].append(timed_in_child(workload, variant, count, steps))
+            times = {v: [run["seconds"] for run in runs[v]] for v in VARIANTS}
             ratios = [r / c for r, c in zip(times["reference"], times["current"], strict=True)]
             reference, current = (statistics.median(times[v]) for v in VARIANTS)
+            faults = [statistics.median(run["faults"] for run in runs[v]) for v in VARIANTS]
             each = ", ".join(f"{ratio:.2f}" for ratio in ratios)
             print(
                 f"| {workload} | {count} | {reference:.3f} | {current:.3f} | "
-                f"{reference / current:.2f} | {each} |"
+                f"{reference / current:.2f} | {each} | {faults[0]:,.0f}, {faults[1]:,.0f} |"
             )
 
 
-def _print_profiles(threads: int) -> None:
-    kinds = None
-    rows = {}
-    for workload in WORKLOADS:
-        rows[workload] = profile_kinds(workload, threads)
-        kinds = list(rows[workload])
-    print(f"| kind ({threads} threads, ms of one step) | " + " | ".join(WORKLOADS) + " |")
-    print("|---|" + "---|" * len(WORKLOADS))
-    for kind in kinds:
+def _print_profiles(workloads: list[str], threads: int) -> None:
+    rows = {workload: profile_kinds(workload, threads) for workload in workloads}
+    print(f"| kind ({threads} threads, ms of one step) | " + " | ".join(workloads) + " |")
+    print("|---|" + "---|" * len(workloads))
+    for kind in rows[workloads[0]]:
         cells = []
-        for workload in WORKLOADS:
+        for workload in workloads:
             total = sum(rows[workload].values())
             cells.append(f"{rows[workload][kind]:.1f} ({rows[workload][kind] / total:.0%})")
         print(f"| {kind} | " + " | ".join(cells) + " |")
@@ -399,6 +428,7 @@ def _print_imagination(num_envs: int, horizon: int) -> None:
 def main() -> None:
     """Print the table each option asks for."""
     parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=WORKLOADS)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--steps", type=int, default=8, help="timed steps per process")
     parser.add_argument("--compare", action="store_true")
@@ -411,16 +441,16 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:
         workload, variant, count, steps = args.child
-        print(json.dumps({"seconds": seconds_per_step(workload, variant, int(count), int(steps))}))
+        print(json.dumps(seconds_per_step(workload, variant, int(count), int(steps))))
         return
     if args.imagination:
         _print_imagination(args.num_envs, args.horizon)
     elif args.profile:
-        _print_profiles(max(args.threads))
+        _print_profiles(args.workloads, max(args.threads))
     elif args.compare:
-        _print_comparison(args.threads, args.steps, args.rounds)
+        _print_comparison(args.workloads, args.threads, args.steps, args.rounds)
     else:
-        _print_speeds(args.threads, args.steps)
+        _print_speeds(args.workloads, args.threads, args.steps)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import re
+import shutil
 import subprocess
 import sys
 
@@ -62,7 +63,7 @@ def test_presets_scale_up():
     assert PRESETS["paper"][1].env.image_size == 128
 
 
-def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics):
+def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics, finished_smoke_run):
     result = subprocess.run(
         [
             sys.executable,
@@ -153,14 +154,8 @@ def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics):
     )
     rollout = TransformedEnv(env, tracker).rollout(4, shield)
     assert rollout["filtered"].dtype == torch.bool and rollout["action"].shape == (3, 4, 1)
-    # the same seed gives the same numbers
-    again = tmp_path / "again"
-    subprocess.run(
-        [sys.executable, "-m", "recipes.dubins", "smoke", "--run-dir", str(again), "--no-progress"],
-        capture_output=True,
-        check=True,
-    )
-    repeat = json.loads((again / "metrics.json").read_text())
+    # the same seed gives the same numbers, in a fresh process and in this one (after others)
+    repeat = json.loads((finished_smoke_run / "metrics.json").read_text())
     for result_ in (metrics, repeat):
         result_.pop("seconds"), result_.pop("run_dir")
     assert repeat == metrics
@@ -219,7 +214,8 @@ def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):
         main(["smoke", "--run-dir", str(tmp_path), "--no-progress", "--env.image-size", "32"])
 
 
-def test_every_filter_variant_trains_and_is_reported(tmp_path):
+def test_every_filter_variant_trains_and_is_reported(finished_smoke_run, tmp_path):
+    shutil.copytree(finished_smoke_run, tmp_path, dirs_exist_ok=True)  # the shared stages
     config = smoke(tmp_path)
     config = dataclasses.replace(
         config, filter=dataclasses.replace(config.filter, variants=("all",))
@@ -292,8 +288,6 @@ def flip_a_byte(path):
 def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
     finished_smoke_run, tmp_path, capsys, artefact
 ):
-    import shutil
-
     from anysafe_trl.checkpoints import CheckpointError
     from recipes.common.provenance import ArtefactChanged
 
