@@ -59,16 +59,28 @@ def batch(generator: torch.Generator) -> TensorDict:
     )
 
 
-def make_loss(kind: str, *, fused: bool = False):
+def make_loss(
+    kind: str,
+    *,
+    fused: bool = False,
+    saturation_penalty: float = 0.0,
+    reach_avoid_loss: type[ReachAvoidDDPGLoss] = ReachAvoidDDPGLoss,
+):
     """Networks, loss, optimisers and target updater of one kind (same seed for both).
 
-    ``fused`` picks Adam's fused implementation, as the filter stage's training uses.
+    Args:
+        kind: ``"reach_avoid"`` or ``"ddpg"`` (torchrl's `DDPGLoss` on a reward).
+        fused: Adam's fused implementation, as the filter stage's training uses.
+        saturation_penalty: the reach-avoid loss's ``saturation_penalty`` (the recipes' 1e-3).
+        reach_avoid_loss: the reach-avoid loss class (a variant of `ReachAvoidDDPGLoss`).
     """
     torch.manual_seed(0)
     actor = make_constraint_actor(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
     critic = make_constraint_critic(LATENT, LATENT, 1, hidden=HIDDEN, constraint_embed=256)
     if kind == "reach_avoid":
-        loss = ReachAvoidDDPGLoss(actor, critic, gamma=0.99, delay_actor=True)
+        loss = reach_avoid_loss(
+            actor, critic, gamma=0.99, delay_actor=True, saturation_penalty=saturation_penalty
+        )
     else:
         loss = DDPGLoss(actor, critic, delay_actor=True)
         loss.make_value_estimator(gamma=0.99)
@@ -81,11 +93,11 @@ def make_loss(kind: str, *, fused: bool = False):
 
 
 def apply_update(compute, optimisers, updater: SoftUpdate, sample: TensorDict) -> None:
-    """One update: both losses on ``sample``, their backward, the Adam steps, the targets."""
+    """One update: the losses on ``sample``, their backward, the Adam steps, the targets."""
     losses = compute(sample)
     for optimiser in optimisers:
         optimiser.zero_grad(set_to_none=True)
-    (losses["loss_value"] + losses["loss_actor"]).backward()
+    sum(value for key, value in losses.items() if key.startswith("loss_")).backward()
     for optimiser in optimisers:
         optimiser.step()
     updater.step()

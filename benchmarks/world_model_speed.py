@@ -16,7 +16,9 @@ achieved and their share of the CPU's fp32 peak.
   for ``--rounds`` rounds, and prints the ratio of the medians. The reference is the step as
   the library computed it before its CPU work: torchrl's prior and posterior stepped once per
   time step, contiguous convolutions, torchrl's ``ObsDecoder``, unfused Adam and glibc's default
-  allocator ([`ReferenceRSSM`][]). Today's step is the same model, loss and batch.
+  allocator ([`ReferenceRSSM`][]); for the filter update, a second actor pass for the
+  saturation penalty and unfused Adam ([`ReferenceReachAvoidLoss`][]). Today's step is the same
+  model, loss and batch.
 - ``--profile`` prints where one step of each world model goes, by kind of operation.
 - ``--imagination`` steps 256 imagined envs in one batch against a loop over single envs, both
   with the same model in this process.
@@ -42,9 +44,11 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.modules import ObsDecoder
+from torchrl.objectives import DDPGLoss
 
 from anysafe_trl.allocator import reuse_freed_memory
 from anysafe_trl.envs import LatentImaginationEnv
+from anysafe_trl.objectives import ReachAvoidDDPGLoss
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel, RSSMWorldModelLoss
 
 # The world models measured, each at its recipe's quick sizes and batch.
@@ -111,6 +115,25 @@ class ReferenceRSSM(RSSMWorldModel):
         return out
 
 
+class ReferenceReachAvoidLoss(ReachAvoidDDPGLoss):
+    """The reach-avoid loss as the library computed it before: the penalty's own actor pass.
+
+    torchrl's actor loss runs as it is, and the saturation penalty runs the actor a second
+    time on the same inputs; the values are the same as [`ReachAvoidDDPGLoss`][]'s.
+    """
+
+    def loss_actor(self, tensordict):
+        return DDPGLoss.loss_actor(self, tensordict)
+
+    def forward(self, tensordict):
+        losses = super().forward(tensordict)
+        inputs = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network):
+            pre_squash = self.actor_network(inputs).get(self.pre_squash_key)
+        losses["loss_actor_saturation"] = self.saturation_penalty * pre_squash.pow(2).sum(-1).mean()
+        return losses
+
+
 def quick_world_model(recipe: str, variant: str = "current") -> tuple[RSSMWorldModel, int, int]:
     """A recipe's quick world model (seeded, untrained), its batch size and window length."""
     if recipe == "dubins":
@@ -166,10 +189,20 @@ def training_steps_per_second(model: RSSMWorldModel, batch: int, length: int, st
 
 
 def filter_update(variant: str = "current"):
-    """One reach-avoid update at the quick sizes (`benchmarks.reach_avoid_update`), a callable."""
-    from benchmarks.reach_avoid_update import apply_update, batch, make_loss
+    """One reach-avoid update at the quick sizes (`benchmarks.reach_avoid_update`), a callable.
 
-    loss, updater, optimisers = make_loss("reach_avoid", fused=variant == "current")
+    The loss has the recipes' saturation penalty; the reference variant is
+    [`ReferenceReachAvoidLoss`][] with unfused Adam.
+    """
+    from benchmarks.reach_avoid_update import apply_update, batch, make_loss
+    from recipes.dubins.config import SATURATION_PENALTY
+
+    loss, updater, optimisers = make_loss(
+        "reach_avoid",
+        fused=variant == "current",
+        saturation_penalty=SATURATION_PENALTY,
+        reach_avoid_loss=ReferenceReachAvoidLoss if variant == "reference" else ReachAvoidDDPGLoss,
+    )
     samples = [batch(torch.Generator().manual_seed(i)) for i in range(4)]
     count = iter(range(10**9))
     return lambda: apply_update(loss, optimisers, updater, samples[next(count) % len(samples)])

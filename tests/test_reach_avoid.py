@@ -301,11 +301,17 @@ def test_saturation_penalty_gives_a_saturated_actor_back_its_gradient(algorithm)
         )
     else:
         loss = ReachAvoidDDPGLoss(actor, critic, saturation_penalty=1e-3)
+    calls = []
+    counter = loss.actor_network.register_forward_hook(lambda *args: calls.append(1))
     losses = loss(batch)
+    counter.remove()
+    assert len(calls) == 2  # the target actor and the actor loss: the penalty adds no pass
     pre_squash = actor(batch.select("latent", "constraint"))["action_pre_squash"]
     torch.testing.assert_close(losses["loss_actor_saturation"], 1e-3 * pre_squash.pow(2).mean())
     params = list(loss.actor_network_params.values(True, True))
-    actor_grads = torch.autograd.grad(losses["loss_actor"], params, allow_unused=True)
+    actor_grads = torch.autograd.grad(
+        losses["loss_actor"], params, allow_unused=True, retain_graph=True
+    )  # the penalty shares the actor loss's actor pass
     assert all(g is None or g.abs().max() == 0 for g in actor_grads)  # -Q has no gradient left
     penalty_grads = torch.autograd.grad(losses["loss_actor_saturation"], params, allow_unused=True)
     bias_grad = penalty_grads[[p.shape for p in params].index(torch.Size([1]))]

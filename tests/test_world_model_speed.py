@@ -10,9 +10,11 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 
 from anysafe_trl.allocator import reuse_freed_memory
+from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
+from anysafe_trl.objectives import ReachAvoidDDPGLoss
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel, RSSMWorldModelLoss
 from anysafe_trl.world_models.rssm import _stride_two_transposed
-from benchmarks.world_model_speed import ReferenceRSSM, cpu_peak
+from benchmarks.world_model_speed import ReferenceReachAvoidLoss, ReferenceRSSM, cpu_peak
 
 CONFIGS = {
     "gray, 32 px reconstruction": RSSMConfig(
@@ -73,6 +75,37 @@ def test_loss_gradients_match_the_reference(name):
     gradients = dict(reference.named_parameters())
     for key, parameter in model.named_parameters():
         torch.testing.assert_close(parameter.grad, gradients[key].grad, rtol=1e-4, atol=1e-5)
+
+
+def test_the_saturation_penalty_shares_the_actor_pass_with_the_same_gradients():
+    gradients = []
+    for loss_class in (ReachAvoidDDPGLoss, ReferenceReachAvoidLoss):
+        torch.manual_seed(0)
+        actor = make_constraint_actor(6, 6, 1, hidden=(16, 16), constraint_embed=8)
+        critic = make_constraint_critic(6, 6, 1, hidden=(16, 16), constraint_embed=8)
+        loss = loss_class(actor, critic, saturation_penalty=0.5)
+        generator = torch.Generator().manual_seed(1)
+        flags = torch.zeros(8, 1, dtype=torch.bool)
+        batch = TensorDict(
+            latent=torch.randn(8, 6, generator=generator),
+            constraint=torch.randn(8, 6, generator=generator),
+            action=torch.rand(8, 1, generator=generator) * 2 - 1,
+            next=TensorDict(
+                latent=torch.randn(8, 6, generator=generator),
+                constraint=torch.randn(8, 6, generator=generator),
+                margin=torch.randn(8, 1, generator=generator),
+                done=flags,
+                terminated=flags.clone(),
+                batch_size=[8],
+            ),
+            batch_size=[8],
+        )
+        values = loss(batch)
+        assert values["loss_actor_saturation"] > 0
+        sum(value for key, value in values.items() if key.startswith("loss_")).backward()
+        gradients.append([p.grad for p in loss.actor_network_params.values(True, True)])
+    for fast, reference in zip(*gradients, strict=True):
+        torch.testing.assert_close(fast, reference)
 
 
 def test_the_fast_model_keeps_torchrl_parameter_names():

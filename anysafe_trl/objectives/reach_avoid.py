@@ -106,12 +106,28 @@ class _ReachAvoidTarget:
         self.saturation_penalty = float(weight)
         self.pre_squash_key = pre_squash_key
 
-    def saturation_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``saturation_penalty`` times the actor's mean squared output before ``tanh``."""
-        inputs = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
-        with self.actor_network_params.to_module(self.actor_network):
-            pre_squash = self.actor_network(inputs).get(self.pre_squash_key)
-        return self.saturation_penalty * pre_squash.pow(2).sum(-1).mean()
+    def _with_saturation_loss(self, actor_loss, tensordict: TensorDictBase):
+        """``actor_loss(tensordict)``, with the saturation penalty added to its metadata.
+
+        The penalty, ``saturation_penalty`` times the actor's mean squared output before
+        ``tanh``, is read from the actor pass the actor loss makes (caught by a forward hook),
+        so the actor runs once per batch.
+        """
+        if not self.saturation_penalty:
+            return actor_loss(tensordict)
+        outputs = []
+        hook = self.actor_network.register_forward_hook(
+            lambda module, args, output: outputs.append(output)
+        )
+        try:
+            loss, metadata = actor_loss(tensordict)
+        finally:
+            hook.remove()
+        pre_squash = outputs[-1].get(self.pre_squash_key)
+        metadata["loss_actor_saturation"] = (
+            self.saturation_penalty * pre_squash.pow(2).sum(-1).mean()
+        )
+        return loss, metadata
 
     def _reach_avoid_value_network(self) -> TensorDictModuleBase | None:
         raise NotImplementedError
@@ -167,14 +183,10 @@ class _ReachAvoidTarget:
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The parent loss on a batch of transitions, once its keys are checked.
 
-        With a ``saturation_penalty``, the output also holds ``"loss_actor_saturation"``
-        (``saturation_loss``).
+        With a ``saturation_penalty``, the output also holds ``"loss_actor_saturation"``.
         """
         self._check_inputs(tensordict)
-        losses = super().forward(tensordict)
-        if self.saturation_penalty:
-            losses.set("loss_actor_saturation", self.saturation_loss(tensordict))
-        return losses
+        return super().forward(tensordict)
 
     def _check_inputs(self, tensordict: TensorDictBase) -> None:
         margin = self.tensor_keys.reward
@@ -262,6 +274,10 @@ class ReachAvoidDDPGLoss(_ReachAvoidTarget, DDPGLoss):
     def _reach_avoid_value_network(self) -> TensorDictModuleBase:
         return self.actor_critic
 
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """`DDPGLoss`'s actor loss, with the saturation penalty in its metadata."""
+        return self._with_saturation_loss(super().loss_actor, tensordict)
+
     def trained_critic(self) -> TensorDictModuleBase:
         """The critic module passed in; DDPG trains its weights in place."""
         return self.value_network
@@ -332,6 +348,10 @@ class ReachAvoidTD3Loss(_ReachAvoidTarget, TD3Loss):
 
     def _reach_avoid_value_network(self) -> None:
         return None  # TD3 computes the next value itself and hands it to the estimator.
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """`TD3Loss`'s actor loss, with the saturation penalty in its metadata."""
+        return self._with_saturation_loss(super().actor_loss, tensordict)
 
     @torch.no_grad()
     def trained_critic(self) -> TensorDictModuleBase:
