@@ -351,3 +351,40 @@ def test_a_saturation_penalty_needs_an_actor_that_writes_its_pre_squash_output(t
         train_reach_avoid(
             env, config, tmp_path / "f.pt", actor=actor, critic=critic, progress=False
         )
+
+
+@pytest.mark.parametrize("compiles", [True, False])
+def test_compile_runs_the_compiled_loss_or_falls_back_to_eager_with_a_warning(
+    tmp_path, monkeypatch, compiles
+):
+    import warnings
+
+    from anysafe_trl.objectives import training
+
+    calls = []
+
+    def fake_compile(loss):
+        def compiled(batch):
+            calls.append(len(calls))
+            if not compiles:
+                raise RuntimeError("inductor: no C compiler found\nmore detail")
+            return loss(batch)
+
+        return compiled
+
+    monkeypatch.setattr(training.torch, "compile", fake_compile)
+    config = dataclasses.replace(CONFIG, compile=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        networks = train_reach_avoid(imagination_env(), config, tmp_path / "c.pt", progress=False)
+    notices = [w for w in caught if "torch.compile" in str(w.message)]
+    eager = train_reach_avoid(imagination_env(), CONFIG, tmp_path / "e.pt", progress=False)
+    td = imagination_env().reset()
+    torch.testing.assert_close(networks.value(td), eager.value(td))  # the same training
+    if compiles:
+        assert len(calls) == CONFIG.updates and not notices
+    else:
+        assert len(calls) == 1  # tried once, then eager for the rest
+        assert len(notices) == 1 and "no C compiler found); training runs the loss eagerly" in str(
+            notices[0].message
+        )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import asdict, dataclass
 from functools import partial
 from typing import Any
@@ -84,7 +85,8 @@ class ReachAvoidTrainingConfig:
         saturation_penalty: weight of the actor's mean squared output before ``tanh`` (the
             losses' ``saturation_penalty``): it keeps the actor from settling on one constant
             full action where ``tanh`` has no gradient left.
-        compile: ``torch.compile`` the loss computation.
+        compile: ``torch.compile`` the loss computation; where compiling fails, a warning
+            says why and the loss runs eagerly.
         exact_resume: checkpoints also hold the replay buffer, the collector's current
             transition and the env's random generators, so that a resumed run continues
             exactly as if it had never stopped. Checkpoints then fall between collected
@@ -407,7 +409,7 @@ def train_reach_avoid(
         return networks.eval()
     frames = checkpoint.get("frames", 0)
     schedule.steps_done = run.step
-    compute_losses = torch.compile(loss) if config.compile else loss
+    compute_losses = _CompiledOrEager(loss) if config.compile else loss
     buffer = ReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size, device=device),
         sampler=RandomSampler(),
@@ -590,6 +592,34 @@ class _TrainedCritic:
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.loss.trained_critic().load_state_dict(state)
+
+
+class _CompiledOrEager:
+    """``torch.compile(loss)``, or ``loss`` itself with a one-line warning where compiling fails.
+
+    Compilation happens on the first batch; if it raises (no C compiler, an operator inductor
+    cannot lower, ...), that batch and every later one run eagerly.
+    """
+
+    def __init__(self, loss: LossModule) -> None:
+        self.loss, self.compute, self.first = loss, torch.compile(loss), True
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if not self.first:
+            return self.compute(batch)
+        self.first = False
+        try:
+            return self.compute(batch)
+        except Exception as error:  # torch.compile fails in many ways; eager needs none of them
+            reason = (str(error).strip().splitlines() or [""])[0][:200]
+            warnings.warn(
+                f"torch.compile of {type(self.loss).__name__} failed "
+                f"({type(error).__name__}: {reason}); training runs the loss eagerly.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.compute = self.loss
+            return self.loss(batch)
 
 
 def _check_action_spec(action_spec, *, unit_box: bool) -> None:
