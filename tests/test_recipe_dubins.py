@@ -27,7 +27,7 @@ def smoke(tmp_path, **changes):
 
 
 def test_collect_stage_writes_then_reuses_its_dataset(tmp_path, capsys):
-    config = smoke(tmp_path)
+    config = smoke(tmp_path, stages=("collect",))
     path = run(config)["collect"]
     dataset = OfflineDataset.load(path)
     assert dataset.metadata["episodes_per_split"] == config.collect.episodes()
@@ -38,8 +38,12 @@ def test_collect_stage_writes_then_reuses_its_dataset(tmp_path, capsys):
 
 
 def test_cached_dataset_of_another_configuration_is_refused(tmp_path):
-    run(smoke(tmp_path))
-    other = smoke(tmp_path, env=dataclasses.replace(PRESETS["smoke"][1].env, image_size=32))
+    run(smoke(tmp_path, stages=("collect",)))
+    other = smoke(
+        tmp_path,
+        stages=("collect",),
+        env=dataclasses.replace(PRESETS["smoke"][1].env, image_size=32),
+    )
     with pytest.raises(DatasetError, match="env_params"):
         run(other)
     redone = OfflineDataset.load(run(dataclasses.replace(other, redo=True))["collect"])
