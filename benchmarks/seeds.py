@@ -69,6 +69,19 @@ HEADLINES = {
     },
     "franka_sweep": {
         "Unfiltered success": ("test", "filters", "unfiltered", "success_rate"),
+        "Always the fallback: success": ("test", "filters", "always_fallback", "success_rate"),
+        "Always the fallback: negative sweeps' progress kept": (
+            "test",
+            "negative",
+            "always_fallback",
+            "kept_progress",
+        ),
+        "Fixed filters (nearest region): success": (
+            "test",
+            "filters",
+            "fixed_nearest_region",
+            "success_rate",
+        ),
         **{
             f"{name} ({check}, alpha {alpha})": (
                 "test",

@@ -180,7 +180,16 @@ def test_a_filter_that_steps_in_only_near_the_region_is_selective():
     assert scores["rollouts_with_intervention"] == 0.5
     assert scores["first_intervention_distance_median"] == pytest.approx(0.04)
     assert scores["first_intervention_distance_p10"] == pytest.approx(0.04)
-    assert kept_progress(torch.tensor([0.1, 0.3]), torch.tensor([0.2, 0.3])) == 0.75
+    assert kept_progress(torch.tensor([0.1, 0.3]), torch.tensor([0.2, 0.3])) == pytest.approx(0.8)
+
+
+def test_kept_progress_is_a_share_of_the_total_so_a_short_sweep_does_not_dominate():
+    # The first task sweep barely moves the boxes (2 cm); its filtered replay undoes 30 cm.
+    # As a mean of per-sweep shares that one sweep would score -15 and drag the mean to -7;
+    # as a share of the total, the 30 cm undone cancels the 30 cm kept.
+    filtered, unfiltered = torch.tensor([-0.3, 0.3]), torch.tensor([0.02, 0.3])
+    assert kept_progress(filtered, unfiltered) == pytest.approx(0.0, abs=1e-6)
+    assert kept_progress(unfiltered, unfiltered) == pytest.approx(1.0)
 
 
 def test_selectivity_without_interventions_or_far_steps_and_bad_input():

@@ -61,6 +61,8 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     check_smoke_metrics(metrics, "franka_sweep")  # the numbers of the recorded smoke run
     filters = {
         "unfiltered",
+        "hold_still",
+        "always_fallback",
         "anysafe_alpha0.1",
         "anysafe_imagined_alpha0.1",
         "fixed_nearest_region",
@@ -81,6 +83,11 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
         assert min(negative["unfiltered"]["min_distances"]) > clearance
         assert negative["unfiltered"]["kept_progress"] == 1.0
         assert min(negative["unfiltered"]["progress"]) >= 0.02
+        # The trivial references: a brush that holds still keeps none of the task's progress,
+        # and the always-on filter replaces every task action.
+        assert negative["hold_still"]["kept_progress"] == pytest.approx(0.0, abs=1e-3)
+        assert negative["hold_still"]["steps_filtered"] == 0.0
+        assert negative["always_fallback"]["steps_filtered"] == 1.0
         for summary in (*measured["filters"].values(), *negative.values()):
             assert 0.0 <= summary["steps_filtered"] <= 1.0
             assert summary["kept_progress"] <= 1.0
@@ -106,7 +113,10 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
             assert band["imagined_value_median"] <= band["margin_median"] + 1e-6
     report = paths["report"].read_text()
     assert "| inside |" in report
-    assert "| AnySafe, alpha 0.1 |" in report and "anysafe:between" in report
+    assert (
+        "| AnySafe, alpha 0.1 (critic's check; actor fallback) |" in report
+        and "anysafe:between" in report
+    )
     assert "Negative sweeps" in report and "Where the interventions come from" in report
     for figure in ("distances.png", "between_regions.png"):
         assert Image.open(tmp_path / figure).size[0] > 100

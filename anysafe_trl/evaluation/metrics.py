@@ -282,26 +282,28 @@ def intervention_selectivity(
 
 
 def kept_progress(filtered: torch.Tensor, unfiltered: torch.Tensor) -> float:
-    """Mean share of the task's own progress that the filtered rollouts keep, capped at 1.
+    """Share of the task's own total progress that the filtered rollouts keep.
 
     Progress is signed and measured toward the task's own goal (for sweeping: how much closer
-    the objects got to the sweep's goal), and a filtered rollout is credited at most the
-    unfiltered one's: a fallback that moves things the wrong way earns a negative share, and
-    one that moves them more than the task would have earns nothing extra.
+    the objects got to the sweep's goal), and each filtered rollout is credited at most the
+    unfiltered one's: a fallback that moves things the wrong way counts against the share, and
+    one that moves them more than the task would have earns nothing extra. The share is of the
+    total, not a mean of per-rollout shares, so that a rollout whose task made little progress
+    does not outweigh the others.
 
     Args:
         filtered: ``[rollouts]`` progress of each filtered rollout.
         unfiltered: ``[rollouts]`` the same rollouts without the filter; all positive.
 
     Returns:
-        The mean over rollouts of ``min(filtered, unfiltered) / unfiltered`` (``1``: the
-        filter cost nothing; below ``0``: it undid the task's work).
+        ``sum(min(filtered, unfiltered)) / sum(unfiltered)`` (``1``: the filter cost nothing;
+        below ``0``: it undid more of the task's work than it kept).
 
     Examples:
         >>> import torch
-        >>> kept_progress(torch.tensor([0.0, 0.1]), torch.tensor([0.2, 0.1]))
-        0.5
-        >>> kept_progress(torch.tensor([0.5, -0.1]), torch.tensor([0.2, 0.1]))  # capped; undone
+        >>> kept_progress(torch.tensor([0.0, 0.75]), torch.tensor([0.25, 0.75]))
+        0.75
+        >>> kept_progress(torch.tensor([0.5, -0.25]), torch.tensor([0.25, 0.25]))  # capped; undone
         0.0
     """
     if filtered.shape != unfiltered.shape or filtered.ndim != 1 or filtered.numel() == 0:
@@ -312,7 +314,7 @@ def kept_progress(filtered: torch.Tensor, unfiltered: torch.Tensor) -> float:
     if not bool((unfiltered > 0).all()):
         raise ValueError("kept_progress: every unfiltered rollout must make progress (> 0).")
     capped = torch.minimum(filtered.double(), unfiltered.double())
-    return (capped / unfiltered.double()).mean().item()
+    return (capped.sum() / unfiltered.double().sum()).item()
 
 
 def _ratio(numerator: int, denominator: int) -> float:

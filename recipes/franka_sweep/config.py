@@ -287,9 +287,10 @@ class SweepEvaluationConfig:
     negative_sweeps: int = 30
     negative_clearance: float = 0.1
     far: float = 0.05
-    # 0.1 kept one more sweep out of 30 and filtered 2.5 times more negative-sweep steps
-    # (docs/franka_sweep.md).
-    switch_margin: float = 0.05
+    # chosen on the validation sweeps by `python -m benchmarks.franka_choices` (the rule and
+    # its table: docs/franka_sweep.md); 0.05, chosen earlier on the evaluated sweeps, kept 0.8
+    # of the validation sweeps out against 1.0
+    switch_margin: float = 0.2
     imagined_horizon: int = 10
     validation_seed: int = 0
     test_seed: int = 1

@@ -129,6 +129,9 @@ def replay_filters(
 
     AnySafe checks the task action with its critic (``anysafe_alpha...``) and, with
     ``evaluation.imagined_horizon``, also with the imagined check (``anysafe_imagined_alpha...``).
+    Two trivial references show what the protocol gives for free: ``hold_still`` replaces the
+    sweep by a brush that does not move, and ``always_fallback`` is an always-on filter, which
+    executes AnySafe's fallback actor at every step.
 
     Returns:
         The measurements per filter (lists aligned with ``sweeps``), the unfiltered rollouts,
@@ -146,6 +149,17 @@ def replay_filters(
         measured, rollout = replay(env, sweep, task, steps)
         results["unfiltered"].append(measured)
         unfiltered.append(rollout)
+        hold = ReplayActions(torch.zeros_like(task.actions[:1]))
+        results.setdefault("hold_still", []).append(replay(env, sweep, hold, steps)[0])
+        _, always = latent_safety_filter(
+            task,
+            sweep.constraint,
+            world_model=model,
+            networks=networks["anysafe"],
+            calibration=next(iter(calibrations.values())),
+            switch_margin=float("inf"),  # no value clears it: the task action never passes
+        )
+        results.setdefault("always_fallback", []).append(replay(env, sweep, always, steps)[0])
         for (check, horizon), (alpha, calibration) in product(checks.items(), calibrations.items()):
             _, policy = latent_safety_filter(
                 task,

@@ -16,16 +16,27 @@ from anysafe_trl.recording import RerunLogger  # noqa: E402
 
 FILTER_TITLES = {
     "unfiltered": "No filter (task sweep)",
-    "fixed_nearest_region": "Fixed filters (LatentSafe, nearest region)",
+    "hold_still": "Hold still (trivial: the brush does not move)",
+    "always_fallback": "Always the fallback (trivial: AnySafe's actor at every step)",
+    "fixed_nearest_region": "Fixed filters (LatentSafe, nearest region; actor fallback)",
 }
 
 
 def filter_title(name: str) -> str:
-    """Readable name of a filter row."""
-    if name.startswith("anysafe_alpha"):
-        return f"AnySafe, alpha {name.removeprefix('anysafe_alpha')}"
-    if name.startswith("anysafe_imagined_alpha"):
-        return f"AnySafe, imagined check, alpha {name.removeprefix('anysafe_imagined_alpha')}"
+    """Readable name of a filter row, with the check and the fallback that ran.
+
+    Every filter of this recipe falls back on its actor alone, as the paper's do.
+
+    Examples:
+        >>> filter_title("anysafe_imagined_alpha0.1")
+        'AnySafe, alpha 0.1 (imagined check; actor fallback)'
+    """
+    for prefix, check in (
+        ("anysafe_alpha", "critic's check"),
+        ("anysafe_imagined_alpha", "imagined check"),
+    ):
+        if name.startswith(prefix):
+            return f"AnySafe, alpha {name.removeprefix(prefix)} ({check}; actor fallback)"
     return FILTER_TITLES.get(name, name)
 
 
@@ -37,7 +48,7 @@ def distances_figure(metrics: dict, path: Path) -> None:
         path: the PNG file.
     """
     names = list(metrics["filters"])
-    figure, axis = plt.subplots(figsize=(7, 3.2))
+    figure, axis = plt.subplots(figsize=(10, 0.4 * len(names) + 1.4))
     rng = np.random.default_rng(0)
     for row, name in enumerate(names):
         values = np.array(metrics["filters"][name]["min_distances"])
@@ -53,7 +64,9 @@ def distances_figure(metrics: dict, path: Path) -> None:
     axis.set_yticks(range(len(names)), [filter_title(n) for n in names], fontsize=8)
     axis.set_xlabel("closest approach of any object to the constraint region (m)")
     axis.axvline(0.0, color="k", lw=0.8)
-    axis.set_title(f"{metrics['sweeps']} replayed test sweeps toward runtime constraint regions")
+    axis.set_title(
+        f"{metrics['sweeps']} test sweeps, each replayed through every filter", fontsize=9
+    )
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -126,8 +139,9 @@ def _set_lines(metrics: dict, heading: str, far: float, clearance: float) -> lis
         f"{metrics['draws']} drawn because the unfiltered sweep brings an object into the "
         "region; each is replayed from the same start through every filter (latents tracked "
         "from the camera). Success: no object enters the region and none falls off the table. "
-        "Kept progress: the share of the unfiltered sweep's progress toward its goal that the "
-        "filtered sweep keeps, signed and capped at 1. Rates carry 95% Wilson intervals.",
+        "Kept progress: the share of the unfiltered sweeps' total progress toward their goals "
+        "that the filtered sweeps keep, each sweep's signed and capped at its unfiltered "
+        "progress. Rates carry 95% Wilson intervals.",
         "",
         "| filter | success rate | off the table | mean closest approach (m) | steps filtered "
         "| sweeps with an intervention | median first intervention (step) | kept progress |",
@@ -153,7 +167,7 @@ def _set_lines(metrics: dict, heading: str, far: float, clearance: float) -> lis
         "|---|---|---|---|",
     ]
     for name, row in filters.items():
-        if name == "unfiltered":
+        if name in ("unfiltered", "hold_still"):  # no filter to be selective
             continue
         lines.append(
             f"| {filter_title(name)} | {_cell(row['first_intervention_distance_median'])} | "
