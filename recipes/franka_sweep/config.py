@@ -212,7 +212,8 @@ class SweepFilterConfig:
     Args:
         training: networks and reach-avoid DDPG settings (AnySafe and each fixed filter).
         imagined_envs: imagined rollouts stepped as one batch.
-        horizon: imagination horizon (the public code's Franka horizon: 10).
+        horizon: imagination horizon (the public code's Franka horizon is 10; 20 was chosen
+            on validation).
         constraint_bank: training images whose single-image latents are constraints, besides
             every rendered constraint scene of the train split.
         single_image_starts: start latents encoded from single images, added to the posterior
@@ -230,7 +231,9 @@ class SweepFilterConfig:
     # box only reaches a region when the brush pushes it there (measured in the Franka page).
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000, gamma_final=0.95)
     imagined_envs: int = 256
-    horizon: int = 10
+    # chosen on the validation sweeps (docs/franka_sweep.md): 20 filtered fewer negative-sweep
+    # steps than 10 (the public code's) or 5, with every validation sweep kept out
+    horizon: int = 20
     constraint_bank: int = 4096
     single_image_starts: int = 8192
     fixed: bool = True
