@@ -231,8 +231,8 @@ class SweepFilterConfig:
     # box only reaches a region when the brush pushes it there (measured in the Franka page).
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000, gamma_final=0.95)
     imagined_envs: int = 256
-    # chosen on the validation sweeps (docs/franka_sweep.md): 20 filtered fewer negative-sweep
-    # steps than 10 (the public code's) or 5, with every validation sweep kept out
+    # chosen on the validation sweeps (docs/franka_sweep.md): 20 kept every validation sweep
+    # out, as 10 (the public code's) did, and filtered fewer negative-sweep steps than 10 or 5
     horizon: int = 20
     constraint_bank: int = 4096
     single_image_starts: int = 8192
