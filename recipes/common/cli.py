@@ -30,15 +30,7 @@ def run_recipe(
     message saying that what was saved is kept and how to resume, and exit codes 130 and 143,
     so that a scheduler sees the run as unfinished.
     """
-    args = sys.argv[1:] if argv is None else argv
-    if args and not args[0].startswith("-") and args[0] not in presets:
-        sys.exit(f"error: unknown preset {args[0]!r}; the presets are {', '.join(presets)}.")
-    if not args or args[0] not in (*presets, "-h", "--help"):
-        args = ["quick", *args]
-    defaults = {name: config for name, (_, config) in presets.items()}
-    descriptions = {name: text for name, (text, _) in presets.items()}
-    preset_type = tyro.extras.subcommand_type_from_defaults(defaults, descriptions)
-    config = tyro.cli(preset_type, args=args, default=defaults["quick"], description=description)
+    config = recipe_config(presets, sys.argv[1:] if argv is None else argv, description)
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         run(config)
@@ -58,6 +50,36 @@ def run_recipe(
         sys.exit(code)
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def recipe_config(presets: dict[str, tuple[str, Any]], args: list[str], description: str = ""):
+    """The configuration that ``[preset] [--options]`` names (``quick`` when no preset is named).
+
+    What the recipes' command line parses, for tools that run a recipe and then read its run
+    folder with the same configuration.
+
+    Args:
+        presets: per preset name, its description and its configuration.
+        args: the command line after the program name.
+        description: the help text's description.
+
+    Returns:
+        The preset's configuration with the options applied. An unknown preset ends the program
+        with a one-line message.
+
+    Examples:
+        >>> from recipes.dubins.config import PRESETS
+        >>> recipe_config(PRESETS, ["smoke", "--filter.horizon", "3"]).filter.horizon
+        3
+    """
+    if args and not args[0].startswith("-") and args[0] not in presets:
+        sys.exit(f"error: unknown preset {args[0]!r}; the presets are {', '.join(presets)}.")
+    if not args or args[0] not in (*presets, "-h", "--help"):
+        args = ["quick", *args]
+    defaults = {name: config for name, (_, config) in presets.items()}
+    descriptions = {name: text for name, (text, _) in presets.items()}
+    preset_type = tyro.extras.subcommand_type_from_defaults(defaults, descriptions)
+    return tyro.cli(preset_type, args=args, default=defaults["quick"], description=description)
 
 
 class _Terminated(KeyboardInterrupt):

@@ -1,0 +1,320 @@
+"""A recipe's training settings, each chosen on the validation episodes alone.
+
+Run from the repository root: ``python -m benchmarks.training_choices --recipe dubins
+--setting filter-horizon -- --threads 1``. A training setting (a label's bandwidth, the world
+model's steps, the imagination horizon, the filter's updates) changes what is trained, so each
+of its values is its own run: ``ROOT/default`` is the recipe's ``quick`` run (``ROOT``:
+``runs/choices-RECIPE`` by default) and ``ROOT/SETTING-VALUE`` starts as a copy of it once it
+has finished, so that the recipe retrains only the stages the value makes stale. Every run stops
+after the filter stage; the benchmark then measures AnySafe on the validation episodes with the
+recipe's own evaluation, on the recipe calls' ``--threads``. The test set is never read. An
+interrupted call resumes: each recipe resumes its own folder. Arguments after ``--`` go to every
+recipe call.
+
+The rules, fixed before any value ran; of the values that qualify, the one that filters the
+fewest steps (to three decimals), and of values that tie, the cheaper one (listed first):
+
+- Dubins: the values whose safe rate, hard-start safe rate and balanced accuracy on the grid
+  are all at least ``--target`` (0.95) qualify; the steps are those filtered from the ordinary
+  starts (``load_run_context(..., split="validation")``).
+- Franka sweep: the values whose success rate (AnySafe, critic's check, first alpha) is within
+  one sweep of the best value's qualify; the steps are those filtered in the negative sweeps
+  (``replay_set(..., "validation")``), the rule of ``benchmarks.franka_choices``.
+
+It prints a table and the chosen value and writes them to ``ROOT/SETTING.md`` and
+``ROOT/SETTING.json``; the recipe's default should be the chosen value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from anysafe_trl.evaluation import rescue_rates
+from anysafe_trl.objectives import load_safety_networks
+from anysafe_trl.threads import use_threads
+from recipes.common.cli import recipe_config
+from recipes.common.stages import filter_path
+from recipes.dubins.config import PRESETS as DUBINS_PRESETS
+from recipes.dubins.evaluate import closed_loop, grid_confusion, hard_config, load_run_context
+from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.franka_sweep.config import PRESETS as FRANKA_PRESETS
+from recipes.franka_sweep.measurements import evaluation_parts, replay_set
+
+
+@dataclasses.dataclass(frozen=True)
+class RecipeChoices:
+    """How one recipe's training settings are tried and judged.
+
+    Args:
+        presets: the recipe's presets (``PRESETS`` of its config module).
+        settings: per setting's name, the values tried (cheapest first), each with the
+            command-line options that set it.
+        stages: the recipe's stages up to the trained filter.
+        finished: a file of a run folder that exists once its filter stage has finished.
+        measure: a trained run's configuration to its validation figures.
+        qualify: every value's figures (in the order tried) to the values that qualify.
+        restriction: the figure of steps filtered that the rule minimises.
+        columns: the figures the table shows, with their headers.
+    """
+
+    presets: dict
+    settings: dict[str, dict[str, tuple[str, ...]]]
+    stages: tuple[str, ...]
+    finished: str
+    measure: Callable[[object], dict]
+    qualify: Callable[[dict[str, dict]], list[str]]
+    restriction: str
+    columns: dict[str, str]
+
+
+def dubins_figures(config) -> dict:
+    """AnySafe's grid and closed-loop figures on the Dubins validation set of a trained run."""
+    anysafe = VARIANTS["anysafe"]
+    shared, context = load_run_context(config, split="validation")
+    parts = build_variant(config, anysafe, shared)
+    networks = load_safety_networks(filter_path(config, anysafe))
+    eps = config.ground_truth.eps
+    grid = grid_confusion(anysafe, parts, networks, context, eps).summary()
+    _, alone = closed_loop(config, anysafe, parts, None, context, eps)
+    ordinary, results = closed_loop(config, anysafe, parts, networks, context, eps)
+    hard, _ = closed_loop(hard_config(config), anysafe, parts, networks, context, eps)
+    return {
+        "fpr": grid["fpr"],
+        "recall": grid["recall"],
+        "balanced_accuracy": grid["balanced_accuracy"],
+        "safe_rate": ordinary["safe_rate"],
+        "hard_safe_rate": hard["safe_rate"],
+        "rescue_in_arena": rescue_rates(results, alone)["rescue_in_arena"],
+        "intervention_rate": ordinary["intervention_rate"],
+        "overshoot": ordinary["mean_min_distance"] - eps,
+    }
+
+
+def franka_figures(config) -> dict:
+    """AnySafe's figures (critic's check, first alpha) on the Franka validation sweeps."""
+    parts = evaluation_parts(config)
+    try:
+        metrics = replay_set(parts, config, "validation")[0]
+    finally:
+        parts[1].close()
+    name = f"anysafe_alpha{config.calibration.alphas[0]}"
+    positive, negative = metrics["filters"][name], metrics["negative"][name]
+    return {
+        "success_rate": positive["success_rate"],
+        "steps_filtered_while_far": positive["steps_filtered_while_far"],
+        "negative_steps_filtered": negative["steps_filtered"],
+        "negative_kept_progress": negative["kept_progress"],
+        "sweeps": metrics["sweeps"],
+    }
+
+
+def meets_target(target: float) -> Callable[[dict[str, dict]], list[str]]:
+    """Dubins: the values whose safe rates and balanced accuracy all reach ``target``."""
+
+    def qualify(figures: dict[str, dict]) -> list[str]:
+        keys = ("safe_rate", "hard_safe_rate", "balanced_accuracy")
+        return [v for v, f in figures.items() if min(f[key] for key in keys) >= target]
+
+    return qualify
+
+
+def within_one_sweep(figures: dict[str, dict]) -> list[str]:
+    """Franka: the values whose success is within one sweep of the best value's."""
+    best = max(figure["success_rate"] for figure in figures.values())
+    return [
+        value
+        for value, figure in figures.items()
+        if figure["success_rate"] >= best - 1 / figure["sweeps"] - 1e-9
+    ]
+
+
+def choose(figures: dict[str, dict], qualified: list[str], restriction: str) -> str | None:
+    """The qualified value that filters the fewest steps (to three decimals); ties go first.
+
+    Args:
+        figures: per value, in the order tried (cheapest first), its validation figures.
+        qualified: the values that qualify.
+        restriction: the figure of steps filtered to minimise.
+
+    Returns:
+        The chosen value, or ``None`` where no value qualifies.
+
+    Examples:
+        >>> figures = {"2": {"steps": 0.05}, "4": {"steps": 0.0702}, "8": {"steps": 0.0698}}
+        >>> choose(figures, ["4", "8"], "steps")
+        '4'
+        >>> choose(figures, [], "steps") is None
+        True
+    """
+    ranked = [
+        (round(figure[restriction], 3), order, value)
+        for order, (value, figure) in enumerate(figures.items())
+        if value in qualified
+    ]
+    return min(ranked)[2] if ranked else None
+
+
+def option_values(option: str, *values: str) -> dict[str, tuple[str, ...]]:
+    """Each value of one command-line option with the options that set it.
+
+    Examples:
+        >>> option_values("--filter.horizon", "2", "4")
+        {'2': ('--filter.horizon', '2'), '4': ('--filter.horizon', '4')}
+    """
+    return {value: (option, value) for value in values}
+
+
+def recipes(target: float) -> dict[str, RecipeChoices]:
+    """Each recipe's settings, measurement and rule (``target``: the Dubins rule's bar)."""
+    return {
+        "dubins": RecipeChoices(
+            presets=DUBINS_PRESETS,
+            settings={
+                "label-bandwidth": option_values("--label-bandwidth", "0.2", "0.35", "0.5"),
+                "world-model-steps": option_values(
+                    "--world-model.training.steps", "1700", "3400", "5100"
+                ),
+                "filter-horizon": option_values("--filter.horizon", "2", "4", "8"),
+                "filter-updates": option_values(
+                    "--filter.training.updates", "6000", "12000", "18000"
+                ),
+            },
+            stages=("collect", "ground_truth", "world_model", "projector", "calibrate", "filter"),
+            finished="filters/anysafe.pt",
+            measure=dubins_figures,
+            qualify=meets_target(target),
+            restriction="intervention_rate",
+            columns={
+                "fpr": "FPR",
+                "recall": "Recall",
+                "balanced_accuracy": "B.Acc.",
+                "safe_rate": "Safe rate",
+                "hard_safe_rate": "Hard-start safe rate",
+                "rescue_in_arena": "Rescue in the arena",
+                "intervention_rate": "Steps filtered",
+                "overshoot": "Overshoot (m)",
+            },
+        ),
+        "franka_sweep": RecipeChoices(
+            presets=FRANKA_PRESETS,
+            settings={
+                "projector-head": {
+                    "mlp": ("--labels.no-occupancy-projector",),
+                    "occupancy": ("--labels.occupancy-projector",),
+                },
+                "label-bandwidth": option_values("--labels.bandwidth", "0.03", "0.05", "0.08"),
+                "world-model-steps": option_values(
+                    "--world-model.training.steps", "1250", "2500", "3750"
+                ),
+                "filter-updates": option_values(
+                    "--filter.training.updates", "6000", "12000", "18000"
+                ),
+            },
+            stages=("collect", "constraints", "world_model", "projector", "calibrate", "filter"),
+            finished="filters/anysafe.pt",
+            measure=franka_figures,
+            qualify=within_one_sweep,
+            restriction="negative_steps_filtered",
+            columns={
+                "success_rate": "Success",
+                "steps_filtered_while_far": "Far steps filtered",
+                "negative_steps_filtered": "Negative sweeps: steps filtered",
+                "negative_kept_progress": "Negative sweeps: progress kept",
+            },
+        ),
+    }
+
+
+def run_folder(root: Path, setting: str, value: str, config, default) -> Path:
+    """``ROOT/default`` for the value the preset already has, else ``ROOT/SETTING-VALUE``."""
+    same = dataclasses.replace(config, run_dir=default.run_dir) == default
+    return root / "default" if same else root / f"{setting}-{value}"
+
+
+def table(recipe: RecipeChoices, setting: str, figures: dict, seconds: dict) -> list[str]:
+    """The markdown table of every value's validation figures and this call's time for it."""
+    headers = " | ".join(recipe.columns.values())
+    lines = [
+        f"| {setting} | {headers} | This call's time (s) |",
+        "|---|" + "---|" * (len(recipe.columns) + 1),
+    ]
+    for value, figure in figures.items():
+        cells = " | ".join(
+            "n/a" if figure[key] is None else f"{figure[key]:.3f}" for key in recipe.columns
+        )
+        lines.append(f"| {value} | {cells} | {seconds[value]:.0f} |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Train every value of one setting, print its validation figures and the rule's choice."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", choices=("dubins", "franka_sweep"), default="dubins")
+    parser.add_argument("--setting", required=True)
+    parser.add_argument("--values", nargs="+", help="a subset of the setting's values to try")
+    parser.add_argument("--root", type=Path, default=None)
+    parser.add_argument("--target", type=float, default=0.95)
+    parser.add_argument("extra", nargs="*", help="options for every recipe call, after --")
+    args = parser.parse_args(argv)
+    recipe = recipes(args.target)[args.recipe]
+    if args.setting not in recipe.settings:
+        parser.error(f"--setting must be one of {sorted(recipe.settings)} for {args.recipe}.")
+    root = args.root or Path("runs") / f"choices-{args.recipe}"
+    values = recipe.settings[args.setting]
+    unknown = set(args.values or ()) - set(values)
+    if unknown:
+        parser.error(f"--values {sorted(unknown)} are not among {args.setting}'s {list(values)}.")
+    values = {label: values[label] for label in args.values or values}
+
+    def config_of(folder, *overrides):
+        return recipe_config(recipe.presets, ["quick", "--run-dir", str(folder), *overrides])
+
+    default = config_of(root / "default", *args.extra)
+    use_threads(default.threads)  # the measurements run on the recipe calls' threads
+    figures, seconds = {}, {}
+    for value, options in values.items():
+        overrides = [*options, *args.extra]
+        folder = run_folder(root, args.setting, value, config_of("-", *overrides), default)
+        if not folder.exists() and (root / "default" / recipe.finished).exists():
+            shutil.copytree(root / "default", folder)  # retrain only the stale stages
+        command = [sys.executable, "-m", f"recipes.{args.recipe}", "quick", "--run-dir"]
+        command += [str(folder), "--stages", *recipe.stages, "--no-progress", *overrides]
+        print(f"[choices] {args.setting} {value}: {' '.join(command)}", flush=True)
+        start = time.monotonic()
+        subprocess.run(command, check=True)
+        seconds[value] = time.monotonic() - start
+        config = dataclasses.replace(config_of(folder, *overrides), progress=False)
+        figures[value] = recipe.measure(config)
+        print(f"[choices] {args.setting} {value}: {figures[value]}", flush=True)
+    chosen = choose(figures, recipe.qualify(figures), recipe.restriction)
+    verdict = (
+        "no value qualifies under the rule"
+        if chosen is None
+        else f"chosen on validation: {args.setting} {chosen} ({recipe.columns[recipe.restriction]}"
+        f" {figures[chosen][recipe.restriction]:.3f}, the fewest among the qualifying values)"
+    )
+    lines = [
+        f"`python -m benchmarks.training_choices --recipe {args.recipe} --setting "
+        f"{args.setting}`, validation set, runs under {root}:",
+        "",
+        *table(recipe, args.setting, figures, seconds),
+        "",
+        verdict,
+    ]
+    (root / f"{args.setting}.md").write_text("\n".join(lines) + "\n")
+    (root / f"{args.setting}.json").write_text(
+        json.dumps({"chosen": chosen, "figures": figures, "seconds": seconds}, indent=1)
+    )
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
