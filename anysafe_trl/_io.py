@@ -26,9 +26,9 @@ def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if directory:
-        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        staging = Path(tempfile.mkdtemp(prefix=staging_prefix(path.name), dir=path.parent))
     else:
-        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        handle, name = tempfile.mkstemp(prefix=staging_prefix(path.name), dir=path.parent)
         os.close(handle)
         staging = Path(name)
     try:
@@ -49,8 +49,20 @@ def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator
         raise
 
 
-# What atomic_path stages under: "." + the final name + "." + tempfile's 8 random characters.
-_STAGING_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}$")
+# What only this library stages under: the prefix, the final name, "." and tempfile's 8 random
+# characters; a user's own hidden files in a run folder never match it.
+STAGING_PREFIX = ".anysafe-staging."
+_STAGING_NAME = re.compile(rf"^{re.escape(STAGING_PREFIX)}.+\.[a-z0-9_]{{8}}$")
+
+
+def staging_prefix(name: str) -> str:
+    """The prefix of a staging file or folder for ``name``, which `remove_staging` removes.
+
+    Examples:
+        >>> staging_prefix("world_model.pt")
+        '.anysafe-staging.world_model.pt.'
+    """
+    return f"{STAGING_PREFIX}{name}."
 
 
 def remove_staging(folder: str | os.PathLike) -> list[Path]:

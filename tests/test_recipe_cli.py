@@ -118,15 +118,20 @@ def test_franka_settings_are_checked_when_built():
 def test_a_run_removes_what_interrupted_writes_left_and_nothing_else(tmp_path):
     import tempfile
 
-    from anysafe_trl._io import atomic_path
+    from anysafe_trl._io import atomic_path, staging_prefix
 
     (tmp_path / "filters").mkdir()
-    kept = [tmp_path / "metrics.json", tmp_path / "filters" / "anysafe.pt", tmp_path / ".hidden"]
+    kept = [
+        tmp_path / "metrics.json",
+        tmp_path / "filters" / "anysafe.pt",
+        tmp_path / ".hidden",
+        tmp_path / ".notes.markdown",  # a user's file, shaped like tempfile's names
+    ]
     for path in kept:
         path.write_text("x")
     left = [
-        Path(tempfile.mkdtemp(prefix=".dataset.", dir=tmp_path)),
-        Path(tempfile.mkstemp(prefix=".anysafe.pt.", dir=tmp_path / "filters")[1]),
+        Path(tempfile.mkdtemp(prefix=staging_prefix("dataset"), dir=tmp_path)),
+        Path(tempfile.mkstemp(prefix=staging_prefix("anysafe.pt"), dir=tmp_path / "filters")[1]),
     ]
     (left[0] / "train").mkdir()
     with pytest.raises(KeyboardInterrupt), atomic_path(tmp_path / "report.md") as staging:
@@ -138,6 +143,7 @@ def test_a_run_removes_what_interrupted_writes_left_and_nothing_else(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         ".hidden",
         ".lock",
+        ".notes.markdown",
         "filters",
         "metrics.json",
     ]

@@ -12,8 +12,8 @@ import tyro
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
-from recipes.common.provenance import ArtefactChanged
-from recipes.common.runs import RunFolderBusy
+from recipes.common.provenance import ArtefactChanged, RecordUnreadable
+from recipes.common.runs import RunFolderBusy, RunFolderUnusable
 
 
 def run_recipe(
@@ -24,9 +24,10 @@ def run_recipe(
 ) -> None:
     """Parse ``[preset] [--options]`` (``quick`` when no preset is named) and run the recipe.
 
-    A dataset, checkpoint or artefact that is corrupt or does not match the configuration, a
-    full disk, an unknown preset and a run folder in use by another process end the program
-    with a one-line message instead of a traceback. Ctrl-C and SIGTERM end it with a short
+    A dataset, checkpoint, artefact or record of inputs that is corrupt or does not match the
+    configuration, a full disk, an unknown preset or setting, and a run folder that is in use
+    by another process, is a file or cannot be written end the program with a one-line message
+    instead of a traceback. Ctrl-C and SIGTERM end it with a short
     message saying that what was saved is kept and how to resume, and exit codes 130 and 143,
     so that a scheduler sees the run as unfinished.
     """
@@ -34,7 +35,14 @@ def run_recipe(
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         run(config)
-    except (DatasetError, CheckpointError, RunFolderBusy, ArtefactChanged) as err:
+    except (
+        DatasetError,
+        CheckpointError,
+        RunFolderBusy,
+        RunFolderUnusable,
+        ArtefactChanged,
+        RecordUnreadable,
+    ) as err:
         sys.exit(f"error: {err}")
     except OSError as err:
         if err.errno != errno.ENOSPC:

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from anysafe_trl._checks import require_counts
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
@@ -26,9 +28,17 @@ class RunOptions:
             the last bits of every number, so pin it to rerun a result bit for bit.
         progress: show progress bars.
 
+    Raises:
+        ValueError: ``threads`` is below 1, or ``device`` is not a torch device or is a CUDA
+            device where torch finds none; the command line reports it before any work.
+
     Examples:
         >>> RunOptions().progress
         True
+        >>> RunOptions(threads=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: threads must be None (measure) or at least 1, got 0.
     """
 
     run_dir: Path = Path("runs/recipe")
@@ -36,6 +46,21 @@ class RunOptions:
     device: str | None = None
     threads: int | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be None (measure) or at least 1, got {self.threads}.")
+        if self.device is None:
+            return
+        try:
+            device = torch.device(self.device)
+        except RuntimeError as err:
+            raise ValueError(f"device {self.device!r} is not a torch device: {err}") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(
+                f"device {self.device!r} was asked for, but torch finds no CUDA device here; "
+                "leave the device out to use CUDA only where there is one."
+            )
 
 
 @dataclass(frozen=True)

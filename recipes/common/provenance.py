@@ -57,13 +57,47 @@ def _record(inputs: Sequence[Path], settings: Any) -> dict:
     }
 
 
-def _recorded(artefact: Path) -> dict | None:
-    sidecar = _sidecar(artefact)
-    return json.loads(sidecar.read_text()) if sidecar.exists() else None
-
-
 class ArtefactChanged(RuntimeError):
     """An artefact's contents differ from the digest recorded when it was made."""
+
+
+class RecordUnreadable(RuntimeError):
+    """A sidecar ``name.inputs.json`` is not a record of what its artefact was made from."""
+
+
+def read_record(sidecar: Path) -> dict:
+    """The record in a sidecar file, checked for its shape.
+
+    Raises:
+        RecordUnreadable: the file is not JSON, or not an object with ``inputs`` (an object)
+            and ``settings``. The message names the file and how to go on; nothing is removed.
+    """
+    artefact = sidecar.name.removesuffix(".inputs.json")
+    remedy = f"restore it, or delete it to remake {artefact}"
+    try:
+        record = json.loads(sidecar.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise RecordUnreadable(f"{sidecar} is not valid JSON ({err}); {remedy}.") from None
+    if not (isinstance(record, dict) and isinstance(record.get("inputs"), dict)):
+        raise RecordUnreadable(f"{sidecar} is not a record of inputs and settings; {remedy}.")
+    if "settings" not in record:
+        raise RecordUnreadable(f"{sidecar} records no settings; {remedy}.")
+    return record
+
+
+def check_records(run_dir: Path) -> None:
+    """Read every sidecar under ``run_dir``, so that a corrupt one stops a run before any work.
+
+    Raises:
+        RecordUnreadable: see `read_record`.
+    """
+    for sidecar in sorted(Path(run_dir).rglob("*.inputs.json")):
+        read_record(sidecar)
+
+
+def _recorded(artefact: Path) -> dict | None:
+    sidecar = _sidecar(artefact)
+    return read_record(sidecar) if sidecar.exists() else None
 
 
 def has_changed(artefact: Path) -> bool:

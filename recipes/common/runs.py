@@ -24,7 +24,13 @@ from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
 from anysafe_trl.threads import usable_cores, use_threads
 from anysafe_trl.world_models import RSSMWorldModel
-from recipes.common.provenance import check_unchanged, has_changed, is_current, record_resumable
+from recipes.common.provenance import (
+    check_records,
+    check_unchanged,
+    has_changed,
+    is_current,
+    record_resumable,
+)
 
 # Seconds over which a run measures the cores other processes keep busy.
 THREAD_CHECK_SECONDS = 0.25
@@ -84,6 +90,10 @@ class RunFolderBusy(RuntimeError):
     """Another process holds the run folder's lock."""
 
 
+class RunFolderUnusable(RuntimeError):
+    """The run folder is a file, or cannot be created or written."""
+
+
 @contextmanager
 def run_folder_lock(run_dir: Path) -> Iterator[None]:
     """Hold an exclusive advisory lock on ``run_dir`` (``fcntl.flock`` on ``run_dir/.lock``).
@@ -94,9 +104,17 @@ def run_folder_lock(run_dir: Path) -> Iterator[None]:
 
     Raises:
         RunFolderBusy: another process holds the lock; the message names its PID.
+        RunFolderUnusable: ``run_dir`` is a file, or cannot be created or written.
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    handle = open(run_dir / ".lock", "a+")  # held, and locked, until the context ends
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderUnusable(f"{run_dir} is a file, not a folder; pick another --run-dir.")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        handle = open(run_dir / ".lock", "a+")  # held, and locked, until the context ends
+    except OSError as err:
+        raise RunFolderUnusable(
+            f"cannot write to the run folder {run_dir} ({err.strerror}); pick another --run-dir."
+        ) from None
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -120,9 +138,9 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     """Run the stages named in ``config.stages``, in the order of ``stages``, holding the lock.
 
     What interrupted writes left in the run folder (staging files and folders) is removed
-    first. torch runs on ``config.threads`` threads, or as many as `choose_threads` finds
-    free, and gets its previous count back after. The time of each stage is printed at the
-    end.
+    first, and every record of what an artefact was made from is read. torch runs on
+    ``config.threads`` threads, or as many as `choose_threads` finds free, and gets its
+    previous count back after. The time of each stage is printed at the end.
 
     Args:
         stages: every stage of a recipe, in pipeline order.
@@ -134,6 +152,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     Raises:
         ValueError: a stage name is unknown.
         RunFolderBusy: another process is running in ``config.run_dir``.
+        RunFolderUnusable: ``config.run_dir`` is a file or cannot be written.
+        RecordUnreadable: a sidecar record in ``config.run_dir`` is corrupt.
     """
     unknown = set(config.stages) - set(stages)
     if unknown:
@@ -142,6 +162,7 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     with run_folder_lock(Path(config.run_dir)):
         for leftover in remove_staging(config.run_dir):
             print(f"[run] removed {leftover}, left by an interrupted write")
+        check_records(config.run_dir)  # a corrupt record stops the run before any work
         threads = use_threads(config.threads, interval=THREAD_CHECK_SECONDS)
         print(f"[run] torch uses {threads} thread(s) of {usable_cores()} usable core(s)")
         reuse_freed_memory()

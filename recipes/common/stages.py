@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, StepCounter, Transform, TransformedEnv
 
-from anysafe_trl._io import atomic_path
+from anysafe_trl._io import atomic_path, staging_prefix
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.envs import LatentImaginationEnv
@@ -287,8 +287,8 @@ def train_filters(task: Task, config: Any) -> Path:
     if any(variant.calibrated for variant in todo):
         threshold = _path(config, task.calibration_files(config)[0].name)
         shared["delta"] = CalibrationResult.load(threshold).delta
-    # Named like a staging file, so that an interrupted run's copy is removed at the next start.
-    handle, shared_path = tempfile.mkstemp(prefix=".filter-inputs.", dir=folder)
+    # Named as a staging file, so that an interrupted run's copy is removed at the next start.
+    handle, shared_path = tempfile.mkstemp(prefix=staging_prefix("filter-inputs"), dir=folder)
     os.close(handle)
     try:
         torch.save(shared, shared_path)

@@ -282,6 +282,7 @@ class DubinsRecipeConfig(RunOptions):
     stages: tuple[Stage, ...] = get_args(Stage)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
         if self.label_bandwidth is not None and not self.label_bandwidth > 0:
             raise ValueError(f"label_bandwidth must be None or > 0, got {self.label_bandwidth!r}.")

@@ -348,6 +348,7 @@ class FrankaSweepRecipeConfig(RunOptions):
     stages: tuple[Stage, ...] = get_args(Stage)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
 
 

@@ -1,0 +1,110 @@
+"""The fault matrix: each way a run can go wrong, on a copy of one finished Dubins smoke run.
+
+Every row names what it breaks and the outcome it expects; "one-line error, nothing deleted"
+means that the command ends with a single ``error: ...`` line that names the problem and that
+every file of the run folder is still there, byte for byte.
+"""
+
+import hashlib
+import shutil
+
+import pytest
+import torch
+
+from recipes.dubins.__main__ import main
+
+SMOKE = ["smoke", "--no-progress", "--threads", "2"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("finished")
+    main([*SMOKE, "--run-dir", str(folder)])
+    return folder
+
+
+@pytest.fixture
+def run_copy(finished_run, tmp_path):
+    folder = tmp_path / "run"
+    shutil.copytree(finished_run, folder)
+    return folder
+
+
+def contents(folder):
+    return {
+        str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file() and path.name != ".lock"
+    }
+
+
+def one_line_error(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as ended:
+        main(argv)
+    message = str(ended.value.code)
+    assert message.startswith("error: ") and "\n" not in message, message
+    assert "Traceback" not in capsys.readouterr().err
+    return message
+
+
+def write(text):
+    return lambda folder: (folder / "world_model.pt.inputs.json").write_text(text)
+
+
+@pytest.mark.parametrize(
+    "case, damage, named",
+    [
+        ("sidecar that is not JSON", write("{"), "world_model.pt.inputs.json"),
+        ("sidecar that is not a record", write("[1, 2]"), "world_model.pt.inputs.json"),
+    ],
+)
+def test_a_corrupt_record_gives_one_line_and_deletes_nothing(
+    run_copy, capsys, case, damage, named
+):
+    damage(run_copy)
+    before = contents(run_copy)
+    message = one_line_error([*SMOKE, "--run-dir", str(run_copy)], capsys)
+    assert named in message, case
+    assert contents(run_copy) == before
+
+
+def test_a_run_dir_that_is_a_file_gives_one_line_and_keeps_the_file(tmp_path, capsys):
+    path = tmp_path / "notes.txt"
+    path.write_text("mine")
+    message = one_line_error([*SMOKE, "--run-dir", str(path)], capsys)
+    assert "is a file" in message and str(path) in message
+    assert path.read_text() == "mine"
+
+
+def test_a_run_dir_that_cannot_be_created_gives_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    message = one_line_error([*SMOKE, "--run-dir", str(tmp_path / "file" / "run")], capsys)
+    assert "cannot write to the run folder" in message
+
+
+@pytest.mark.parametrize(
+    "option",
+    [
+        ["--threads", "0"],
+        pytest.param(
+            ["--device", "cuda"],
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present"),
+        ),
+        ["--device", "gpu7"],
+    ],
+)
+def test_a_bad_run_option_is_refused_by_the_parser_before_any_work(tmp_path, capsys, option):
+    folder = tmp_path / "run"
+    with pytest.raises(SystemExit) as ended:
+        main(["smoke", "--run-dir", str(folder), *option])
+    assert ended.value.code == 2
+    assert option[0].lstrip("-") in capsys.readouterr().err
+    assert not folder.exists()
+
+
+def test_a_users_hidden_file_in_the_run_dir_survives_the_cleanup(run_copy, capsys):
+    notes = run_copy / ".notes.markdown"
+    notes.write_text("mine")
+    main([*SMOKE, "--run-dir", str(run_copy), "--stages", "report"])
+    assert notes.read_text() == "mine"
+    assert "removed" not in capsys.readouterr().out
