@@ -24,7 +24,9 @@ class RerunLogger(Logger):
     that needs no viewer while it is written (open it later with ``rerun <file>.rrd``). The
     file is ``<log_dir>/<exp_name>.rrd``. An existing recording is kept unless ``overwrite``:
     the new one is then numbered (``<exp_name>.1.rrd``, ``<exp_name>.2.rrd``, ...), so a
-    resumed run does not erase the part recorded before the interruption.
+    resumed run does not erase the part recorded before the interruption. The file is written
+    from the first thing logged: a logger that logs nothing (a finished training that is only
+    reloaded) leaves no file.
 
     Args:
         exp_name: name of the recording file, without the suffix.
@@ -40,8 +42,11 @@ class RerunLogger(Logger):
         >>> logger.shutdown()
         >>> logger.path.name, logger.path.stat().st_size > 0
         ('run.rrd', True)
-        >>> RerunLogger("run", logger.log_dir).path.name  # the first recording is kept
+        >>> unused = RerunLogger("run", logger.log_dir)
+        >>> unused.path.name  # the first recording is kept
         'run.1.rrd'
+        >>> unused.shutdown(); unused.path.exists()  # nothing logged: no file
+        False
     """
 
     def __init__(
@@ -56,11 +61,26 @@ class RerunLogger(Logger):
         self.path = _recording_path(Path(log_dir), exp_name, overwrite)
         super().__init__(exp_name=exp_name, log_dir=str(log_dir))
 
-    def _create_experiment(self) -> rr.RecordingStream:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        stream = rr.RecordingStream(self.application_id)
-        stream.save(str(self.path))
-        return stream
+    def _create_experiment(self) -> None:
+        return None  # the recording starts with the first thing logged
+
+    @property
+    def experiment(self) -> rr.RecordingStream:
+        """The rerun stream, created (with its file) by the first thing logged."""
+        if self._stream is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream = rr.RecordingStream(self.application_id)
+            self._stream.save(str(self.path))
+        return self._stream
+
+    @experiment.setter
+    def experiment(self, stream: rr.RecordingStream | None) -> None:
+        self._stream = stream
+
+    def shutdown(self, timeout: float | None = None) -> None:
+        """Flush and close the recording; one that never started stays unwritten."""
+        if self._stream is not None:
+            super().shutdown(timeout)
 
     def _at(self, step: int | None) -> None:
         if step is not None:

@@ -58,9 +58,7 @@ def write(text):
         ("sidecar that is not a record", write("[1, 2]"), "world_model.pt.inputs.json"),
     ],
 )
-def test_a_corrupt_record_gives_one_line_and_deletes_nothing(
-    run_copy, capsys, case, damage, named
-):
+def test_a_corrupt_record_gives_one_line_and_deletes_nothing(run_copy, capsys, case, damage, named):
     damage(run_copy)
     before = contents(run_copy)
     message = one_line_error([*SMOKE, "--run-dir", str(run_copy)], capsys)
@@ -108,3 +106,18 @@ def test_a_users_hidden_file_in_the_run_dir_survives_the_cleanup(run_copy, capsy
     main([*SMOKE, "--run-dir", str(run_copy), "--stages", "report"])
     assert notes.read_text() == "mine"
     assert "removed" not in capsys.readouterr().out
+
+
+def test_a_setting_that_fails_late_gives_one_line_and_deletes_nothing(run_copy, capsys):
+    before = contents(run_copy)
+    option = ["--world-model.training.slice-len", "500"]  # longer than any episode
+    message = one_line_error([*SMOKE, "--run-dir", str(run_copy), *option], capsys)
+    assert "no episode has 500 rows" in message
+    assert contents(run_copy) == before  # the world model was put back with its record
+
+
+def test_a_rerun_of_a_finished_run_remakes_nothing_and_adds_no_file(run_copy, capsys):
+    before = contents(run_copy)
+    main([*SMOKE, "--run-dir", str(run_copy)])
+    assert "retraining" not in capsys.readouterr().out
+    assert contents(run_copy).keys() == before.keys()  # no empty world_model.1.rrd

@@ -42,3 +42,60 @@ def test_a_resumable_artefact_relies_on_its_own_check(tmp_path):
     assert is_current(artefact, [source], {})
     artefact.write_text("more weights")
     assert is_current(artefact, [source], {})
+
+
+def _trained(tmp_path, settings):
+    from recipes.common.runs import replacing
+
+    path, source = tmp_path / "world_model.pt", tmp_path / "dataset.json"
+    source.write_text("rows")
+    with replacing("world_model", [path], [source], settings, redo=False):
+        path.write_text(f"trained with {settings}")
+    return path, source
+
+
+def test_a_change_that_fails_before_writing_puts_the_finished_artefact_back(tmp_path):
+    import pytest
+
+    from recipes.common.runs import replacing
+
+    path, source = _trained(tmp_path, {"steps": 3400})
+    before = {p.name: p.read_text() for p in tmp_path.iterdir()}
+    with (
+        pytest.raises(ValueError),
+        replacing("world_model", [path], [source], {"steps": 5}, redo=False),
+    ):
+        assert not path.exists()  # set aside while its replacement trains
+        raise ValueError("a setting that fails late")
+    assert {p.name: p.read_text() for p in tmp_path.iterdir()} == before
+    assert is_current(path, [source], {"steps": 3400})
+
+
+def test_an_interrupted_change_keeps_the_old_artefact_until_asked_for_again(tmp_path):
+    import pytest
+
+    from recipes.common.runs import replacing
+
+    path, source = _trained(tmp_path, {"steps": 3400})
+    for steps in (5, 6):  # two interrupted changes: the first artefact set aside is kept
+        with pytest.raises(KeyboardInterrupt):
+            with replacing("world_model", [path], [source], {"steps": steps}, redo=False):
+                path.write_text("a partial checkpoint")
+                raise KeyboardInterrupt
+    with replacing("world_model", [path], [source], {"steps": 3400}, redo=False):
+        assert path.read_text() == "trained with {'steps': 3400}"  # put back, not retrained
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "dataset.json",
+        "world_model.pt",
+        "world_model.pt.inputs.json",
+    ]
+
+
+def test_a_finished_change_removes_what_it_replaced(tmp_path):
+    from recipes.common.runs import replacing
+
+    path, source = _trained(tmp_path, {"steps": 3400})
+    with replacing("world_model", [path], [source], {"steps": 5}, redo=False):
+        path.write_text("trained with 5 steps")
+    assert is_current(path, [source], {"steps": 5}) and path.read_text() == "trained with 5 steps"
+    assert not any(p.name.startswith(".anysafe-previous.") for p in tmp_path.iterdir())

@@ -98,6 +98,9 @@ class OfflineDataset:
         """A replay buffer of ``[batch_size, slice_len]`` windows inside the episodes of a split.
 
         See [`window_replay_buffer`][] for the arguments.
+
+        Raises:
+            DatasetError: the split has no episode of ``slice_len`` rows.
         """
         try:
             return window_replay_buffer(
@@ -108,7 +111,7 @@ class OfflineDataset:
                 generator=generator,
             )
         except ValueError as err:
-            raise ValueError(f"Split {split!r} of dataset {self.path}: {err}") from None
+            raise DatasetError(f"Split {split!r} of dataset {self.path}: {err}") from None
 
     @classmethod
     def load(

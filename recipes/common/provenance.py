@@ -46,7 +46,8 @@ def normalise(settings: Any) -> Any:
     return _outcome(json.loads(json.dumps(settings, default=str)))
 
 
-def _sidecar(artefact: Path) -> Path:
+def record_path(artefact: Path) -> Path:
+    """The sidecar ``NAME.inputs.json`` that records what ``artefact`` was made from."""
     return artefact.with_name(artefact.name + ".inputs.json")
 
 
@@ -96,7 +97,7 @@ def check_records(run_dir: Path) -> None:
 
 
 def _recorded(artefact: Path) -> dict | None:
-    sidecar = _sidecar(artefact)
+    sidecar = record_path(artefact)
     return read_record(sidecar) if sidecar.exists() else None
 
 
@@ -116,7 +117,7 @@ def check_unchanged(artefact: Path) -> None:
     if has_changed(artefact):
         raise ArtefactChanged(
             f"{artefact} has changed since it was written (its SHA-256 differs from the one "
-            f"in {_sidecar(artefact).name}); run the stage that makes it again, with --redo."
+            f"in {record_path(artefact).name}); run the stage that makes it again, with --redo."
         )
 
 
@@ -140,7 +141,7 @@ def record_inputs(artefact: Path, inputs: Sequence[Path], settings: Any) -> None
         FileNotFoundError: ``artefact`` does not exist yet.
     """
     record = {**_record(inputs, settings), "artefact": digest(artefact)}
-    with atomic_path(_sidecar(artefact)) as staging:
+    with atomic_path(record_path(artefact)) as staging:
         staging.write_text(json.dumps(record, indent=2))
 
 
@@ -150,5 +151,5 @@ def record_resumable(artefact: Path, inputs: Sequence[Path], settings: Any) -> N
     No digest is recorded: the artefact changes at every checkpoint, and its own check (a
     checkpoint's digest) guards its contents.
     """
-    with atomic_path(_sidecar(artefact)) as staging:
+    with atomic_path(record_path(artefact)) as staging:
         staging.write_text(json.dumps(_record(inputs, settings), indent=2))

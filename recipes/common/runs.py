@@ -29,6 +29,7 @@ from recipes.common.provenance import (
     check_unchanged,
     has_changed,
     is_current,
+    record_path,
     record_resumable,
 )
 
@@ -220,32 +221,78 @@ def encode_rows(model: RSSMWorldModel, rows: TensorDictBase, chunk: int = 2048) 
     return torch.cat(pieces)
 
 
-def discard_stale(
-    stage: str, path: Path, inputs: Sequence[Path], settings: Any, *, redo: bool
-) -> None:
-    """Make way for a resumable artefact: remove it if made from other inputs or settings.
+# A stale artefact waits under this prefix until its replacement is finished (not a staging
+# prefix: the cleanup at a run's start leaves it).
+PREVIOUS_PREFIX = ".anysafe-previous."
 
-    A current one (finished or partial) is kept, so that its training resumes; otherwise what
-    the new one is made from is recorded before its first checkpoint.
-    """
-    if not redo and is_current(path, inputs, settings):
-        return
-    if path.exists():
-        print(f"[{stage}] {path} was made from other inputs or settings: retraining")
+
+def _move(source: Path, target: Path) -> None:
+    """Rename an artefact and its record of inputs (a missing record leaves none behind)."""
+    os.replace(source, target)
+    if record_path(source).exists():
+        os.replace(record_path(source), record_path(target))
+    else:
+        record_path(target).unlink(missing_ok=True)
+
+
+def _remove(path: Path) -> None:
     path.unlink(missing_ok=True)
-    record_resumable(path, inputs, settings)
+    record_path(path).unlink(missing_ok=True)
 
 
-def filters_to_train(
-    paths: Mapping[str, Path], inputs: Sequence[Path], settings: Any, *, redo: bool
-) -> list[str]:
-    """Names of the filters whose checkpoint is missing, partial or made from other inputs.
+@contextmanager
+def replacing(
+    stage: str, paths: Sequence[Path], inputs: Sequence[Path], settings: Any, *, redo: bool
+) -> Iterator[None]:
+    """Make way for resumable artefacts without losing what was trained before.
 
-    A stale checkpoint is removed (a partial one is kept, so its training resumes).
+    A current artefact (finished or partial) is kept, so that its training resumes. One made
+    from other inputs or settings is set aside as ``.anysafe-previous.NAME`` until the block
+    ends without an error, and what the new one is made from is recorded before its first
+    checkpoint. If the block fails before the new artefact is written, the old one is put
+    back, so that a setting that fails late loses nothing. An artefact set aside earlier that
+    is current for these inputs and settings is put back instead of trained again.
+
+    Args:
+        stage: the stage's name, for the messages.
+        paths: the stage's resumable artefacts.
+        inputs: the files they are made from.
+        settings: the settings they are made with.
+        redo: remake them even when they are current.
     """
+    set_aside = []
+    for path in paths:
+        previous = path.with_name(PREVIOUS_PREFIX + path.name)
+        if not redo and is_current(path, inputs, settings):
+            continue
+        if not redo and is_current(previous, inputs, settings):
+            print(f"[{stage}] putting back {path}, made from these inputs and settings before")
+            _remove(path)
+            _move(previous, path)
+            continue
+        if path.exists():
+            print(f"[{stage}] {path} was made from other inputs or settings: retraining")
+            if previous.exists():  # the first one set aside is kept: it may be the finished one
+                _remove(path)
+            else:
+                _move(path, previous)
+        record_resumable(path, inputs, settings)
+        set_aside.append((path, previous))
+    try:
+        yield
+    except BaseException:
+        for path, previous in set_aside:
+            if previous.exists() and not path.exists():  # nothing of the new one was written
+                _move(previous, path)
+        raise
+    for _, previous in set_aside:
+        _remove(previous)
+
+
+def unfinished_filters(paths: Mapping[str, Path]) -> list[str]:
+    """Names of the filters whose checkpoint is missing or partial (the others are reused)."""
     todo = []
     for name, path in paths.items():
-        discard_stale("filter", path, inputs, settings, redo=redo)
         try:
             load_safety_networks(path)
             print(f"[filter] reusing {path}")

@@ -38,14 +38,14 @@ from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_wor
 from recipes.common.provenance import record_inputs
 from recipes.common.runs import (
     collect_dataset,
-    discard_stale,
     encode_rows,
-    filters_to_train,
     load_metrics,
+    replacing,
     reuse_artefact,
     run_in_processes,
     run_stages,
     training_device,
+    unfinished_filters,
 )
 from recipes.common.task import FilterVariant, Task
 
@@ -81,18 +81,20 @@ def world_model(task: Task, config: Any) -> Path:
     path = _path(config, "world_model.pt")
     inputs = [_path(config, "dataset")]
     settings = world_model_settings(task, config)
-    discard_stale("world_model", path, inputs, settings, redo=config.redo)
     dataset = load_dataset(task, config)
     start = time.perf_counter()
-    train_world_model(
-        dataset,
-        task.world_model_config(config, dataset),
-        config.world_model.training,
-        path,
-        logger=RerunLogger("world_model", config.run_dir, application_id="anysafe_trl_world_model"),
-        device=training_device(config.device),
-        progress=config.progress,
-    )
+    with replacing("world_model", [path], inputs, settings, redo=config.redo):
+        train_world_model(
+            dataset,
+            task.world_model_config(config, dataset),
+            config.world_model.training,
+            path,
+            logger=RerunLogger(
+                "world_model", config.run_dir, application_id="anysafe_trl_world_model"
+            ),
+            device=training_device(config.device),
+            progress=config.progress,
+        )
     print(f"[world_model] {path} ready after {time.perf_counter() - start:.1f} s")
     return path
 
@@ -273,10 +275,16 @@ def train_filters(task: Task, config: Any) -> Path:
     variants = task.filter_variants(config)
     paths = {variant.name: filter_path(config, variant) for variant in variants}
     settings = task.settings(config)["filter"]
-    todo = set(filters_to_train(paths, inputs, settings, redo=config.redo))
-    todo = [variant for variant in variants if variant.name in todo]
-    if not todo:
-        return folder
+    with replacing("filter", list(paths.values()), inputs, settings, redo=config.redo):
+        todo = set(unfinished_filters(paths))
+        todo = [variant for variant in variants if variant.name in todo]
+        if todo:
+            _train_variants(task, config, todo, folder)
+    return folder
+
+
+def _train_variants(task: Task, config: Any, todo: list[FilterVariant], folder: Path) -> None:
+    """Train the filters ``todo`` into ``folder``, ``filter.workers`` at a time."""
     folder.mkdir(parents=True, exist_ok=True)
     model = load_run_world_model(config)
     dataset = load_dataset(task, config)
@@ -296,7 +304,6 @@ def train_filters(task: Task, config: Any) -> Path:
         run_in_processes(train, todo, config.filter.workers)
     finally:
         Path(shared_path).unlink(missing_ok=True)
-    return folder
 
 
 def evaluate(task: Task, config: Any) -> Path:
