@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import shutil
@@ -90,3 +91,32 @@ def _fsync(path: Path) -> None:
         os.fsync(descriptor)
     finally:
         os.close(descriptor)
+
+
+def require_free_space(path: str | os.PathLike, needed: int, spare: int, what: str) -> None:
+    """Raise ENOSPC unless the disk that will hold ``path`` has ``needed + spare`` bytes free.
+
+    Args:
+        path: the file or folder about to be written (its nearest existing parent is asked).
+        needed: the bytes the write adds.
+        spare: the bytes kept free beside them (metadata, file system overhead, other writers).
+        what: the write, for the message (``"the checkpoint world_model.pt"``).
+
+    Raises:
+        OSError: with ``errno.ENOSPC`` and a message that gives both amounts and what is free.
+
+    Examples:
+        >>> require_free_space("/tmp/x.pt", 1, 0, "a test")
+        >>> require_free_space("/tmp/x.pt", 1 << 62, 0, "a test")
+        Traceback (most recent call last):
+        ...
+        OSError: [Errno 28] writing a test needs 4611686018427 MB (and 0 MB to spare), ...
+    """
+    parent = next(folder for folder in Path(path).absolute().parents if folder.exists())
+    free = shutil.disk_usage(parent).free
+    if needed + spare > free:
+        raise OSError(
+            errno.ENOSPC,
+            f"writing {what} needs {needed / 1e6:.0f} MB (and {spare / 1e6:.0f} MB to spare), "
+            f"but {parent} has only {free / 1e6:.0f} MB free",
+        )

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from anysafe_trl._io import atomic_path
+from anysafe_trl._io import atomic_path, require_free_space
 
 __all__ = ["CheckpointError", "load_checkpoint", "load_state_strict", "save_checkpoint"]
 
@@ -53,9 +53,14 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
     torch.save(payload, serialised)
     data = serialised.getvalue()
     sealed = {"format": _FORMAT, "kind": kind, "sha256": _digest(data), "payload": data}
-    with atomic_path(path) as staging:
-        torch.save(sealed, staging)
+    require_free_space(path, len(data), _SPARE_BYTES, f"the checkpoint {path}")
+    with atomic_path(path) as staging, open(staging, "wb") as handle:
+        torch.save(sealed, handle)  # through a Python file, a full disk is an ENOSPC OSError
     return path
+
+
+# Kept free beside a checkpoint's bytes, for its container and for other writers.
+_SPARE_BYTES = 16 << 20
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str) -> dict[str, Any]:

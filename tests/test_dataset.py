@@ -113,7 +113,7 @@ def test_a_generator_makes_windows_reproducible_and_leaves_the_global_one_alone(
 
 
 def test_windows_longer_than_every_episode_raise(dataset):
-    with pytest.raises(ValueError, match="no episode"):
+    with pytest.raises(DatasetError, match="no episode"):
         dataset.replay_buffer("train", batch_size=2, slice_len=PARAMS.max_steps + 2)
 
 
@@ -226,7 +226,9 @@ def test_a_write_the_disk_cannot_hold_is_refused_before_it_starts(tmp_path, monk
     )
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9, 50 * 2**20))
-    with pytest.raises(DatasetError, match=r"needs 0\.01 GB, but .* has only 0\.05 GB free"):
+    # the message gives the margin kept free beside the data, not only the data's size
+    match = r"needs 12 MB \(and 67 MB to spare\), but .* has only 52 MB free"
+    with pytest.raises(DatasetError, match=match):
         write_offline_dataset(
             tmp_path / "d", {"train": rows}, {}, placeholders=["pixels"], fill=lambda n, s: None
         )

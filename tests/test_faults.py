@@ -121,3 +121,48 @@ def test_a_rerun_of_a_finished_run_remakes_nothing_and_adds_no_file(run_copy, ca
     main([*SMOKE, "--run-dir", str(run_copy)])
     assert "retraining" not in capsys.readouterr().out
     assert contents(run_copy).keys() == before.keys()  # no empty world_model.1.rrd
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 200 MB tmpfs, where this process may mount one (as root); skipped elsewhere."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200m", "tmpfs", str(mount)])
+    if done.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root and mount rights)")
+    yield mount
+    subprocess.run(["umount", "--lazy", str(mount)], check=True)  # a recording may be open
+
+
+def fill_disk(folder, leave: int):
+    """Write a file that leaves ``leave`` bytes free on ``folder``'s disk."""
+    free = shutil.disk_usage(folder).free
+    with open(folder / "filler", "wb") as handle:
+        handle.write(b"\0" * (free - leave))
+    return folder / "filler"
+
+
+def test_a_full_disk_mid_run_gives_one_line_and_resumes_once_space_is_freed(
+    finished_run, small_disk, capsys
+):
+    run_dir = small_disk / "run"
+    shutil.copytree(finished_run, run_dir)
+    shutil.rmtree(run_dir / "filters")  # the filter stage, and what follows it, to redo
+    filler = fill_disk(small_disk, leave=4 << 20)
+    message = one_line_error([*SMOKE, "--run-dir", str(run_dir)], capsys)
+    assert message.startswith("error: the disk is full") and "anysafe.pt" in message
+    assert not list(run_dir.rglob(".anysafe-staging.*"))  # no half-written file is left
+    filler.unlink()
+    main([*SMOKE, "--run-dir", str(run_dir)])
+    assert (run_dir / "filters" / "anysafe.pt").exists() and (run_dir / "report.md").exists()
+
+
+def test_a_dataset_the_disk_cannot_hold_is_refused_before_it_is_written(small_disk, capsys):
+    fill_disk(small_disk, leave=100 << 20)  # the smoke dataset is 79 MB, with 67 MB to spare
+    run_dir = small_disk / "run"
+    message = one_line_error([*SMOKE, "--run-dir", str(run_dir)], capsys)
+    assert "to spare" in message and "dataset" in message
+    assert not (run_dir / "dataset").exists()

@@ -6,7 +6,6 @@ import errno
 import hashlib
 import json
 import os
-import shutil
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -16,7 +15,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
 
-from anysafe_trl._io import atomic_path
+from anysafe_trl._io import atomic_path, require_free_space
 
 __all__ = ["DatasetError", "OfflineDataset", "window_replay_buffer", "write_offline_dataset"]
 
@@ -341,13 +340,10 @@ def _check_free_space(path: Path, splits: Mapping[str, TensorDictBase]) -> None:
         for data in splits.values()
         for tensor in data.values(include_nested=True, leaves_only=True)
     )
-    parent = next(folder for folder in path.absolute().parents if folder.exists())
-    free = shutil.disk_usage(parent).free
-    if needed + _FREE_SPACE_MARGIN > free:
-        raise DatasetError(
-            f"Writing the dataset {path} needs {needed / 1e9:.2f} GB, but {parent} has only "
-            f"{free / 1e9:.2f} GB free; free some space or write elsewhere."
-        )
+    try:
+        require_free_space(path, needed, _FREE_SPACE_MARGIN, f"the dataset {path}")
+    except OSError as err:
+        raise DatasetError(f"{err.strerror}; free some space or write elsewhere.") from None
 
 
 # Kept free beside the dataset's own bytes (metadata, file system overhead).

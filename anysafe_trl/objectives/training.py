@@ -566,10 +566,13 @@ class _CollectionState:
         if not self.exact or self.buffer is None or self.collector is None:
             return {}
         return {
-            # The filled rows only: the storage is allocated at its full capacity.
+            # The filled rows only, copied: the storage is allocated at its full capacity, and a
+            # view would save all of it.
             "transitions": {
                 "rows": len(self.buffer),
-                "data": self.buffer.storage[: len(self.buffer)].to_dict() if self.buffer else {},
+                "data": (
+                    self.buffer.storage[: len(self.buffer)].clone().to_dict() if self.buffer else {}
+                ),
             },
             "writer": self.buffer.writer.state_dict(),
             "carrier": self.collector._carrier.state_dict(),
