@@ -365,8 +365,8 @@ class CalibrationResult:
         eps: similarity radius that labelled the calibration pairs.
         num_scores: number of calibration scores ``n``.
         split: dataset split of the calibration pairs.
-        projector: identifier of the projector the margins came from (for example its
-            checkpoint path).
+        projector: identifier of the projector the margins came from (the recipes write its
+            checkpoint's SHA-256, which does not change when a run folder is copied).
 
     Examples:
         >>> import tempfile, torch

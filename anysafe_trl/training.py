@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from collections.abc import Mapping
@@ -22,6 +23,7 @@ from anysafe_trl.checkpoints import (
 
 __all__ = [
     "ResumableTraining",
+    "callable_fingerprint",
     "load_finished_checkpoint",
     "random_state",
     "set_random_state",
@@ -114,6 +116,61 @@ def tensor_fingerprint(*tensors: torch.Tensor | None) -> str:
         if tensor is not None:
             _update(digest, str(index), tensor)
     return digest.hexdigest()
+
+
+def callable_fingerprint(function: Any) -> str:
+    """What a callable computes, as text that is the same in every process that defines it alike.
+
+    ``repr`` of a `functools.partial` holds a memory address, so it differs between runs, and
+    every lambda shares the name ``<lambda>``. Here a named function is its module and
+    qualified name; a lambda or a nested function adds a digest of its code, defaults and
+    closure; a partial is its function's fingerprint with its arguments; a module is its type
+    with `state_fingerprint`; any other callable object is its type with its attributes.
+
+    Examples:
+        >>> import functools, math
+        >>> callable_fingerprint(math.exp)
+        'math.exp'
+        >>> callable_fingerprint(functools.partial(math.pow, 2.0))
+        'math.pow(2.0)'
+        >>> callable_fingerprint(lambda x: x + 1) == callable_fingerprint(lambda x: x + 2)
+        False
+    """
+    if isinstance(function, functools.partial):
+        arguments = [_argument_text(value) for value in function.args]
+        arguments += [f"{key}={_argument_text(value)}" for key, value in function.keywords.items()]
+        return f"{callable_fingerprint(function.func)}({', '.join(arguments)})"
+    if isinstance(function, nn.Module):
+        return f"{_type_name(function)}[{state_fingerprint(function)}]"
+    code = getattr(function, "__code__", None)
+    name = f"{getattr(function, '__module__', None)}.{getattr(function, '__qualname__', '')}"
+    if code is not None and ("<lambda>" in name or "<locals>" in name):
+        digest = hashlib.sha256(code.co_code)
+        digest.update(repr((code.co_consts, code.co_names, function.__defaults__)).encode())
+        for cell in function.__closure__ or ():
+            digest.update(_argument_text(cell.cell_contents).encode())
+        return f"{name}[{digest.hexdigest()[:16]}]"
+    if hasattr(function, "__qualname__"):
+        return name
+    attributes = ", ".join(f"{k}={_argument_text(v)}" for k, v in sorted(vars(function).items()))
+    return f"{_type_name(function)}({attributes})"
+
+
+def _type_name(value: Any) -> str:
+    return f"{type(value).__module__}.{type(value).__qualname__}"
+
+
+def _argument_text(value: Any) -> str:
+    """An argument of a fingerprinted callable as text without memory addresses."""
+    if isinstance(value, torch.Tensor):
+        return f"tensor[{tensor_fingerprint(value)}]"
+    if callable(value):
+        return callable_fingerprint(value)
+    if isinstance(value, list | tuple):
+        return f"{type(value).__name__}({', '.join(_argument_text(v) for v in value)})"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k!r}: {_argument_text(v)}" for k, v in value.items()) + "}"
+    return repr(value)
 
 
 def _update(digest: Any, name: str, tensor: torch.Tensor) -> None:

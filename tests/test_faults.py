@@ -119,8 +119,23 @@ def test_a_setting_that_fails_late_gives_one_line_and_deletes_nothing(run_copy, 
 def test_a_rerun_of_a_finished_run_remakes_nothing_and_adds_no_file(run_copy, capsys):
     before = contents(run_copy)
     main([*SMOKE, "--run-dir", str(run_copy)])
-    assert "retraining" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "retraining" not in out and "remaking" not in out
     assert contents(run_copy).keys() == before.keys()  # no empty world_model.1.rrd
+
+
+def test_a_stage_remade_in_a_copied_folder_writes_the_same_bytes(finished_run, run_copy, capsys):
+    main([*SMOKE, "--run-dir", str(run_copy), "--stages", "calibrate", "--redo"])
+    assert contents(run_copy)["calibration.pt"] == contents(finished_run)["calibration.pt"]
+    main([*SMOKE, "--run-dir", str(run_copy), "--stages", "evaluate"])
+    assert "remaking" not in capsys.readouterr().out  # the metrics stay current
+
+
+def test_a_settings_change_removes_the_files_of_the_old_settings(run_copy, capsys):
+    option = ["--calibration.eps-values", "0.5"]
+    main([*SMOKE, "--run-dir", str(run_copy), *option, "--stages", "ground_truth", "calibrate"])
+    assert not list(run_copy.glob("calibration-eps*"))
+    assert len(list((run_copy / "ground_truth").glob("dubins_avoid_*.pt"))) == 1
 
 
 @pytest.fixture

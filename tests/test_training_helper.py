@@ -116,3 +116,21 @@ def test_rerun_logger_keeps_earlier_recordings_and_logs_videos_and_settings(tmp_
     assert replaced.path.name == "wm.rrd"
     with pytest.raises(ValueError, match=r"uint8 \[N, C, H, W\]"):
         replaced.log_image("bad", torch.zeros(3, 4, 4))
+
+
+def test_a_callables_fingerprint_holds_what_it_computes_not_where_it_lives():
+    import functools
+
+    from anysafe_trl.modules import position_kernel_similarity
+    from anysafe_trl.training import callable_fingerprint
+
+    def kernel(width):
+        return functools.partial(position_kernel_similarity, bandwidth=width)
+
+    assert callable_fingerprint(kernel(0.35)) == callable_fingerprint(kernel(0.35))
+    assert callable_fingerprint(kernel(0.35)) != callable_fingerprint(kernel(0.5))
+    assert " at 0x" not in callable_fingerprint(kernel(0.35))
+    doubled, shifted = (lambda x: 2 * x), (lambda x: x + 2)
+    assert callable_fingerprint(doubled) != callable_fingerprint(shifted)
+    first, second = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)  # other weights
+    assert callable_fingerprint(first) != callable_fingerprint(second)

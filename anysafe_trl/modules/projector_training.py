@@ -17,6 +17,7 @@ from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.modules.projector import FailureProjector, OccupancyFeatures
 from anysafe_trl.training import (
     ResumableTraining,
+    callable_fingerprint,
     load_finished_checkpoint,
     tensor_fingerprint,
 )
@@ -368,7 +369,7 @@ def train_projector(
         fingerprint={
             "config": _run_settings(config),
             "rows": tensor_fingerprint(latents, labels, row_weights),
-            "similarity": getattr(similarity, "__qualname__", repr(similarity)),
+            "similarity": callable_fingerprint(similarity),
         },
         fingerprint_defaults={"config": _run_settings(ProjectorTrainingConfig())},
         static={"config": asdict(config), "latent_dim": latents.shape[-1]},

@@ -289,6 +289,20 @@ def replacing(
         _remove(previous)
 
 
+def remove_stale(stage: str, folder: Path, pattern: str, keep: Sequence[Path]) -> None:
+    """Remove the files of ``folder`` matching ``pattern`` that a stage no longer makes.
+
+    After a change of settings (fewer calibration radii, another ground-truth grid) the files
+    of the old settings would stay beside the new ones; they are cheap to remake, so they go,
+    with their records.
+    """
+    kept = {Path(path).name for path in keep}
+    for path in sorted(Path(folder).glob(pattern)):
+        if path.name not in kept and not path.name.endswith(".inputs.json"):
+            print(f"[{stage}] removing {path}, made for other settings")
+            _remove(path)
+
+
 def unfinished_filters(paths: Mapping[str, Path]) -> list[str]:
     """Names of the filters whose checkpoint is missing or partial (the others are reused)."""
     todo = []

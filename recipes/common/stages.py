@@ -35,11 +35,12 @@ from anysafe_trl.modules import (
 from anysafe_trl.objectives import train_reach_avoid
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
-from recipes.common.provenance import record_inputs
+from recipes.common.provenance import digest, record_inputs
 from recipes.common.runs import (
     collect_dataset,
     encode_rows,
     load_metrics,
+    remove_stale,
     replacing,
     reuse_artefact,
     run_in_processes,
@@ -166,9 +167,11 @@ def calibrate(task: Task, config: Any) -> Path:
     names = ("projector.pt", "world_model.pt", "dataset", *task.extra_inputs)
     inputs = [_path(config, name) for name in names]
     settings = task.settings(config)["calibrate"]
+    remove_stale("calibrate", Path(config.run_dir), "calibration*.pt", paths)
     if all(reuse_artefact("calibrate", path, inputs, settings, redo=config.redo) for path in paths):
         return paths[0]
-    projector_path = _path(config, "projector.pt")
+    # The projector by its contents, not its path, so that a copied run folder stays current.
+    projector = f"sha256:{digest(_path(config, 'projector.pt'))}"
     scores = task.calibration_scores(config, load_run_margin(config), load_run_world_model(config))
     for file, path in zip(files, paths, strict=True):
         result = CalibrationResult.fit(
@@ -176,7 +179,7 @@ def calibrate(task: Task, config: Any) -> Path:
             alpha=file.alpha,
             eps=file.eps,
             split="calibration",
-            projector=str(projector_path),
+            projector=projector,
         )
         result.save(path)
         record_inputs(path, inputs, settings)

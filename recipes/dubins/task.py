@@ -23,6 +23,7 @@ from anysafe_trl.tasks.dubins import (
     dubins_positions_within,
 )
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+from recipes.common.runs import remove_stale
 from recipes.common.stages import labelled_split, load_dataset
 from recipes.common.task import CalibrationFile, ProjectorJob
 from recipes.dubins.config import DubinsRecipeConfig
@@ -223,7 +224,12 @@ def ground_truth(config: DubinsRecipeConfig) -> Path:
     if config.redo and folder.exists():
         shutil.rmtree(folder)
     grid, centre = evaluation_grid(config).reshape(-1, 3), torch.zeros(2)
-    for eps, problem in ground_truth_settings(config).items():
+    problems = ground_truth_settings(config)
+    solves = [
+        DubinsAvoidSet.cache_path(folder, eps, **problem) for eps, problem in problems.items()
+    ]
+    remove_stale("ground_truth", folder, "dubins_avoid_*.pt", solves)
+    for eps, problem in problems.items():
         solved = DubinsAvoidSet.cached(folder, eps, **problem, progress=config.progress)
         info = solved.info
         differ = solved.is_safe(grid, centre) != load_truth(config, eps).is_safe(grid, centre)

@@ -322,18 +322,33 @@ class DubinsAvoidSet(AvoidSet):
             info=payload["info"],
         )
 
+    @staticmethod
+    def cache_path(cache_dir: str | os.PathLike, eps: float, **problem: Any) -> Path:
+        """The file under ``cache_dir`` that [`cached`][] keeps this problem's solve in.
+
+        Args:
+            cache_dir: folder of cached solves.
+            eps: radius of the disk.
+            **problem: ``speed``, ``max_turn_rate``, ``grid`` and ``tolerance``, as
+                [`solve`][] takes them (its defaults where left out).
+
+        Examples:
+            >>> DubinsAvoidSet.cache_path("cache", 0.5).name.startswith("dubins_avoid_")
+            True
+        """
+        parameters = _problem_parameters(eps, **problem)
+        key = hashlib.sha1(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:16]
+        return Path(cache_dir) / f"dubins_avoid_{key}.pt"
+
     @classmethod
     def cached(
         cls,
         cache_dir: str | os.PathLike,
         eps: float,
         *,
-        speed: float = 1.0,
-        max_turn_rate: float = 1.25,
-        grid: AvoidGrid | None = None,
-        tolerance: float = 1e-6,
         device: torch.device | str | None = None,
         progress: bool = False,
+        **problem: Any,
     ) -> DubinsAvoidSet:
         """Load the set for these parameters from ``cache_dir``, solving and saving it if absent.
 
@@ -344,30 +359,30 @@ class DubinsAvoidSet(AvoidSet):
         Args:
             cache_dir: folder of cached solves.
             eps: radius of the disk.
-            speed: forward speed of the car.
-            max_turn_rate: largest turn rate.
-            grid: the grid; [`AvoidGrid`][] defaults when ``None``.
-            tolerance: stopping tolerance of a solve (see [`solve`][]).
             device: device of the solve and of the returned values.
             progress: show a tqdm bar if a solve is needed.
+            **problem: ``speed``, ``max_turn_rate``, ``grid`` and ``tolerance``, as
+                [`solve`][] takes them (its defaults where left out).
         """
-        grid = grid if grid is not None else AvoidGrid()
-        parameters = _parameters(eps, speed, max_turn_rate, grid, tolerance)
-        key = hashlib.sha1(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:16]
-        path = Path(cache_dir) / f"dubins_avoid_{key}.pt"
+        path = cls.cache_path(cache_dir, eps, **problem)
         if path.exists():
-            return cls.load(path, expect=parameters, device=device)
-        solved = cls.solve(
-            eps,
-            speed=speed,
-            max_turn_rate=max_turn_rate,
-            grid=grid,
-            tolerance=tolerance,
-            device=device,
-            progress=progress,
-        )
+            return cls.load(path, expect=_problem_parameters(eps, **problem), device=device)
+        solved = cls.solve(eps, **problem, device=device, progress=progress)
         solved.save(path)
         return solved
+
+
+def _problem_parameters(
+    eps: float,
+    *,
+    speed: float = 1.0,
+    max_turn_rate: float = 1.25,
+    grid: AvoidGrid | None = None,
+    tolerance: float = 1e-6,
+) -> dict:
+    """The parameters a solve is keyed and checked on, with `DubinsAvoidSet.solve`'s defaults."""
+    grid = grid if grid is not None else AvoidGrid()
+    return _parameters(eps, speed, max_turn_rate, grid, tolerance)
 
 
 class EulerAvoidSet(AvoidSet):
