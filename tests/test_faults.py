@@ -181,3 +181,38 @@ def test_a_dataset_the_disk_cannot_hold_is_refused_before_it_is_written(small_di
     message = one_line_error([*SMOKE, "--run-dir", str(run_dir)], capsys)
     assert "to spare" in message and "dataset" in message
     assert not (run_dir / "dataset").exists()
+
+
+def flip_a_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "artefact",
+    [
+        "dataset/metadata.json",
+        "dataset/train/pixels.memmap",
+        "world_model.pt",
+        "projector.pt",
+        "calibration.pt",
+        "calibration-eps0.3.pt",
+        "filters/anysafe.pt",
+        "metrics.json",
+        "ground_truth/*.pt",
+    ],
+)
+def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
+    run_copy, capsys, artefact
+):
+    target = sorted(run_copy.glob(artefact))[0]
+    flip_a_byte(target)
+    try:
+        main([*SMOKE, "--run-dir", str(run_copy)])
+    except SystemExit as refused:  # refused: one line that names the file
+        assert str(refused.code).startswith("error: ") and str(target) in str(refused.code)
+        return
+    out = capsys.readouterr().out  # remade: said so, and never reused
+    assert f"reusing {target}" not in out
+    assert f"{target} has changed since it was written" in out

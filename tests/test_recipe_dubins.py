@@ -269,47 +269,6 @@ def finished_smoke_run(tmp_path_factory):
     return folder
 
 
-def flip_a_byte(path):
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0x10
-    path.write_bytes(bytes(data))
-
-
-@pytest.mark.parametrize(
-    "artefact",
-    [
-        "dataset/metadata.json",
-        "dataset/train/pixels.memmap",
-        "world_model.pt",
-        "projector.pt",
-        "calibration.pt",
-        "calibration-eps0.3.pt",
-        "filters/anysafe.pt",
-        "metrics.json",
-        "ground_truth/*.pt",
-    ],
-)
-def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
-    finished_smoke_run, tmp_path, capsys, artefact
-):
-    from anysafe_trl.checkpoints import CheckpointError
-    from recipes.common.provenance import ArtefactChanged
-
-    folder = tmp_path / "run"
-    shutil.copytree(finished_smoke_run, folder)
-    target = sorted(folder.glob(artefact))[0]
-    flip_a_byte(target)
-    capsys.readouterr()
-    try:
-        run(smoke(folder))
-    except (DatasetError, CheckpointError, ArtefactChanged) as refused:
-        assert str(target) in str(refused)  # a one-line refusal that names the file
-        return
-    out = capsys.readouterr().out
-    assert f"reusing {target}" not in out
-    assert f"{target} has changed since it was written" in out
-
-
 def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run):
     import re
     from pathlib import Path

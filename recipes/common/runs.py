@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -170,16 +171,78 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
         started = time.perf_counter()
         artefacts, seconds = {}, {}
         try:
-            for name, stage in stages.items():
-                if name in config.stages:
-                    start = time.perf_counter()
-                    artefacts[name] = stage(config)
-                    seconds[name] = time.perf_counter() - start
+            with DiskUse(config.run_dir) as disk:
+                for name, stage in stages.items():
+                    if name in config.stages:
+                        start = time.perf_counter()
+                        artefacts[name] = stage(config)
+                        seconds[name] = time.perf_counter() - start
         finally:
             torch.set_num_threads(previous)
         timings = ", ".join(f"{name} {took:.0f} s" for name, took in seconds.items())
         print(f"[run] done in {time.perf_counter() - started:.0f} s ({timings})")
+        print(
+            f"[run] the run folder takes {disk.last / 1e6:.0f} MB on disk, at most "
+            f"{disk.peak / 1e6:.0f} MB during the run (sampled every {disk.interval:g} s)"
+        )
         return artefacts
+
+
+def disk_bytes(folder: Path) -> int:
+    """The bytes the files under ``folder`` take on disk.
+
+    Allocated blocks are counted, so a sparse file counts what it holds; files that vanish
+    while it walks are skipped.
+    """
+    total = 0
+    for root, _, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(root, name)).st_blocks * 512
+            except FileNotFoundError:
+                continue
+    return total
+
+
+class DiskUse:
+    """The disk use of a folder while a block runs: sampled in a thread, and at the end.
+
+    Args:
+        folder: the folder to watch.
+        interval: seconds between samples.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> with DiskUse(folder, interval=0.01) as disk:
+        ...     _ = (folder / "a").write_bytes(b"x" * 100_000)
+        >>> disk.peak >= disk.last >= 100_000
+        True
+    """
+
+    def __init__(self, folder: Path, interval: float = 1.0) -> None:
+        self.folder, self.interval = Path(folder), interval
+        self.peak = self.last = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _sample(self) -> None:
+        self.last = disk_bytes(self.folder)
+        self.peak = max(self.peak, self.last)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.interval):
+            self._sample()
+
+    def __enter__(self) -> DiskUse:
+        self._sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
 
 
 def collect_dataset(
