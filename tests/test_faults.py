@@ -216,3 +216,26 @@ def test_a_flipped_byte_in_any_artefact_is_refused_or_remade_never_reused(
     out = capsys.readouterr().out  # remade: said so, and never reused
     assert f"reusing {target}" not in out
     assert f"{target} has changed since it was written" in out
+
+
+@pytest.mark.parametrize(
+    "option, stages, stale, first",
+    [
+        (["--calibration.alpha", "0.2"], ["report"], "metrics.json", "calibrate"),
+        (["--calibration.alpha", "0.2"], ["evaluate", "report"], "calibration.pt", "calibrate"),
+        (
+            ["--world-model.training.steps", "6"],
+            ["world_model", "evaluate", "report"],
+            "projector.pt",
+            "projector",
+        ),
+    ],
+)
+def test_a_subset_of_stages_that_would_read_stale_artefacts_is_refused_first(
+    run_copy, capsys, option, stages, stale, first
+):
+    before = contents(run_copy)
+    argv = [*SMOKE, "--run-dir", str(run_copy), *option, "--stages", *stages]
+    message = one_line_error(argv, capsys)
+    assert str(run_copy / stale) in message and f"add {first} and the stages after it" in message
+    assert contents(run_copy) == before  # refused before any stage: config.json is not rewritten

@@ -13,16 +13,23 @@ from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 
 # The stages whose artefacts each stage reads: a remade one remakes its readers.
 DUBINS_READERS = {
-    "collect": {"world_model", "projector", "calibrate", "latent_fix_classifier", "filter"},
-    "world_model": {"projector", "calibrate", "latent_fix_classifier", "filter"},
+    "collect": {
+        "world_model",
+        "projector",
+        "calibrate",
+        "latent_fix_classifier",
+        "filter",
+        "evaluate",
+    },
+    "world_model": {"projector", "calibrate", "latent_fix_classifier", "filter", "evaluate"},
     "projector": {"calibrate", "filter", "evaluate"},
     "calibrate": {"evaluate"},
     "filter": {"evaluate"},
 }
 FRANKA_READERS = {
-    "collect": {"world_model", "projector", "calibrate", "filter"},
-    "constraints": {"projector", "calibrate", "filter"},
-    "world_model": {"projector", "calibrate", "filter"},
+    "collect": {"world_model", "projector", "calibrate", "filter", "evaluate"},
+    "constraints": {"projector", "calibrate", "filter", "evaluate"},
+    "world_model": {"projector", "calibrate", "filter", "evaluate"},
     "projector": {"calibrate", "filter", "evaluate"},
     "calibrate": {"evaluate"},
     "filter": {"evaluate"},
@@ -62,8 +69,8 @@ FRANKA_READS = {
     "evaluation": {"evaluate"},
 }
 POINT_MASS_READERS = {
-    "collect": {"world_model", "projector", "calibrate", "filter"},
-    "world_model": {"projector", "calibrate", "filter"},
+    "collect": {"world_model", "projector", "calibrate", "filter", "evaluate"},
+    "world_model": {"projector", "calibrate", "filter", "evaluate"},
     "projector": {"calibrate", "filter", "evaluate"},
     "calibrate": {"evaluate"},
     "filter": {"evaluate"},
@@ -97,6 +104,7 @@ FRANKA_DERIVED = {
 
 # Values to try where the generic change of a field is refused by the configuration's checks.
 CHANGES = {
+    "device": ["cpu"],  # a CUDA device where there is none is refused
     "ground_truth.eps": [0.4],  # must be one of calibration.eps_values
     "calibration.eps_values": [(0.3, 0.5)],
     "filter.training.algorithm": ["td3"],

@@ -136,7 +136,11 @@ def run_folder_lock(run_dir: Path) -> Iterator[None]:
         handle.close()  # closing the file releases the lock
 
 
-def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict[str, Path]:
+def run_stages(
+    stages: Mapping[str, Callable[[Any], Path]],
+    config: Any,
+    check: Callable[[Any], None] | None = None,
+) -> dict[str, Path]:
     """Run the stages named in ``config.stages``, in the order of ``stages``, holding the lock.
 
     What interrupted writes left in the run folder (staging files and folders) is removed
@@ -147,6 +151,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
     Args:
         stages: every stage of a recipe, in pipeline order.
         config: the recipe configuration (with ``stages`` and ``run_dir`` fields).
+        check: called with ``config`` under the lock, before any stage (a recipe's check that
+            no stage would read a stale artefact).
 
     Returns:
         The artefact path of each stage that ran.
@@ -165,6 +171,8 @@ def run_stages(stages: Mapping[str, Callable[[Any], Path]], config: Any) -> dict
         for leftover in remove_staging(config.run_dir):
             print(f"[run] removed {leftover}, left by an interrupted write")
         check_records(config.run_dir)  # a corrupt record stops the run before any work
+        if check is not None:
+            check(config)
         threads = use_threads(config.threads, interval=THREAD_CHECK_SECONDS)
         print(f"[run] torch uses {threads} thread(s) of {usable_cores()} usable core(s)")
         reuse_freed_memory()
@@ -305,7 +313,13 @@ def _remove(path: Path) -> None:
 
 @contextmanager
 def replacing(
-    stage: str, paths: Sequence[Path], inputs: Sequence[Path], settings: Any, *, redo: bool
+    stage: str,
+    paths: Sequence[Path],
+    inputs: Sequence[Path],
+    settings: Any,
+    *,
+    redo: bool,
+    resumable: bool = True,
 ) -> Iterator[None]:
     """Make way for resumable artefacts without losing what was trained before.
 
@@ -322,6 +336,9 @@ def replacing(
         inputs: the files they are made from.
         settings: the settings they are made with.
         redo: remake them even when they are current.
+        resumable: record the settings before the first checkpoint, so that an interrupted
+            training resumes; ``False`` for a stage that records them once it has finished
+            (its partial checkpoint is then never taken for a finished one).
     """
     set_aside = []
     for path in paths:
@@ -339,7 +356,8 @@ def replacing(
                 _remove(path)
             else:
                 _move(path, previous)
-        record_resumable(path, inputs, settings)
+        if resumable:
+            record_resumable(path, inputs, settings)
         set_aside.append((path, previous))
     try:
         yield

@@ -13,7 +13,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from anysafe_trl.modules import (
 from anysafe_trl.objectives import train_reach_avoid
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
-from recipes.common.provenance import digest, record_inputs
+from recipes.common.provenance import ArtefactChanged, digest, is_current, record_inputs
 from recipes.common.runs import (
     collect_dataset,
     encode_rows,
@@ -77,11 +77,50 @@ def world_model_settings(task: Task, config: Any) -> dict:
     }
 
 
+@dataclass(frozen=True)
+class StageRecord:
+    """What one cached stage makes, from which artefacts, with which settings.
+
+    Args:
+        artefacts: the files the stage writes, each with its record of inputs beside it.
+        inputs: the run-folder artefacts the stage reads.
+        settings: the settings it records (a stale record remakes the artefacts).
+    """
+
+    artefacts: tuple[Path, ...]
+    inputs: tuple[Path, ...]
+    settings: Any
+
+
+def stage_records(task: Task, config: Any) -> dict[str, StageRecord]:
+    """The record of every stage that caches its artefacts, in pipeline order.
+
+    The one place that says what each stage reads: the stages record it, and a run checks
+    before any work that no stage it runs would read a stale artefact
+    ([`Recipe.check_inputs`][recipes.common.stages.Recipe.check_inputs]).
+    """
+    settings = task.settings(config)
+    dataset = (_path(config, "dataset"), *(_path(config, name) for name in task.extra_inputs))
+    model, projector = _path(config, "world_model.pt"), _path(config, "projector.pt")
+    calibration = tuple(_path(config, file.name) for file in task.calibration_files(config))
+    filters = tuple(filter_path(config, variant) for variant in task.filter_variants(config))
+    return {
+        "world_model": StageRecord((model,), dataset[:1], world_model_settings(task, config)),
+        "projector": StageRecord((projector,), (model, *dataset), settings["projector"]),
+        "calibrate": StageRecord(calibration, (projector, model, *dataset), settings["calibrate"]),
+        "filter": StageRecord(filters, (model, projector, *dataset), settings["filter"]),
+        "evaluate": StageRecord(
+            (_path(config, "metrics.json"),),
+            (*dataset, model, projector, *calibration, *filters),
+            settings["evaluate"],
+        ),
+    }
+
+
 def world_model(task: Task, config: Any) -> Path:
     """Train the world model into ``run_dir/world_model.pt``, resuming a partial run."""
-    path = _path(config, "world_model.pt")
-    inputs = [_path(config, "dataset")]
-    settings = world_model_settings(task, config)
+    record = stage_records(task, config)["world_model"]
+    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
     dataset = load_dataset(task, config)
     start = time.perf_counter()
     with replacing("world_model", [path], inputs, settings, redo=config.redo):
@@ -133,22 +172,21 @@ def bank_rows(config: Any, rows: int) -> torch.Tensor:
 
 def projector(task: Task, config: Any) -> Path:
     """Train the failure projector into ``run_dir/projector.pt`` on the task's rows."""
-    path = _path(config, "projector.pt")
-    inputs = [_path(config, name) for name in ("world_model.pt", "dataset", *task.extra_inputs)]
-    settings = task.settings(config)["projector"]
+    record = stage_records(task, config)["projector"]
+    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
     if reuse_artefact("projector", path, inputs, settings, redo=config.redo):
         return path
-    path.unlink(missing_ok=True)
     job = task.projector_job(config, load_run_world_model(config))
     labels = {"similarity": job.similarity, "label_key": job.label_key}
-    trained = train_projector(
-        job.rows,
-        job.training,
-        path,
-        row_weights=job.row_weights,
-        progress=config.progress,
-        **labels,
-    )
+    with replacing("projector", [path], inputs, settings, redo=config.redo, resumable=False):
+        trained = train_projector(
+            job.rows,
+            job.training,
+            path,
+            row_weights=job.row_weights,
+            progress=config.progress,
+            **labels,
+        )
     record_inputs(path, inputs, settings)
     single = job.test_rows["single_image"]
     posterior = pair_correlation(trained, job.test_rows[~single], **labels)
@@ -163,10 +201,8 @@ def projector(task: Task, config: Any) -> Path:
 def calibrate(task: Task, config: Any) -> Path:
     """Calibrate each of the task's thresholds on its pair scores; returns the first one."""
     files = task.calibration_files(config)
-    paths = [_path(config, file.name) for file in files]
-    names = ("projector.pt", "world_model.pt", "dataset", *task.extra_inputs)
-    inputs = [_path(config, name) for name in names]
-    settings = task.settings(config)["calibrate"]
+    record = stage_records(task, config)["calibrate"]
+    paths, inputs, settings = record.artefacts, record.inputs, record.settings
     remove_stale("calibrate", Path(config.run_dir), "calibration*.pt", paths)
     if all(reuse_artefact("calibrate", path, inputs, settings, redo=config.redo) for path in paths):
         return paths[0]
@@ -273,12 +309,10 @@ def train_filters(task: Task, config: Any) -> Path:
     on the calibration.
     """
     folder = _path(config, "filters")
-    names = ("world_model.pt", "projector.pt", "dataset", *task.extra_inputs)
-    inputs = [_path(config, name) for name in names]
+    record = stage_records(task, config)["filter"]
     variants = task.filter_variants(config)
     paths = {variant.name: filter_path(config, variant) for variant in variants}
-    settings = task.settings(config)["filter"]
-    with replacing("filter", list(paths.values()), inputs, settings, redo=config.redo):
+    with replacing("filter", record.artefacts, record.inputs, record.settings, redo=config.redo):
         todo = set(unfinished_filters(paths))
         todo = [variant for variant in variants if variant.name in todo]
         if todo:
@@ -311,13 +345,8 @@ def _train_variants(task: Task, config: Any, todo: list[FilterVariant], folder: 
 
 def evaluate(task: Task, config: Any) -> Path:
     """Evaluate the trained filters into ``run_dir/metrics.json`` (the task's protocol)."""
-    path = _path(config, "metrics.json")
-    inputs = [
-        _path(config, "projector.pt"),
-        *(_path(config, file.name) for file in task.calibration_files(config)),
-        *(filter_path(config, variant) for variant in task.filter_variants(config)),
-    ]
-    settings = task.settings(config)["evaluate"]
+    record = stage_records(task, config)["evaluate"]
+    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
     if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
         return path
     start = time.perf_counter()
@@ -383,6 +412,53 @@ class Recipe:
             **self.task.settings(config),
         }
 
+    def check_inputs(self, config: Any) -> None:
+        """Refuse a run whose stages would read an artefact that is stale for ``config``.
+
+        Walking the pipeline in order, an artefact is stale when its record differs from what
+        ``config`` makes it from, or when it reads an artefact that is stale or that a stage
+        of this run remakes. A stage of this run may remake a stale artefact of its own, but
+        not read one that another stage, left out of ``--stages``, would have to remake; the
+        report reads the metrics.
+
+        Raises:
+            ArtefactChanged: a stage would read a stale artefact; the message names it and
+                the stage that remakes it.
+        """
+        changing: set[Path] = set()  # remade by this run
+        stale: dict[Path, str] = {}  # stale, left out of this run: the first stage to remake
+        records = stage_records(self.task, config)
+        reads = {name: record.inputs for name, record in records.items()}
+        reads["report"] = records["evaluate"].artefacts
+        for name in self.stages:
+            if name in config.stages:
+                for path in reads.get(name, ()):
+                    if path in stale:
+                        raise ArtefactChanged(
+                            f"the {name} stage would read {path}, which is missing or stale for "
+                            f"these settings; add {stale[path]} and the stages after it to "
+                            "--stages (or leave --stages out)."
+                        )
+            record = records.get(name)
+            if record is None:
+                continue
+            upstream = [stale[path] for path in record.inputs if path in stale]
+            current = not (config.redo and name in config.stages) and all(
+                path.exists() and is_current(path, record.inputs, record.settings)
+                for path in record.artefacts
+            )
+            if current and not upstream and not changing.intersection(record.inputs):
+                continue
+            for path in record.artefacts:
+                if name in config.stages:
+                    changing.add(path)
+                else:
+                    stale[path] = upstream[0] if upstream else name
+
     def run(self, config: Any) -> dict[str, Path]:
-        """Run the stages in ``config.stages``, in pipeline order; returns their artefacts."""
-        return run_stages(self.stages, config)
+        """Run the stages in ``config.stages``, in pipeline order; returns their artefacts.
+
+        Before any stage, [`check_inputs`][recipes.common.stages.Recipe.check_inputs] refuses
+        a run that would read a stale artefact.
+        """
+        return run_stages(self.stages, config, check=self.check_inputs)
