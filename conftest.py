@@ -71,3 +71,16 @@ def check_smoke_metrics():
             )
 
     return check
+
+
+@pytest.fixture(scope="session")
+def finished_dubins_smoke(tmp_path_factory):
+    """One finished Dubins smoke run (two torch threads), shared by every test that reads it.
+
+    Tests that change a run work on a copy.
+    """
+    from recipes.dubins.__main__ import main
+
+    folder = tmp_path_factory.mktemp("dubins-smoke")
+    main(["smoke", "--no-progress", "--threads", "2", "--run-dir", str(folder)])
+    return folder

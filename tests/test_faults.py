@@ -6,6 +6,7 @@ every file of the run folder is still there, byte for byte.
 """
 
 import hashlib
+import json
 import shutil
 
 import pytest
@@ -16,11 +17,9 @@ from recipes.dubins.__main__ import main
 SMOKE = ["smoke", "--no-progress", "--threads", "2"]
 
 
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("finished")
-    main([*SMOKE, "--run-dir", str(folder)])
-    return folder
+@pytest.fixture
+def finished_run(finished_dubins_smoke):
+    return finished_dubins_smoke
 
 
 @pytest.fixture
@@ -239,3 +238,50 @@ def test_a_subset_of_stages_that_would_read_stale_artefacts_is_refused_first(
     message = one_line_error(argv, capsys)
     assert str(run_copy / stale) in message and f"add {first} and the stages after it" in message
     assert contents(run_copy) == before  # refused before any stage: config.json is not rewritten
+
+
+# Runs a recipe that SIGKILLs itself right after the Nth checkpoint of one file is written.
+KILLED_RUN = """
+import os, signal, sys
+from pathlib import Path
+import anysafe_trl.training as training
+target, after = sys.argv[1], int(sys.argv[2])
+written = []
+save = training.save_checkpoint
+def save_then_die(path, kind, payload):
+    save(path, kind, payload)
+    written.append(Path(path).name)
+    if written.count(target) == after:
+        os.kill(os.getpid(), signal.SIGKILL)
+training.save_checkpoint = save_then_die
+from recipes.dubins.__main__ import main
+main(sys.argv[3:])
+"""
+
+
+def measured(folder):
+    metrics = json.loads((folder / "metrics.json").read_text())
+    return {key: value for key, value in metrics.items() if key not in ("seconds", "run_dir")}
+
+
+@pytest.mark.parametrize("checkpoint", ["world_model.pt", "anysafe.pt"])
+def test_a_run_killed_mid_stage_resumes_to_the_same_metrics(finished_run, tmp_path, checkpoint):
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for kept in ("dataset", "ground_truth"):  # what comes before the world model
+        shutil.copytree(finished_run / kept, run_dir / kept)
+    argv = [*SMOKE, "--run-dir", str(run_dir)]
+    killed = subprocess.run([sys.executable, "-c", KILLED_RUN, checkpoint, "1", *argv])
+    assert killed.returncode == -9  # SIGKILL, after the stage's first checkpoint
+    assert not (run_dir / "metrics.json").exists()
+    main(argv)  # resumes from that checkpoint
+    assert measured(run_dir) == measured(finished_run)
+
+
+def test_a_stage_remade_alone_gives_the_bits_of_the_full_run(run_copy):
+    before = contents(run_copy)
+    main([*SMOKE, "--run-dir", str(run_copy), "--stages", "projector", "--redo"])
+    assert contents(run_copy) == before  # the projector, and so everything after it

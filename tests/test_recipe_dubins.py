@@ -67,7 +67,7 @@ def test_presets_scale_up():
     assert PRESETS["paper"][1].env.image_size == 128
 
 
-def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics, finished_smoke_run):
+def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics, finished_dubins_smoke):
     result = subprocess.run(
         [
             sys.executable,
@@ -159,7 +159,7 @@ def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics, finis
     rollout = TransformedEnv(env, tracker).rollout(4, shield)
     assert rollout["filtered"].dtype == torch.bool and rollout["action"].shape == (3, 4, 1)
     # the same seed gives the same numbers, in a fresh process and in this one (after others)
-    repeat = json.loads((finished_smoke_run / "metrics.json").read_text())
+    repeat = json.loads((finished_dubins_smoke / "metrics.json").read_text())
     for result_ in (metrics, repeat):
         result_.pop("seconds"), result_.pop("run_dir")
     assert repeat == metrics
@@ -218,8 +218,8 @@ def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):
         main(["smoke", "--run-dir", str(tmp_path), "--no-progress", "--env.image-size", "32"])
 
 
-def test_every_filter_variant_trains_and_is_reported(finished_smoke_run, tmp_path):
-    shutil.copytree(finished_smoke_run, tmp_path, dirs_exist_ok=True)  # the shared stages
+def test_every_filter_variant_trains_and_is_reported(finished_dubins_smoke, tmp_path):
+    shutil.copytree(finished_dubins_smoke, tmp_path, dirs_exist_ok=True)  # the shared stages
     config = smoke(tmp_path)
     config = dataclasses.replace(
         config, filter=dataclasses.replace(config.filter, variants=("all",))
@@ -262,20 +262,13 @@ def test_failure_set_recall_counts_the_similar_grid_pairs_inside_the_set():
     assert measured == {"set_recall": 1 / 3, "set_recall_pairs": 6}
 
 
-@pytest.fixture(scope="module")
-def finished_smoke_run(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("finished")
-    run(smoke(folder))
-    return folder
-
-
-def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run):
+def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_dubins_smoke):
     import re
     from pathlib import Path
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
     critic_check, refined_fallback, imagined_check = [
-        block.replace("runs/dubins-quick", str(finished_smoke_run))
+        block.replace("runs/dubins-quick", str(finished_dubins_smoke))
         for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
         if "latent_safety_filter(" in block
     ]
@@ -292,14 +285,14 @@ def test_the_filter_page_snippet_runs_as_shown_on_a_saved_run(finished_smoke_run
 
 
 def test_the_filter_page_export_snippet_runs_the_program_it_writes(
-    finished_smoke_run, tmp_path, monkeypatch
+    finished_dubins_smoke, tmp_path, monkeypatch
 ):
     import re
     from pathlib import Path
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "filters.md").read_text()
     blocks = [
-        block.replace("runs/dubins-quick", str(finished_smoke_run))
+        block.replace("runs/dubins-quick", str(finished_dubins_smoke))
         for block in re.findall(r"```python\n(.*?)```", page, re.DOTALL)
     ]
     critic_check = next(block for block in blocks if "latent_safety_filter(" in block)
@@ -314,13 +307,13 @@ def test_the_filter_page_export_snippet_runs_the_program_it_writes(
     assert torch.isfinite(out["latent"]).all()
 
 
-def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_smoke_run):
+def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_dubins_smoke):
     from recipes.dubins.evaluate import VARIANTS, evaluation_contexts, rollout_assignment
     from recipes.dubins.filters import filter_parts
 
-    config = smoke(finished_smoke_run)
-    model = load_world_model(finished_smoke_run / "world_model.pt")
-    dataset = OfflineDataset.load(finished_smoke_run / "dataset")
+    config = smoke(finished_dubins_smoke)
+    model = load_world_model(finished_dubins_smoke / "world_model.pt")
+    dataset = OfflineDataset.load(finished_dubins_smoke / "dataset")
     shared = filter_parts(config, model, dataset)
     contexts = evaluation_contexts(config, model, dataset, shared["fixed_latent"])
     assert [context.split for context in contexts.values()] == ["validation", "test"]
