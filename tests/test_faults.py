@@ -88,6 +88,7 @@ def test_a_run_dir_that_cannot_be_created_gives_one_line(tmp_path, capsys):
             marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present"),
         ),
         ["--device", "gpu7"],
+        ["--evaluation.constraints", "500"],  # more than the held-out splits hold
     ],
 )
 def test_a_bad_run_option_is_refused_by_the_parser_before_any_work(tmp_path, capsys, option):
@@ -285,3 +286,10 @@ def test_a_stage_remade_alone_gives_the_bits_of_the_full_run(run_copy):
     before = contents(run_copy)
     main([*SMOKE, "--run-dir", str(run_copy), "--stages", "projector", "--redo"])
     assert contents(run_copy) == before  # the projector, and so everything after it
+
+
+def test_a_lock_left_by_a_dead_process_is_taken_over(run_copy, capsys):
+    (run_copy / ".lock").write_text("999999999\n")  # the PID of no running process
+    main([*SMOKE, "--run-dir", str(run_copy), "--stages", "report"])
+    assert "in use" not in capsys.readouterr().out
+    assert (run_copy / ".lock").read_text().strip() != "999999999"

@@ -286,6 +286,14 @@ class DubinsRecipeConfig(RunOptions):
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
         if self.label_bandwidth is not None and not self.label_bandwidth > 0:
             raise ValueError(f"label_bandwidth must be None or > 0, got {self.label_bandwidth!r}.")
+        held_out = min(self.collect.val_episodes, self.collect.test_episodes)
+        rows = held_out * (self.env.max_steps + 1)
+        if self.evaluation.constraints > rows:
+            raise ValueError(
+                f"evaluation.constraints {self.evaluation.constraints} is more than the {rows} "
+                f"images the smaller held-out split can hold ({held_out} episodes of at most "
+                f"{self.env.max_steps + 1} images); ask for fewer or collect more episodes."
+            )
         if self.ground_truth.eps not in self.calibration.eps_values:
             raise ValueError(
                 f"calibration.eps_values {self.calibration.eps_values} must include the ground "

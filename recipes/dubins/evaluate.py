@@ -14,7 +14,7 @@ from torchrl.envs.transforms import Compose
 from tqdm.auto import tqdm
 
 from anysafe_trl.calibration import CalibrationResult
-from anysafe_trl.data import OfflineDataset
+from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.evaluation import (
     SafetyConfusion,
     rate_with_interval,
@@ -116,9 +116,9 @@ def pick_constraints(config: DubinsRecipeConfig, states: torch.Tensor, seed: int
     candidates = inside.nonzero().squeeze(-1)
     generator = torch.Generator().manual_seed(seed)
     if len(candidates) < settings.constraints:
-        raise ValueError(
+        raise DatasetError(
             f"Only {len(candidates)} held-out states lie in the constraint box; "
-            f"{settings.constraints} constraints were asked for."
+            f"{settings.constraints} constraints were asked for (--evaluation.constraints)."
         )
     order = torch.randperm(len(candidates), generator=generator)
     return candidates[order[: settings.constraints]].sort().values
