@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -50,13 +51,33 @@ def save_checkpoint(path: str | os.PathLike, kind: str, payload: dict[str, Any])
     """
     path = Path(path)
     serialised = io.BytesIO()
-    torch.save(payload, serialised)
+    torch.save(_canonical(payload), serialised)
     data = serialised.getvalue()
     sealed = {"format": _FORMAT, "kind": kind, "sha256": _digest(data), "payload": data}
     require_free_space(path, len(data), _SPARE_BYTES, f"the checkpoint {path}")
     with atomic_path(path) as staging, open(staging, "wb") as handle:
         torch.save(sealed, handle)  # through a Python file, a full disk is an ENOSPC OSError
     return path
+
+
+def _canonical(value: Any) -> Any:
+    """``value`` with fresh containers and interned strings, so that equal payloads pickle alike.
+
+    Pickle writes a second reference to the same object as a back-reference, so the bytes of a
+    payload depended on which of its strings and tuples happened to be one object: the
+    optimizer state of a resumed training (keys read back from a checkpoint) pickled
+    differently from the uninterrupted one's. Tensors are kept as they are.
+    """
+    if isinstance(value, str):
+        return sys.intern(value)
+    if isinstance(value, dict):
+        return type(value)((_canonical(key), _canonical(item)) for key, item in value.items())
+    if isinstance(value, list):
+        return [_canonical(item) for item in value]
+    if isinstance(value, tuple):
+        items = [_canonical(item) for item in value]
+        return type(value)(*items) if hasattr(value, "_fields") else type(value)(items)
+    return value
 
 
 # Kept free beside a checkpoint's bytes, for its container and for other writers.

@@ -558,6 +558,7 @@ class _CollectionState:
             buffer.extend(TensorDict(transitions["data"], batch_size=[transitions["rows"]]))
         buffer.writer.load_state_dict(self._loaded["writer"])  # where the next write goes
         collector._carrier.load_state_dict(self._loaded["carrier"], strict=False)
+        collector._traj_pool.load_state_dict(self._loaded["traj_pool"])  # the next trajectory id
         for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
             generator.set_state(state)
         set_random_state(self._loaded["random_state"])
@@ -576,6 +577,7 @@ class _CollectionState:
             },
             "writer": self.buffer.writer.state_dict(),
             "carrier": self.collector._carrier.state_dict(),
+            "traj_pool": self.collector._traj_pool.state_dict(),
             "generators": [generator.get_state() for generator in self._generators()],
             "random_state": random_state(),
         }
