@@ -138,18 +138,36 @@ def test_a_settings_change_removes_the_files_of_the_old_settings(run_copy, capsy
     assert len(list((run_copy / "ground_truth").glob("dubins_avoid_*.pt"))) == 1
 
 
-@pytest.fixture
-def small_disk(tmp_path):
-    """A 200 MB tmpfs, where this process may mount one (as root); skipped elsewhere."""
+def mounted_tmpfs(tmp_path, options):
+    """A tmpfs mounted with ``options``, where this process may mount one; skipped elsewhere."""
     import subprocess
 
     mount = tmp_path / "disk"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200m", "tmpfs", str(mount)])
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mount)])
     if done.returncode != 0:
         pytest.skip("cannot mount a tmpfs here (needs root and mount rights)")
     yield mount
     subprocess.run(["umount", "--lazy", str(mount)], check=True)  # a recording may be open
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 200 MB tmpfs."""
+    yield from mounted_tmpfs(tmp_path, "size=200m")
+
+
+@pytest.fixture
+def read_only_disk(tmp_path):
+    """A read-only tmpfs (where root, who writes through permissions, cannot write either)."""
+    yield from mounted_tmpfs(tmp_path, "ro,size=1m")
+
+
+@pytest.mark.parametrize("folder", ["", "new"])
+def test_a_read_only_run_dir_gives_one_line(read_only_disk, capsys, folder):
+    run_dir = read_only_disk / folder  # existing, or to be created
+    message = one_line_error([*SMOKE, "--run-dir", str(run_dir)], capsys)
+    assert "cannot write to the run folder" in message and "Read-only" in message
 
 
 def fill_disk(folder, leave: int):
