@@ -99,3 +99,12 @@ def test_a_finished_change_removes_what_it_replaced(tmp_path):
         path.write_text("trained with 5 steps")
     assert is_current(path, [source], {"steps": 5}) and path.read_text() == "trained with 5 steps"
     assert not any(p.name.startswith(".anysafe-previous.") for p in tmp_path.iterdir())
+
+
+def test_an_artefact_whose_input_is_gone_is_not_current(tmp_path):
+    artefact, source = tmp_path / "metrics.json", tmp_path / "filter.pt"
+    artefact.write_text("{}")
+    source.write_text("weights")
+    record_inputs(artefact, [source], {})
+    source.unlink()
+    assert not is_current(artefact, [source], {})  # not FileNotFoundError: remade once it is back

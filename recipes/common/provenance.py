@@ -122,9 +122,12 @@ def check_unchanged(artefact: Path) -> None:
 
 
 def is_current(artefact: Path, inputs: Sequence[Path], settings: Any) -> bool:
-    """``True`` when ``artefact`` exists, unchanged, and was made from these inputs and settings."""
+    """``True`` when ``artefact`` exists, unchanged, and was made from these inputs and settings.
+
+    An artefact whose inputs are not all there is not current: it is remade once they are.
+    """
     recorded = _recorded(artefact)
-    if not artefact.exists() or recorded is None:
+    if not artefact.exists() or recorded is None or not all(path.exists() for path in inputs):
         return False
     own = recorded.pop("artefact", None)
     if own is not None and digest(artefact) != own:
