@@ -47,13 +47,26 @@ def choose(figures: dict[float, dict], sweeps: int) -> float:
         ...         0.2: {"success_rate": 0.9, "negative_steps_filtered": 0.5}}, sweeps=10)
         0.1
     """
-    best = max(figure["success_rate"] for figure in figures.values())
     eligible = [
-        (round(figure["negative_steps_filtered"], 3), setting)
+        (round(figures[setting]["negative_steps_filtered"], 3), setting)
+        for setting in within_one_sweep(figures, sweeps)
+    ]
+    return min(eligible)[1]
+
+
+def within_one_sweep(figures: dict, sweeps: int) -> list:
+    """The settings whose ``"success_rate"`` is within one sweep of the best setting's.
+
+    Examples:
+        >>> within_one_sweep({0.0: {"success_rate": 0.5}, 0.1: {"success_rate": 0.9}}, 10)
+        [0.1]
+    """
+    best = max(figure["success_rate"] for figure in figures.values())
+    return [
+        setting
         for setting, figure in figures.items()
         if figure["success_rate"] >= best - 1 / sweeps - 1e-9
     ]
-    return min(eligible)[1]
 
 
 def validation_table(config, parts, settings: dict, headline: str) -> tuple[dict, int]:

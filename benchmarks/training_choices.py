@@ -40,6 +40,7 @@ from pathlib import Path
 from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.threads import use_threads
+from benchmarks.franka_choices import within_one_sweep
 from recipes.common.cli import recipe_config
 from recipes.common.stages import filter_path
 from recipes.dubins.config import PRESETS as DUBINS_PRESETS
@@ -126,14 +127,9 @@ def meets_target(target: float) -> Callable[[dict[str, dict]], list[str]]:
     return qualify
 
 
-def within_one_sweep(figures: dict[str, dict]) -> list[str]:
+def franka_qualify(figures: dict[str, dict]) -> list[str]:
     """Franka: the values whose success is within one sweep of the best value's."""
-    best = max(figure["success_rate"] for figure in figures.values())
-    return [
-        value
-        for value, figure in figures.items()
-        if figure["success_rate"] >= best - 1 / figure["sweeps"] - 1e-9
-    ]
+    return within_one_sweep(figures, next(iter(figures.values()))["sweeps"])
 
 
 def choose(figures: dict[str, dict], qualified: list[str], restriction: str) -> str | None:
@@ -221,7 +217,7 @@ def recipes(target: float) -> dict[str, RecipeChoices]:
             stages=("collect", "constraints", "world_model", "projector", "calibrate", "filter"),
             finished="filters/anysafe.pt",
             measure=franka_figures,
-            qualify=within_one_sweep,
+            qualify=franka_qualify,
             restriction="negative_steps_filtered",
             columns={
                 "success_rate": "Success",

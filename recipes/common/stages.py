@@ -444,8 +444,7 @@ class Recipe:
                 continue
             upstream = [stale[path] for path in record.inputs if path in stale]
             current = not (config.redo and name in config.stages) and all(
-                path.exists() and is_current(path, record.inputs, record.settings)
-                for path in record.artefacts
+                is_current(path, record.inputs, record.settings) for path in record.artefacts
             )
             if current and not upstream and not changing.intersection(record.inputs):
                 continue
