@@ -8,8 +8,15 @@ of its values is its own run: ``ROOT/default`` is the recipe's ``quick`` run (``
 has finished, so that the recipe retrains only the stages the value makes stale. Every run stops
 after the filter stage; the benchmark then measures AnySafe on the validation episodes with the
 recipe's own evaluation, on the recipe calls' ``--threads``. The test set is never read. An
-interrupted call resumes: each recipe resumes its own folder. Arguments after ``--`` go to every
-recipe call.
+interrupted call resumes: each recipe resumes its own folder, and a run's figures are kept
+beside it (``validation-figures.json``) until its filter changes. Arguments after ``--`` go to
+every recipe call.
+
+``--seeds 0 1 2`` repeats every value for each seed (the seed drives every stage, as in
+``benchmarks.seeds``; seed ``S > 0`` runs under ``ROOT/seed-S``), and the rule then reads each
+figure's mean over the seeds. Seeds can be trained by separate calls side by side (``--seeds 1``
+and ``--seeds 2``); a last call with all of them only reads them. The Dubins setting
+``combined`` puts the values chosen one setting at a time (``picked``) beside the defaults.
 
 The rules, fixed before any value ran; of the values that qualify, the one that filters the
 fewest steps (to three decimals), and of values that tie, the cheaper one (listed first):
@@ -37,11 +44,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from anysafe_trl._io import atomic_path
 from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.threads import use_threads
 from benchmarks.franka_choices import within_one_sweep
+from benchmarks.seeds import SEED_OPTIONS, spread
 from recipes.common.cli import recipe_config
+from recipes.common.provenance import is_current, record_inputs
 from recipes.common.stages import filter_path
 from recipes.dubins.config import PRESETS as DUBINS_PRESETS
 from recipes.dubins.evaluate import closed_loop, grid_confusion, hard_config, load_run_context
@@ -182,6 +192,17 @@ def recipes(target: float) -> dict[str, RecipeChoices]:
                 "filter-updates": option_values(
                     "--filter.training.updates", "6000", "12000", "18000"
                 ),
+                "combined": {
+                    "defaults": (),
+                    "picked": (
+                        "--world-model.training.steps",
+                        "5100",
+                        "--filter.horizon",
+                        "2",
+                        "--filter.training.updates",
+                        "6000",
+                    ),
+                },
             },
             stages=("collect", "ground_truth", "world_model", "projector", "calibrate", "filter"),
             finished="filters/anysafe.pt",
@@ -235,17 +256,50 @@ def run_folder(root: Path, setting: str, value: str, config, default) -> Path:
     return root / "default" if same else root / f"{setting}-{value}"
 
 
-def table(recipe: RecipeChoices, setting: str, figures: dict, seconds: dict) -> list[str]:
-    """The markdown table of every value's validation figures and this call's time for it."""
+def seed_options(recipe: str, seed: int) -> list[str]:
+    """The command-line options that seed every stage of ``recipe`` with ``seed``.
+
+    Examples:
+        >>> seed_options("dubins", 2)[:2]
+        ['--collect.seed', '2']
+    """
+    options = SEED_OPTIONS[recipe]["all"].items()
+    return [text for option, offset in options for text in (option, str(seed + offset))]
+
+
+def measured(recipe: RecipeChoices, config) -> dict:
+    """A trained run's validation figures, kept beside it until its filter changes."""
+    kept = Path(config.run_dir) / "validation-figures.json"
+    inputs, settings = [Path(config.run_dir) / recipe.finished], dataclasses.asdict(config)
+    if is_current(kept, inputs, settings):
+        return json.loads(kept.read_text())
+    figures = recipe.measure(config)
+    with atomic_path(kept) as staging:
+        staging.write_text(json.dumps(figures, indent=1))
+    record_inputs(kept, inputs, settings)
+    return figures
+
+
+def table(recipe: RecipeChoices, setting: str, spreads: dict, seconds: dict) -> list[str]:
+    """The markdown table of every value's validation figures and this call's time for it.
+
+    Each cell is the mean over the seeds, with the range where there are several.
+    """
     headers = " | ".join(recipe.columns.values())
     lines = [
         f"| {setting} | {headers} | This call's time (s) |",
         "|---|" + "---|" * (len(recipe.columns) + 1),
     ]
-    for value, figure in figures.items():
-        cells = " | ".join(
-            "n/a" if figure[key] is None else f"{figure[key]:.3f}" for key in recipe.columns
-        )
+
+    def cell(figure: dict) -> str:
+        if figure["mean"] is None:
+            return "n/a"
+        if len(figure["per_seed"]) == 1:
+            return f"{figure['mean']:.3f}"
+        return f"{figure['mean']:.3f} ({figure['min']:.3f}-{figure['max']:.3f})"
+
+    for value, figure in spreads.items():
+        cells = " | ".join(cell(figure[key]) for key in recipe.columns)
         lines.append(f"| {value} | {cells} | {seconds[value]:.0f} |")
     return lines
 
@@ -256,6 +310,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--recipe", choices=("dubins", "franka_sweep"), default="dubins")
     parser.add_argument("--setting", required=True)
     parser.add_argument("--values", nargs="+", help="a subset of the setting's values to try")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds to average")
     parser.add_argument("--root", type=Path, default=None)
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("extra", nargs="*", help="options for every recipe call, after --")
@@ -263,6 +318,8 @@ def main(argv: list[str] | None = None) -> None:
     recipe = recipes(args.target)[args.recipe]
     if args.setting not in recipe.settings:
         parser.error(f"--setting must be one of {sorted(recipe.settings)} for {args.recipe}.")
+    if min(args.seeds) < 0 or len(set(args.seeds)) < len(args.seeds):
+        parser.error(f"--seeds must be distinct and at least 0, got {args.seeds}.")
     root = args.root or Path("runs") / f"choices-{args.recipe}"
     values = recipe.settings[args.setting]
     unknown = set(args.values or ()) - set(values)
@@ -273,23 +330,32 @@ def main(argv: list[str] | None = None) -> None:
     def config_of(folder, *overrides):
         return recipe_config(recipe.presets, ["quick", "--run-dir", str(folder), *overrides])
 
-    default = config_of(root / "default", *args.extra)
-    use_threads(default.threads)  # the measurements run on the recipe calls' threads
-    figures, seconds = {}, {}
-    for value, options in values.items():
-        overrides = [*options, *args.extra]
-        folder = run_folder(root, args.setting, value, config_of("-", *overrides), default)
-        if not folder.exists() and (root / "default" / recipe.finished).exists():
-            shutil.copytree(root / "default", folder)  # retrain only the stale stages
-        command = [sys.executable, "-m", f"recipes.{args.recipe}", "quick", "--run-dir"]
-        command += [str(folder), "--stages", *recipe.stages, "--no-progress", *overrides]
-        print(f"[choices] {args.setting} {value}: {' '.join(command)}", flush=True)
-        start = time.monotonic()
-        subprocess.run(command, check=True)
-        seconds[value] = time.monotonic() - start
-        config = dataclasses.replace(config_of(folder, *overrides), progress=False)
-        figures[value] = recipe.measure(config)
-        print(f"[choices] {args.setting} {value}: {figures[value]}", flush=True)
+    per_seed = {value: [] for value in values}
+    seconds = dict.fromkeys(values, 0.0)
+    for seed in args.seeds:
+        seed_root = root if seed == 0 else root / f"seed-{seed}"
+        extra = [*seed_options(args.recipe, seed), *args.extra]
+        default = config_of(seed_root / "default", *extra)
+        use_threads(default.threads)  # the measurements run on the recipe calls' threads
+        for value, options in values.items():
+            overrides = [*options, *extra]
+            folder = run_folder(seed_root, args.setting, value, config_of("-", *overrides), default)
+            if not folder.exists() and (seed_root / "default" / recipe.finished).exists():
+                shutil.copytree(seed_root / "default", folder)  # retrain only the stale stages
+            command = [sys.executable, "-m", f"recipes.{args.recipe}", "quick", "--run-dir"]
+            command += [str(folder), "--stages", *recipe.stages, "--no-progress", *overrides]
+            print(f"[choices] seed {seed}, {args.setting} {value}: {' '.join(command)}", flush=True)
+            start = time.monotonic()
+            subprocess.run(command, check=True)
+            seconds[value] += time.monotonic() - start
+            config = dataclasses.replace(config_of(folder, *overrides), progress=False)
+            per_seed[value].append(measured(recipe, config))
+            print(f"[choices] seed {seed}, {args.setting} {value}: {per_seed[value][-1]}")
+    spreads = {
+        value: {key: spread([f[key] for f in runs]) for key in runs[0]}
+        for value, runs in per_seed.items()
+    }
+    figures = {value: {key: s["mean"] for key, s in f.items()} for value, f in spreads.items()}
     chosen = choose(figures, recipe.qualify(figures), recipe.restriction)
     verdict = (
         "no value qualifies under the rule"
@@ -297,17 +363,22 @@ def main(argv: list[str] | None = None) -> None:
         else f"chosen on validation: {args.setting} {chosen} ({recipe.columns[recipe.restriction]}"
         f" {figures[chosen][recipe.restriction]:.3f}, the fewest among the qualifying values)"
     )
+    seeds = " ".join(map(str, args.seeds))
     lines = [
         f"`python -m benchmarks.training_choices --recipe {args.recipe} --setting "
-        f"{args.setting}`, validation set, runs under {root}:",
+        f"{args.setting} --seeds {seeds}`, validation set, runs under {root}; each figure is the "
+        f"mean over {len(args.seeds)} seed(s), with its range where there are several:",
         "",
-        *table(recipe, args.setting, figures, seconds),
+        *table(recipe, args.setting, spreads, seconds),
         "",
         verdict,
     ]
     (root / f"{args.setting}.md").write_text("\n".join(lines) + "\n")
     (root / f"{args.setting}.json").write_text(
-        json.dumps({"chosen": chosen, "figures": figures, "seconds": seconds}, indent=1)
+        json.dumps(
+            {"chosen": chosen, "seeds": args.seeds, "figures": spreads, "seconds": seconds},
+            indent=1,
+        )
     )
     print("\n".join(lines))
 
