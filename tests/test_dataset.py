@@ -255,6 +255,25 @@ def test_a_disk_that_fills_up_midway_gives_an_error_and_leaves_nothing(tmp_path,
     assert reserved and list(tmp_path.iterdir()) == []
 
 
+def test_no_data_byte_is_on_disk_before_its_space_is_reserved(tmp_path, monkeypatch):
+    import os
+
+    rows = TensorDict(
+        episode=torch.zeros(2**16, dtype=torch.int64), obs=torch.ones(2**16, 32), batch_size=[2**16]
+    )
+    allocate, on_disk = os.posix_fallocate, {}
+
+    def record_then_allocate(descriptor, offset, length):
+        on_disk[length] = os.fstat(descriptor).st_blocks * 512  # bytes the file holds so far
+        allocate(descriptor, offset, length)
+
+    monkeypatch.setattr(os, "posix_fallocate", record_then_allocate)
+    stored = write_offline_dataset(tmp_path / "d", {"train": rows}, {})
+    assert {2**19, 2**23} <= set(on_disk)  # the episode and obs files, by size
+    assert all(held < 2**16 for held in on_disk.values()), on_disk
+    assert stored["train"]["obs"].sum().item() == 2**21
+
+
 def test_broadcast_entries_are_stored_and_placeholders_need_a_fill(tmp_path):
     rows = TensorDict(
         episode=torch.zeros(4, dtype=torch.int64),

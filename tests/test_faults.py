@@ -298,8 +298,8 @@ def test_a_run_killed_mid_stage_resumes_to_the_same_metrics(finished_run, tmp_pa
     assert not (run_dir / "metrics.json").exists()
     main(argv)  # resumes from that checkpoint
     assert measured(run_dir) == measured(finished_run)
-    if checkpoint == "world_model.pt":  # and the same bytes (the filter's trajectory ids differ)
-        assert contents(run_dir)[checkpoint] == contents(finished_run)[checkpoint]
+    written = checkpoint if checkpoint == "world_model.pt" else f"filters/{checkpoint}"
+    assert contents(run_dir)[written] == contents(finished_run)[written]  # and the same bytes
 
 
 def test_a_stage_remade_alone_gives_the_bits_of_the_full_run(run_copy):

@@ -116,6 +116,8 @@ def test_an_exact_resume_matches_the_uninterrupted_run_bit_for_bit(
     ]
     # Without the buffer and the collector's state a resumed run drifts: the test can fail.
     assert all(torch.equal(a, b) for a, b in states) == exact
+    if exact:  # the whole checkpoint too: buffer, trajectory ids, generators
+        assert (tmp_path / "full.pt").read_bytes() == (tmp_path / "cut.pt").read_bytes()
 
 
 def test_an_exact_resume_needs_checkpoints_between_batches():

@@ -302,6 +302,8 @@ def write_offline_dataset(
                     f"write_offline_dataset: split {name!r} must have one batch dimension, "
                     f"got batch size {tuple(data.batch_size)}."
                 )
+            # memmap_like only sizes its files (sparse) and writes their small JSON metadata:
+            # no data byte lands on disk before its blocks are reserved
             stored = data.memmap_like(staging / name)
             _reserve_space(staging / name, path)
             stored.update_(data.exclude(*placeholders))

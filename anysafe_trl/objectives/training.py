@@ -557,7 +557,10 @@ class _CollectionState:
         if transitions["rows"]:
             buffer.extend(TensorDict(transitions["data"], batch_size=[transitions["rows"]]))
         buffer.writer.load_state_dict(self._loaded["writer"])  # where the next write goes
-        collector._carrier.load_state_dict(self._loaded["carrier"], strict=False)
+        # A tensordict's state dict flattens nested keys ("collector.traj_ids") and its
+        # load_state_dict(strict=False) does not put them back: the trajectory ids are set here.
+        carrier = TensorDict(self._loaded["carrier"], batch_size=collector._carrier.batch_size)
+        collector._carrier.update(carrier.unflatten_keys("."))
         collector._traj_pool.load_state_dict(self._loaded["traj_pool"])  # the next trajectory id
         for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
             generator.set_state(state)
