@@ -1,6 +1,8 @@
 import multiprocessing
 import os
 import signal
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -156,6 +158,52 @@ def _process_and_threads(job):
     if together is not None:
         together.wait(timeout=60)  # both jobs at once, or the barrier breaks
     return os.getpid(), torch.get_num_threads()
+
+
+_KILLED_CALLER = """
+import os, sys, time
+from recipes.common.runs import run_in_processes
+
+def job(path):
+    path.write_text(str(os.getpid()))
+    time.sleep(300)
+
+if __name__ == "__main__":
+    from pathlib import Path
+    folder = Path(sys.argv[1])
+    run_in_processes(job, [folder / "a", folder / "b"], workers=2)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie that nobody reaps has ended)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the workers' parent-death signal is Linux's")
+def test_workers_die_with_a_caller_killed_by_sigkill(tmp_path):
+    import subprocess
+
+    script = tmp_path / "caller.py"
+    script.write_text(_KILLED_CALLER)
+    environment = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    caller = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=environment)
+    started = [tmp_path / "a", tmp_path / "b"]
+    deadline = time.monotonic() + 120
+    while not all(path.exists() and path.read_text() for path in started):
+        assert time.monotonic() < deadline and caller.poll() is None, "the workers never started"
+        time.sleep(0.2)
+    workers = [int(path.read_text()) for path in started]
+    caller.send_signal(signal.SIGKILL)
+    caller.wait()
+    deadline = time.monotonic() + 30
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in workers)
 
 
 def test_jobs_run_in_separate_single_threaded_processes_and_errors_come_back():

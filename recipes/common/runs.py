@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import json
 import multiprocessing
 import os
 import shutil
+import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -396,7 +399,26 @@ def unfinished_filters(paths: Mapping[str, Path]) -> list[str]:
     return todo
 
 
-def _one_torch_thread() -> None:
+def _die_with_parent() -> None:
+    """On Linux, have this process killed when the one that started it dies.
+
+    A recipe killed with SIGKILL cannot stop its workers: without this they would train on for
+    minutes and write their filters into a folder that the next run already works in.
+    """
+    if sys.platform != "linux":
+        return
+    parent = multiprocessing.parent_process()
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if parent is not None and os.getppid() != parent.pid:
+        os._exit(1)  # the parent died before the request was made
+
+
+# prctl's option that sends the process a signal when its parent dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _start_worker() -> None:
+    _die_with_parent()
     torch.set_num_threads(1)
     reuse_freed_memory()
 
@@ -406,7 +428,8 @@ def run_in_processes(function: Callable[[Any], Any], jobs: Sequence[Any], worker
 
     Independent trainings (a recipe's filters) then use every core without the
     slowdown of torch threads that wait on each other. ``function`` and the jobs must pickle
-    (a module-level function, frozen dataclasses); processes are spawned, not forked. With
+    (a module-level function, frozen dataclasses); processes are spawned, not forked. On
+    Linux the workers die with the calling process, even when it is killed with SIGKILL. With
     one worker or one job, the jobs run here, in order.
 
     Args:
@@ -424,7 +447,7 @@ def run_in_processes(function: Callable[[Any], Any], jobs: Sequence[Any], worker
         return [function(job) for job in jobs]
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        min(workers, len(jobs)), mp_context=context, initializer=_one_torch_thread
+        min(workers, len(jobs)), mp_context=context, initializer=_start_worker
     ) as pool:
         futures = [pool.submit(function, job) for job in jobs]
         return [future.result() for future in futures]
