@@ -16,7 +16,9 @@ every recipe call.
 ``benchmarks.seeds``; seed ``S > 0`` runs under ``ROOT/seed-S``), and the rule then reads each
 figure's mean over the seeds. Seeds can be trained by separate calls side by side (``--seeds 1``
 and ``--seeds 2``); a last call with all of them only reads them. The Dubins setting
-``combined`` puts the values chosen one setting at a time (``picked``) beside the defaults.
+``combined`` puts today's defaults (5,100 world-model steps, horizon 2, 6,000 updates: the
+values chosen one setting at a time, then together by this rule over three seeds) beside the
+earlier defaults (``earlier``: 3,400, 4 and 12,000), which win a tie.
 
 The rules, fixed before any value ran; of the values that qualify, the one that filters the
 fewest steps (to three decimals), and of values that tie, the cheaper one (listed first):
@@ -193,15 +195,15 @@ def recipes(target: float) -> dict[str, RecipeChoices]:
                     "--filter.training.updates", "6000", "12000", "18000"
                 ),
                 "combined": {
-                    "defaults": (),
-                    "picked": (
+                    "earlier": (
                         "--world-model.training.steps",
-                        "5100",
+                        "3400",
                         "--filter.horizon",
-                        "2",
+                        "4",
                         "--filter.training.updates",
-                        "6000",
+                        "12000",
                     ),
+                    "defaults": (),
                 },
             },
             stages=("collect", "ground_truth", "world_model", "projector", "calibrate", "filter"),

@@ -65,9 +65,9 @@ def test_the_franka_training_rule_is_the_one_sweep_rule_of_the_runtime_choices()
 
 def test_only_the_presets_own_value_reuses_the_default_run(tmp_path):
     default = recipe_config(PRESETS, ["quick", "--run-dir", str(tmp_path / "default")])
-    same = recipe_config(PRESETS, ["quick", "--run-dir", "x", "--filter.horizon", "4"])
+    same = recipe_config(PRESETS, ["quick", "--run-dir", "x", "--filter.horizon", "2"])
     other = recipe_config(PRESETS, ["quick", "--run-dir", "x", "--filter.horizon", "8"])
-    assert run_folder(tmp_path, "filter-horizon", "4", same, default) == tmp_path / "default"
+    assert run_folder(tmp_path, "filter-horizon", "2", same, default) == tmp_path / "default"
     assert run_folder(tmp_path, "filter-horizon", "8", other, default) == (
         tmp_path / "filter-horizon-8"
     )
@@ -82,3 +82,35 @@ def test_every_setting_value_parses_and_the_defaults_are_among_them():
                 for options in values.values()
             ]
             assert default in configs, f"{name} {setting}: the preset's value is not tried"
+
+
+def test_a_runs_figures_are_kept_until_its_filter_or_its_settings_change(tmp_path):
+    import dataclasses
+
+    from benchmarks.training_choices import RecipeChoices, measured
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        run_dir: str
+        threads: int = 1
+
+    calls = []
+    recipe = RecipeChoices(
+        presets={},
+        settings={},
+        stages=(),
+        finished="filters/anysafe.pt",
+        measure=lambda config: calls.append(config) or {"intervention_rate": 0.07},
+        qualify=lambda figures: list(figures),
+        restriction="intervention_rate",
+        columns={},
+    )
+    (tmp_path / "filters").mkdir()
+    (tmp_path / "filters" / "anysafe.pt").write_bytes(b"trained")
+    config = Config(str(tmp_path))
+    assert measured(recipe, config) == measured(recipe, config) == {"intervention_rate": 0.07}
+    assert len(calls) == 1  # the second call read the kept figures
+    (tmp_path / "filters" / "anysafe.pt").write_bytes(b"trained again")
+    measured(recipe, config)
+    measured(recipe, Config(str(tmp_path), threads=2))
+    assert len(calls) == 3

@@ -94,7 +94,7 @@ class WorldModelStageConfig:
         reconstruction_size=32,
     )
     training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=3400, foreground_weight=20.0
+        steps=5100, foreground_weight=20.0
     )
 
 
@@ -208,7 +208,9 @@ class FilterStageConfig:
             margin a little below the real one, and the targets chain the steps; with
             ``quick``'s world model trained 1,700 steps, horizon 4 kept 0.964 of the head-on
             starts safe against 0.896 at 16
-            (``benchmarks.dubins_recall`` measures the drift).
+            (``benchmarks.dubins_recall`` measures the drift). ``quick``'s 2, with its
+            5,100 world-model steps and 6,000 updates, was chosen on the validation episodes
+            over three seeds (``benchmarks.training_choices --setting combined``).
         sample: sample the stochastic states in imagination; ``False`` (the default) follows
             the prior means: the min over time of sampled margins is biased low, and on
             ``quick`` following the means gave a safe rate of 0.992 against 0.948.
@@ -223,11 +225,11 @@ class FilterStageConfig:
     """
 
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(
-        updates=12_000, saturation_penalty=SATURATION_PENALTY
+        updates=6_000, saturation_penalty=SATURATION_PENALTY
     )
     variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
     imagined_envs: int = 256
-    horizon: int = 4
+    horizon: int = 2
     sample: bool = False
     constraint_half_width: float = 0.5
     constraint_bank: int = 4096
@@ -354,6 +356,13 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             ),
             collect=CollectConfig(
                 train_episodes=4000, val_episodes=200, calibration_episodes=3000, test_episodes=200
+            ),
+            # nothing was chosen at this scale: the filter keeps the settings quick had before
+            filter=FilterStageConfig(
+                training=ReachAvoidTrainingConfig(
+                    updates=12_000, saturation_penalty=SATURATION_PENALTY
+                ),
+                horizon=4,
             ),
         ),
     ),
