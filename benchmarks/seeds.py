@@ -104,12 +104,21 @@ HEADLINES = {
 }
 
 
+def seed_options(recipe: str, seed: int, vary: str = "all") -> list[str]:
+    """The command-line options that seed ``recipe``'s stages (``vary``: all, or the filter).
+
+    Examples:
+        >>> seed_options("dubins", 2, "filter")
+        ['--filter.training.seed', '2']
+    """
+    options = SEED_OPTIONS[recipe][vary].items()
+    return [text for option, offset in options for text in (option, str(seed + offset))]
+
+
 def recipe_command(recipe: str, preset: str, folder: Path, seed: int, vary: str, extra) -> list:
     """The ``python -m recipes.RECIPE`` call of one seed."""
     command = [sys.executable, "-m", f"recipes.{recipe}", preset, "--run-dir", str(folder)]
-    for option, offset in SEED_OPTIONS[recipe][vary].items():
-        command += [option, str(seed + offset)]
-    return [*command, "--no-progress", *extra]
+    return [*command, *seed_options(recipe, seed, vary), "--no-progress", *extra]
 
 
 def read_figure(metrics: dict, path: tuple[str, ...]) -> float | None:

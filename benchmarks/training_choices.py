@@ -51,7 +51,7 @@ from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.threads import use_threads
 from benchmarks.franka_choices import within_one_sweep
-from benchmarks.seeds import SEED_OPTIONS, spread
+from benchmarks.seeds import seed_options, spread
 from recipes.common.cli import recipe_config
 from recipes.common.provenance import is_current, record_inputs
 from recipes.common.stages import filter_path
@@ -256,17 +256,6 @@ def run_folder(root: Path, setting: str, value: str, config, default) -> Path:
     """``ROOT/default`` for the value the preset already has, else ``ROOT/SETTING-VALUE``."""
     same = dataclasses.replace(config, run_dir=default.run_dir) == default
     return root / "default" if same else root / f"{setting}-{value}"
-
-
-def seed_options(recipe: str, seed: int) -> list[str]:
-    """The command-line options that seed every stage of ``recipe`` with ``seed``.
-
-    Examples:
-        >>> seed_options("dubins", 2)[:2]
-        ['--collect.seed', '2']
-    """
-    options = SEED_OPTIONS[recipe]["all"].items()
-    return [text for option, offset in options for text in (option, str(seed + offset))]
 
 
 def measured(recipe: RecipeChoices, config) -> dict:
