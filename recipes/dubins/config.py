@@ -263,8 +263,8 @@ class DubinsRecipeConfig(RunOptions):
         label_bandwidth: a width: the projector's label is the Gaussian kernel of the two
             cars' distance ``d`` with that width (`position_kernel_similarity`); ``None``: the
             paper's ``1 - d / sqrt(2)``. The kernel's slope is steepest at ``d`` equal to
-            the width (0.35 m), and at the 0.5 m failure radius still 0.85 of that, so the
-            calibrated set fits the disk more tightly.
+            the width, 0.5 m here: the failure radius, so the calibrated set's edge falls
+            where the label changes fastest.
         calibration: the calibration stage (its ``eps`` is the ground truth's).
         filter: the safety filters' training.
         evaluation: the evaluation protocol.
@@ -277,7 +277,7 @@ class DubinsRecipeConfig(RunOptions):
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     world_model: WorldModelStageConfig = WorldModelStageConfig()
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=6000)
-    label_bandwidth: float | None = 0.35
+    label_bandwidth: float | None = 0.5
     calibration: CalibrationConfig = CalibrationConfig()
     filter: FilterStageConfig = FilterStageConfig()
     evaluation: EvaluationConfig = EvaluationConfig()
@@ -357,7 +357,8 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             collect=CollectConfig(
                 train_episodes=4000, val_episodes=200, calibration_episodes=3000, test_episodes=200
             ),
-            # nothing was chosen at this scale: the filter keeps the settings quick had before
+            # nothing was chosen at this scale: it keeps the settings quick had before
+            label_bandwidth=0.35,
             filter=FilterStageConfig(
                 training=ReachAvoidTrainingConfig(
                     updates=12_000, saturation_penalty=SATURATION_PENALTY
