@@ -289,7 +289,7 @@ def failure_pair_scores(
     margin: nn.Module,
     *,
     in_failure: Callable[[TensorDictBase, TensorDictBase], torch.Tensor],
-    image_key: str | None = None,
+    group_key: str | None = None,
     seed: int = 0,
 ) -> torch.Tensor:
     """Nonconformity scores ``l(z; z_c)`` of states inside the failure set each constraint shows.
@@ -299,10 +299,10 @@ def failure_pair_scores(
     image of objects packed into a random region), one state is drawn uniformly among the held-out
     rows that ``in_failure`` puts inside that constraint's failure set, and its score is the
     margin to the constraint's latent. Constraints with no such row are skipped. Rows sharing
-    an ``image_key`` value (the posterior and the single-image latent of one image) are used at
-    most once, so no image enters two pairs. Split conformal prediction on these scores bounds
-    the probability that a new failure state, drawn the same way for a new constraint, is
-    missed: ``P(l(z; z_c) > delta | z in the failure of c) <= alpha``.
+    a ``group_key`` value are used at most once: group by episode, so that no episode (and no
+    image of it) enters two pairs, since the frames of one episode are not independent draws.
+    Split conformal prediction on these scores bounds the probability that a new failure
+    state, drawn the same way for a new constraint, is missed: ``P(l(z; z_c) > delta | z in the failure of c) <= alpha``.
 
     Args:
         rows: held-out states: ``"latent"`` and whatever ``in_failure`` reads.
@@ -310,7 +310,7 @@ def failure_pair_scores(
         margin: maps ``(latent, constraint_latent)`` to margins ``[..., 1]``.
         in_failure: ``in_failure(rows, constraint) -> bool [len(rows)]``, with ``constraint``
             one row of ``constraints``.
-        image_key: optional key of ``rows`` whose equal values mark the same image.
+        group_key: optional key of ``rows`` whose equal values mark rows of one episode.
         seed: seed of the draws.
 
     Returns:
@@ -334,10 +334,10 @@ def failure_pair_scores(
     for name, data in (("rows", rows), ("constraints", constraints)):
         if "latent" not in data.keys():
             raise KeyError(f"failure_pair_scores: {name} have no 'latent' entry.")
-    if image_key is not None and image_key not in rows.keys():
-        raise KeyError(f"failure_pair_scores: rows have no {image_key!r} entry.")
+    if group_key is not None and group_key not in rows.keys():
+        raise KeyError(f"failure_pair_scores: rows have no {group_key!r} entry.")
     generator = torch.Generator().manual_seed(seed)
-    images = rows[image_key] if image_key is not None else torch.arange(rows.shape[0])
+    groups = rows[group_key] if group_key is not None else torch.arange(rows.shape[0])
     used = torch.zeros(rows.shape[0], dtype=torch.bool)
     chosen, kept = [], []
     for index in range(constraints.shape[0]):
@@ -345,7 +345,7 @@ def failure_pair_scores(
         if candidates.numel() == 0:
             continue
         pick = candidates[torch.randint(candidates.numel(), (1,), generator=generator)]
-        used |= images == images[pick]
+        used |= groups == groups[pick]
         chosen.append(pick)
         kept.append(index)
     if not kept:

@@ -78,12 +78,7 @@ def main() -> None:
         parser.error("--repeats must be at least 1")
     config = PRESETS[args.preset][1]
     collect = config.collect
-    episodes = (
-        collect.train_episodes
-        + collect.val_episodes
-        + collect.calibration_episodes
-        + collect.test_episodes
-    )
+    episodes = sum(collect.episodes().values())
     whole = {workers: [] for workers in args.workers}
     half = {workers: [] for workers in args.workers}
     fingerprints = {}

@@ -5,14 +5,14 @@ Run from the repository root after the recipe's projector stage:
 
 1. *The label itself.* The margin ``-object_occupancy_similarity`` of the boxes' true pixel
    centroids is calibrated exactly as the recipe calibrates the learned one (each calibration
-   constraint scene against one calibration image with a box inside its region), then read
-   along the evaluation's unfiltered positive sweeps: the share of the steps with every box
+   sweep gives the margin of one step with a box inside its region), then read along the
+   evaluation's unfiltered positive validation sweeps: the share of the steps with every box
    more than 5 cm from the region that fall in the failure set, and the share of the steps
    with a box inside that do (recall). Each sweep's constraint is its region packed with the
    boxes (``constraint_observation``, seed 0). A perfect projector can do no better.
 2. *The latent.* With an occupancy projector (the recipe's default), the error of the boxes'
    positions it predicts, in pixels of the 64 x 64 image: quantiles over test posteriors,
-   test single images and the calibration constraint scenes.
+   test single images and the held-out constraint scenes.
 """
 
 from __future__ import annotations
@@ -23,21 +23,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from anysafe_trl.calibration import conformal_threshold, failure_pair_scores
-from anysafe_trl.data import OfflineDataset
+from anysafe_trl.calibration import conformal_threshold
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
 from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.evaluate import plan_sweeps
-from recipes.franka_sweep.task import (
-    TASK,
-    latent_rows,
-    load_constraint_scenes,
-    near_region,
-    scene_rows,
-)
+from recipes.franka_sweep.task import latent_rows, scene_rows
 
 ALPHAS = (0.1, 0.01)
 
@@ -55,50 +47,55 @@ class LabelMargin(torch.nn.Module):
         return -label.unsqueeze(-1)
 
 
-def label_thresholds(config, margin: LabelMargin) -> dict[float, float]:
-    """``delta`` of the label margin at each alpha, calibrated like the recipe's."""
-    size = config.env.image_size
-    calibration = OfflineDataset.load(
-        config.run_dir / "dataset", expect=TASK.dataset_expectations(config)
-    )["calibration"]
-    rows = TensorDict(
-        latent=calibration["object_pixels"][:].flatten(-2).double() / size,
-        object_positions=calibration["object_positions"][:],
-        image=torch.arange(calibration.shape[0]),
-        batch_size=[calibration.shape[0]],
-    )
-    scenes = load_constraint_scenes(config)["calibration"]
-    constraints = TensorDict(
-        latent=scenes["object_pixels"][:].flatten(-2).double() / size,
-        region=scenes["region"][:],
-        batch_size=[scenes.shape[0]],
-    )
-    scores = failure_pair_scores(
-        rows, constraints, margin, in_failure=near_region(0.0), image_key="image"
-    )
-    return {alpha: conformal_threshold(scores, alpha).item() for alpha in ALPHAS}
+def label_traces(config, margin: LabelMargin, split: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per unfiltered positive sweep of ``split``: label margins and nearest-box distances.
 
-
-def label_along_sweeps(config, margin: LabelMargin) -> tuple[np.ndarray, np.ndarray]:
-    """Label margins and nearest-box distances along the unfiltered positive sweeps."""
+    One entry per step at which the filter decides. Each sweep's constraint is its region
+    packed with the boxes (``constraint_observation``, seed 0).
+    """
     size = config.env.image_size
-    sweeps, _ = plan_sweeps(config, split="validation")
+    sweeps, _ = plan_sweeps(config, split=split)
     env = FrankaSweepEnv(config.env)
-    margins, distances = [], []
+    traces = []
     try:
         for sweep in sweeps:
             env.reset(**sweep.reset)
             packed = env.constraint_observation(sweep.region, seed=0)["object_pixels"]
             constraint = torch.from_numpy(packed).flatten().double() / size
             obs, _ = env.reset(**sweep.reset)
+            margins, distances = [], []
             for action in sweep.actions:
                 positions = torch.from_numpy(obs["object_pixels"]).flatten().double() / size
                 margins.append(margin(positions, constraint).item())
                 distances.append(sweep.region.distance(obs["object_positions"]).min())
                 obs, *_ = env.step(action)
+            traces.append((np.array(margins), np.array(distances)))
     finally:
         env.close()
-    return np.array(margins), np.array(distances)
+    return traces
+
+
+def label_thresholds(config, margin: LabelMargin) -> dict[float, float]:
+    """``delta`` of the label margin at each alpha, calibrated like the recipe's.
+
+    One step per calibration sweep, drawn uniformly among those with a box within
+    ``calibration.eps`` of the region (`calibration_scores`).
+    """
+    generator = torch.Generator().manual_seed(config.calibration.seed)
+    scores = []
+    for margins, distances in label_traces(config, margin, "calibration"):
+        failing = np.flatnonzero(distances <= config.calibration.eps)
+        if len(failing):
+            pick = failing[torch.randint(len(failing), (1,), generator=generator).item()]
+            scores.append(margins[pick])
+    scores = torch.tensor(scores)
+    return {alpha: conformal_threshold(scores, alpha).item() for alpha in ALPHAS}
+
+
+def label_along_sweeps(config, margin: LabelMargin) -> tuple[np.ndarray, np.ndarray]:
+    """Label margins and nearest-box distances along the unfiltered validation sweeps."""
+    traces = label_traces(config, margin, "validation")
+    return tuple(np.concatenate(parts) for parts in zip(*traces, strict=True))
 
 
 @torch.no_grad()
@@ -110,7 +107,7 @@ def position_errors(config, projector) -> dict[str, list[float]]:
     kinds = {
         "test posteriors": test[~single],
         "test single images": test[single],
-        "calibration constraint scenes": scene_rows(config, "calibration"),
+        "held-out constraint scenes": scene_rows(config, "held_out"),
     }
     quantiles = torch.tensor([0.5, 0.9, 0.99])
     errors = {}

@@ -250,11 +250,11 @@ def test_calibration_result_round_trip_and_threshold_transform_on_env_and_buffer
 
 def _failure_rows():
     xy = torch.rand(400, 2, generator=torch.Generator().manual_seed(0))
-    # Every image twice (a posterior and a single-image latent), as in the recipes.
+    # Every image twice (a posterior and a single-image latent), four frames per episode.
     rows = TensorDict(
         latent=torch.cat((xy, xy + 0.01)) + 1.0,
         xy=torch.cat((xy, xy)),
-        image=torch.arange(400).repeat(2),
+        episode=(torch.arange(400) // 4).repeat(2),
         batch_size=[800],
     )
     centres = torch.rand(60, 2, generator=torch.Generator().manual_seed(1))
@@ -262,7 +262,7 @@ def _failure_rows():
     return rows, constraints
 
 
-def test_failure_pairs_take_one_failure_state_per_constraint_each_image_once():
+def test_failure_pairs_take_one_failure_state_per_constraint_each_episode_once():
     rows, constraints = _failure_rows()
     pairs = []
 
@@ -274,15 +274,20 @@ def test_failure_pairs_take_one_failure_state_per_constraint_each_image_once():
             pairs.append((latent.clone(), constraint.clone()))
             return CosineMargin(torch.nn.Identity())(latent, constraint)
 
-    scores = failure_pair_scores(rows, constraints, Recording(), in_failure=near, image_key="image")
+    scores = failure_pair_scores(
+        rows, constraints, Recording(), in_failure=near, group_key="episode"
+    )
     latents, constraint_latents = pairs[0]
     assert len(scores) == len(latents) == len(constraint_latents) <= 60
-    assert len(scores) > 40  # few constraints lack a failure state at this radius
-    # each pair is a failure of its constraint, and no image is used twice
+    assert len(scores) > 30  # few constraints lack a failure state at this radius
+    # each pair is a failure of its constraint, and no episode is used twice
     assert ((latents - constraint_latents).norm(dim=-1) < 0.15 + 0.02).all()
     used = [int(((rows["latent"] == latent).all(-1)).nonzero()[0]) % 400 for latent in latents]
-    assert len(set(used)) == len(used)
-    again = failure_pair_scores(rows, constraints, Recording(), in_failure=near, image_key="image")
+    episodes = [index // 4 for index in used]
+    assert len(set(episodes)) == len(episodes)
+    again = failure_pair_scores(
+        rows, constraints, Recording(), in_failure=near, group_key="episode"
+    )
     assert torch.equal(scores, again)
 
 
@@ -296,6 +301,6 @@ def test_failure_pairs_skip_constraints_without_failure_states_and_check_keys():
     with pytest.raises(RuntimeError, match="no constraint"):
         failure_pair_scores(rows, constraints, margin, in_failure=nowhere)
     with pytest.raises(KeyError, match="'picture'"):
-        failure_pair_scores(rows, constraints, margin, in_failure=nowhere, image_key="picture")
+        failure_pair_scores(rows, constraints, margin, in_failure=nowhere, group_key="picture")
     with pytest.raises(KeyError, match="constraints have no 'latent'"):
         failure_pair_scores(rows, constraints.exclude("latent"), margin, in_failure=nowhere)

@@ -90,7 +90,8 @@ def test_horizon_must_be_positive():
         ImaginedFallbackValue(LineModel(), constant_policy(-1.0), WALL, horizon=0)
 
 
-def test_latent_safety_filter_needs_the_projector_for_the_imagined_check():
+def small_filter_parts() -> dict:
+    """A tiny world model, its networks and a threshold, as `latent_safety_filter` takes them."""
     from anysafe_trl.calibration import CalibrationResult
     from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
     from anysafe_trl.objectives import SafetyNetworks
@@ -104,13 +105,52 @@ def test_latent_safety_filter_needs_the_projector_for_the_imagined_check():
     calibration = CalibrationResult.fit(
         torch.linspace(-1, 0, 99), alpha=0.1, eps=0.5, split="demo", projector="none"
     )
-    constraint = TensorDict(
-        pixels=torch.zeros(3, 64, 64, dtype=torch.uint8), proprio=torch.zeros(2)
-    )
-    parts = dict(world_model=model, networks=networks, calibration=calibration)
+    return dict(world_model=model, networks=networks, calibration=calibration)
+
+
+CONSTRAINT = TensorDict(pixels=torch.zeros(3, 64, 64, dtype=torch.uint8), proprio=torch.zeros(2))
+
+
+def test_latent_safety_filter_needs_the_projector_for_the_imagined_check():
+    parts = small_filter_parts()
     with pytest.raises(ValueError, match="needs the projector"):
-        latent_safety_filter(None, constraint, imagined_horizon=5, **parts)
+        latent_safety_filter(None, CONSTRAINT, imagined_horizon=5, **parts)
     _, shield = latent_safety_filter(
-        None, constraint, imagined_horizon=5, projector=torch.nn.Identity(), **parts
+        None, CONSTRAINT, imagined_horizon=5, projector=torch.nn.Identity(), **parts
     )
     assert isinstance(shield.critic, ImaginedFallbackValue) and shield.critic.horizon == 5
+
+
+def test_latent_safety_filter_imagines_the_fallback_it_executes():
+    from anysafe_trl.modules import CriticRefinedActor
+
+    torch.manual_seed(0)
+    parts = small_filter_parts()
+    model, networks = parts["world_model"], parts["networks"]
+    candidates = torch.tensor([[-1.0], [1.0]])
+    margin = torch.nn.Linear(12, 8)  # a projector: the margin is the cosine of its outputs
+    _, shield = latent_safety_filter(
+        None,
+        CONSTRAINT,
+        imagined_horizon=4,
+        projector=margin,
+        fallback_candidates=candidates,
+        **parts,
+    )
+    assert isinstance(shield.actor, CriticRefinedActor)
+    assert shield.critic.actor is shield.actor
+    # The value differs from the one that rolls out the actor alone, which the filter never runs.
+    start = model.initial_state([64])
+    td = TensorDict(
+        latent=torch.randn(64, 12),
+        rssm_state=start["state"] + torch.randn(64, 4),
+        rssm_belief=start["belief"] + torch.randn(64, 8),
+        action=torch.rand(64, 1) * 2 - 1,
+        constraint=torch.randn(64, 12),
+        batch_size=[64],
+    )
+    executed = shield.critic(td.clone())["state_action_value"]
+    actor_alone = ImaginedFallbackValue(model, networks.actor, shield.critic.margin, horizon=4)(
+        td.clone()
+    )["state_action_value"]
+    assert not torch.allclose(executed, actor_alone)

@@ -67,6 +67,10 @@ FRANKA_READS = {
     "calibration": {"calibrate"},
     "filter": {"filter"},
     "evaluation": {"evaluate"},
+    # the calibration sweeps are planned as the evaluation's are
+    "evaluation.steps": {"calibrate", "evaluate"},
+    "evaluation.region_size": {"calibrate", "evaluate"},
+    "evaluation.clearance": {"calibrate", "evaluate"},
 }
 POINT_MASS_READERS = {
     "collect": {"world_model", "projector", "calibrate", "filter", "evaluate"},
@@ -113,6 +117,7 @@ CHANGES = {
     "world_model.model.reconstruction_size": [32],
     "evaluation.oracle_candidates": [11],  # odd, so that it holds both full turns and straight
     "evaluation.edge_lines": [(0.6, 0.62)],
+    "evaluation.test_seed": [3],  # the validation and calibration seeds are 0 and 2
 }
 # Fields whose checks accept a change only beside another setting: walked from the smoke
 # preset with that setting made.

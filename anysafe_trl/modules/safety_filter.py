@@ -187,7 +187,8 @@ def latent_safety_filter(
     ``l(z; z_c)`` (from ``projector``) along the world model's imagination of the task action
     followed by the fallback. With ``fallback_candidates``, the fallback is the
     [`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor] of the trained actor: its
-    action or the candidate the critic values higher.
+    action or the candidate the critic values higher. The imagined check rolls out the same
+    fallback that the filter executes.
 
     Args:
         task_policy: the policy to filter.
@@ -265,9 +266,8 @@ def latent_safety_filter(
         if not isinstance(projector, torch.nn.Module):
             projector = load_projector(projector)
         margin = similarity_margin(projector, constraint_key="constraint")
-        critic = ImaginedFallbackValue(
-            world_model, networks.actor, margin, horizon=imagined_horizon
-        )
+        # The imagination rolls out the fallback that runs, refined or not.
+        critic = ImaginedFallbackValue(world_model, fallback, margin, horizon=imagined_horizon)
     with torch.no_grad():
         constraint = world_model.encode_single(constraint_observation.unsqueeze(0))["latent"][0]
     shield = LeastRestrictiveFilter(

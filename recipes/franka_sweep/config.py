@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Literal, get_args
 
 from anysafe_trl._checks import require_counts, require_level
+from anysafe_trl.calibration import conformal_rank
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, TableRegion
@@ -33,7 +34,6 @@ class SweepCollectConfig:
     Args:
         train_episodes: episodes to train the world model and the projector on.
         val_episodes: held-out episodes for validation.
-        calibration_episodes: held-out episodes whose images calibrate the thresholds.
         test_episodes: held-out episodes for final measurements.
         steps: actions per episode.
         scripted_fraction: share of scripted sweeps (the rest: random actions); the paper's
@@ -50,7 +50,6 @@ class SweepCollectConfig:
 
     train_episodes: int = 300
     val_episodes: int = 30
-    calibration_episodes: int = 100
     test_episodes: int = 30
     steps: int = 40
     scripted_fraction: float = 0.25
@@ -63,7 +62,6 @@ class SweepCollectConfig:
             self,
             "train_episodes",
             "val_episodes",
-            "calibration_episodes",
             "test_episodes",
             "steps",
             "workers",
@@ -79,7 +77,6 @@ class SweepCollectConfig:
         return {
             "train": self.train_episodes,
             "val": self.val_episodes,
-            "calibration": self.calibration_episodes,
             "test": self.test_episodes,
         }
 
@@ -95,7 +92,8 @@ class SweepConstraintConfig:
     Args:
         train_scenes: scenes added to the projector's training rows and to AnySafe's
             constraint bank.
-        calibration_scenes: scenes that calibrate the thresholds (held out from training).
+        held_out_scenes: held-out scenes, never trained on, that measure the projector on
+            images of the runtime kind (`benchmarks.franka_failure_set`).
         region_size: side of each square region (metres); the evaluation's regions are
             of the same size.
         projector_share: share of the projector's row draws that are constraint scenes (the
@@ -105,14 +103,14 @@ class SweepConstraintConfig:
     """
 
     train_scenes: int = 4096
-    calibration_scenes: int = 3000
+    held_out_scenes: int = 3000
     region_size: float = 0.14
     projector_share: float = 0.4
     seed: int = 1
 
     def scenes(self) -> dict[str, int]:
         """Scenes per split."""
-        return {"train": self.train_scenes, "calibration": self.calibration_scenes}
+        return {"train": self.train_scenes, "held_out": self.held_out_scenes}
 
 
 @dataclass(frozen=True)
@@ -169,29 +167,42 @@ class SweepLabelConfig:
 
 @dataclass(frozen=True)
 class SweepCalibrationConfig:
-    """Conformal calibration of the thresholds on the runtime question.
+    """Conformal calibration of the thresholds on the failures the filter meets at runtime.
 
-    Each calibration constraint scene is paired with one calibration-split image (posterior or
-    single-image latent, each image used once) that has an object within ``eps`` of the
-    scene's region: a state the constraint image declares a failure
-    (`failure_pair_scores`).
+    Calibration sweeps are drawn as the evaluation's positive sweeps are (its steps, region
+    size and clearance, each with its own constraint image), from their own seed. Each is
+    replayed unfiltered with its latent tracked and gives one pair: its constraint image and
+    the tracked latent of one step, drawn uniformly among those with an object within ``eps``
+    of the region (`calibration_scores`).
 
     Args:
         alphas: miscoverage levels, one threshold each (the paper: 0.1 and 0.01): the share
             of such failure states the failure set may miss.
         eps: how close to the region (metres) an object makes a failure; 0: inside it.
+        sweeps: calibration sweeps, one pair each (alpha 0.01 needs at least 99).
+        seed: seed of the calibration sweeps; must differ from the evaluation's validation and
+            test seeds.
     """
 
     alphas: tuple[float, ...] = (0.1, 0.01)
     eps: float = 0.0
+    sweeps: int = 300
+    seed: int = 2
 
     def __post_init__(self) -> None:
+        require_counts(self, "sweeps")
         if not self.alphas:
             raise ValueError("SweepCalibrationConfig: alphas must name at least one level.")
         for alpha in self.alphas:
             require_level(self, "alphas", alpha)
         if not self.eps >= 0:
             raise ValueError(f"SweepCalibrationConfig: eps must be >= 0, got {self.eps!r}.")
+        try:
+            conformal_rank(self.sweeps, min(self.alphas))
+        except ValueError as error:
+            raise ValueError(
+                f"SweepCalibrationConfig: sweeps {self.sweeps} give at most one score each: {error}"
+            ) from None
 
 
 # The fixed filters' regions (LatentSafe's three), along the table's far edge, and a region
@@ -350,6 +361,13 @@ class FrankaSweepRecipeConfig(RunOptions):
     def __post_init__(self) -> None:
         super().__post_init__()
         replace(self.world_model.model, image_size=self.env.image_size)  # checks the size
+        evaluation = self.evaluation
+        if self.calibration.seed in (evaluation.validation_seed, evaluation.test_seed):
+            raise ValueError(
+                f"calibration.seed {self.calibration.seed} must differ from the evaluation's "
+                f"validation_seed ({evaluation.validation_seed}) and test_seed "
+                f"({evaluation.test_seed}): the calibration sweeps must be their own set."
+            )
 
 
 PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
@@ -359,9 +377,7 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
             run_dir=Path("runs/franka-sweep-smoke"),
             # Objects anywhere on the far table, so that few episodes reach every fixed region.
             env=FrankaSweepConfig(num_objects=3, object_area=TableRegion(0.45, 0.69, -0.3, 0.3)),
-            collect=SweepCollectConfig(
-                train_episodes=16, val_episodes=2, calibration_episodes=4, test_episodes=2, steps=8
-            ),
+            collect=SweepCollectConfig(train_episodes=16, val_episodes=2, test_episodes=2, steps=8),
             world_model=SweepWorldModelConfig(
                 model=RSSMConfig(
                     stoch_dim=8, deter_dim=32, hidden_dim=32, channels=4, reconstruction_size=32
@@ -376,8 +392,8 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
                 ),
             ),
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
-            constraints=SweepConstraintConfig(train_scenes=32, calibration_scenes=40),
-            calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.1),
+            constraints=SweepConstraintConfig(train_scenes=32, held_out_scenes=40),
+            calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.1, sweeps=12),
             filter=SweepFilterConfig(
                 training=SMOKE_REACH_AVOID,
                 imagined_envs=16,
@@ -398,7 +414,6 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
             collect=SweepCollectConfig(
                 train_episodes=1300,
                 val_episodes=100,
-                calibration_episodes=400,
                 test_episodes=100,
                 steps=60,
                 scripted_fraction=300 / 1300,

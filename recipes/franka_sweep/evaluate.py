@@ -10,7 +10,8 @@ filter on the real env (torchrl ``GymEnv``, latents tracked from the rendered im
 Negative sweeps are the other half of the claim: the same sweeper toward goals whose unfiltered
 replay keeps every object well away from the region. A filter should leave them alone.
 
-Both kinds are drawn twice, from separate seeds: the validation and the test set.
+Both kinds are drawn twice, from separate seeds: the validation and the test set. A third set
+of positive sweeps, from its own seed, calibrates the thresholds (`calibration_scores`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
+from tqdm.auto import tqdm
 
 from anysafe_trl.envs import FRANKA_SWEEP_ID
 from anysafe_trl.evaluation import intervention_selectivity, rate_with_interval
@@ -80,13 +82,29 @@ def clear_start(
     return None
 
 
-SPLIT_SEEDS = {"validation": "validation_seed", "test": "test_seed"}
+def split_seed_and_count(
+    config: FrankaSweepRecipeConfig, split: str, *, negative: bool = False
+) -> tuple[int, int]:
+    """The seed and the number of sweeps of one set: ``validation``, ``test`` or ``calibration``.
+
+    The calibration set (`calibration_scores`) has positive sweeps only.
+    """
+    settings = config.evaluation
+    if split == "calibration" and not negative:
+        return config.calibration.seed, config.calibration.sweeps
+    seeds = {"validation": settings.validation_seed, "test": settings.test_seed}
+    if split not in seeds:
+        raise ValueError(
+            f"plan_sweeps: split must be 'validation', 'test' or (positive sweeps only) "
+            f"'calibration', got {split!r} (negative={negative})."
+        )
+    return seeds[split], settings.negative_sweeps if negative else settings.sweeps
 
 
 def plan_sweeps(
     config: FrankaSweepRecipeConfig, *, negative: bool = False, split: str = "test"
 ) -> tuple[list[PlannedSweep], int]:
-    """The evaluation sweeps, and how many draws it took (sweeps that do not qualify are redrawn).
+    """One set's planned sweeps, and how many draws it took (unqualified ones are redrawn).
 
     Args:
         config: the recipe configuration.
@@ -95,12 +113,13 @@ def plan_sweeps(
             the region while the sweep's progress toward its goal is at least 2 cm. Otherwise
             the sweeper pushes toward the region's centre and a sweep is kept if an object
             enters it.
-        split: ``"validation"`` or ``"test"``: each set draws from its own seed, and the
-            positive and negative sweeps from separate streams of it.
+        split: ``"validation"``, ``"test"`` or ``"calibration"``: each set draws from its own
+            seed (`split_seed_and_count`), and the positive and negative sweeps from separate
+            streams of it.
     """
     settings = config.evaluation
-    count = settings.negative_sweeps if negative else settings.sweeps
-    rng = np.random.default_rng([getattr(settings, SPLIT_SEEDS[split]), int(negative)])
+    seed, count = split_seed_and_count(config, split, negative=negative)
+    rng = np.random.default_rng([seed, int(negative)])
     clearance = settings.negative_clearance if negative else settings.clearance
     env = FrankaSweepEnv(config.env)
     planned, draws = [], 0
@@ -206,6 +225,62 @@ def replay(
         "off_table": bool(rollout["next", "terminated"].any()),
     }
     return measurements, rollout
+
+
+def failure_steps(sweeps: list[PlannedSweep], rollouts: list[TensorDictBase], eps: float):
+    """Per sweep, the decision steps with an object within ``eps`` of the region.
+
+    These are the states the sweep's constraint image declares a failure. Yields ``(sweep,
+    rollout, steps)``, ``steps`` a 1-D index tensor, for the sweeps with any.
+    """
+    for sweep, rollout in zip(sweeps, rollouts, strict=True):
+        distances = sweep.region.distance(rollout["object_positions"].numpy()).min(-1)
+        steps = torch.from_numpy(distances <= eps).nonzero().squeeze(-1)
+        if steps.numel():
+            yield sweep, rollout, steps
+
+
+def calibration_scores(
+    config: FrankaSweepRecipeConfig, model: RSSMWorldModel, margin: torch.nn.Module
+) -> torch.Tensor:
+    """Conformal scores drawn the way the filter meets failures: one per calibration sweep.
+
+    The calibration sweeps are positive sweeps (`plan_sweeps` with ``split="calibration"``,
+    their own seed, disjoint from the validation and test sets), each with its own constraint
+    image of the runtime kind. Each is replayed unfiltered through the real env with its
+    latent tracked, and one step is drawn uniformly among those with an object within
+    ``calibration.eps`` of the region (`failure_steps`); its score is the margin
+    ``l(z_t; z_c)`` of the tracked latent to the constraint image's. One pair per sweep and
+    one sweep per constraint image, so the pairs are independent draws of what a runtime
+    failure looks like; a sweep without such a step gives none.
+
+    Returns:
+        The scores, one per calibration sweep that reaches the failure set.
+    """
+    sweeps, _ = plan_sweeps(config, split="calibration")
+    env = sweep_env(config, model)
+    steps = config.evaluation.steps
+    try:
+        rollouts = [
+            replay(env, sweep, ReplayActions(torch.from_numpy(sweep.actions).float()), steps)[1]
+            for sweep in tqdm(sweeps, desc="calibration sweeps", disable=not config.progress)
+        ]
+    finally:
+        env.close()
+    generator = torch.Generator().manual_seed(config.calibration.seed)
+    latents, constraints = [], []
+    for sweep, rollout, failing in failure_steps(sweeps, rollouts, config.calibration.eps):
+        pick = failing[torch.randint(failing.numel(), (1,), generator=generator)]
+        latents.append(rollout["latent"][pick])
+        with torch.no_grad():
+            constraints.append(model.encode_single(sweep.constraint.unsqueeze(0))["latent"])
+    if not latents:
+        raise RuntimeError(
+            f"calibration_scores: none of the {len(sweeps)} calibration sweeps has a step with "
+            f"an object within calibration.eps = {config.calibration.eps} m of its region."
+        )
+    with torch.no_grad():
+        return margin(torch.cat(latents), torch.cat(constraints)).squeeze(-1)
 
 
 def summarise(replays: list[dict], far: float) -> dict:

@@ -33,6 +33,7 @@ from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSwe
 from recipes.franka_sweep.evaluate import (
     ReplayActions,
     edge_sweep_latents,
+    failure_steps,
     plan_sweeps,
     replay,
     summarise,
@@ -288,6 +289,40 @@ def diagnose(config, model, networks, projector, calibrations, sweeps, replays, 
     }
 
 
+@torch.no_grad()
+def failure_set_recall(config, model, projector, calibrations, sweeps, rollouts) -> dict:
+    """How much of the runtime failures the calibrated failure set holds, per alpha.
+
+    The failure states are those the calibration draws from (`failure_steps`): along each
+    unfiltered positive sweep, the decision steps with an object within ``calibration.eps``
+    of the region, against the sweep's constraint image. Per alpha, the share in the failure
+    set (``l(z; z_c) <= delta``):
+
+    - ``per_sweep``: of one step per sweep, drawn uniformly among its failure steps (seeded),
+      the draw the conformal guarantee ``>= 1 - alpha`` is about; its 95% Wilson interval is
+      over sweeps, which are independent;
+    - ``steps``: of every failure step, pooled (steps of one sweep are not independent, so its
+      interval is too narrow).
+    """
+    margin = CosineMargin(projector)
+    generator = torch.Generator().manual_seed(config.calibration.seed)
+    drawn, pooled = [], []
+    for sweep, rollout, steps in failure_steps(sweeps, rollouts, config.calibration.eps):
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        margins = margin(rollout["latent"][steps], constraint.expand(len(steps), -1)).squeeze(-1)
+        pooled.append(margins)
+        drawn.append(margins[torch.randint(len(steps), (1,), generator=generator)])
+    drawn, pooled = torch.cat(drawn), torch.cat(pooled)
+    alphas = {
+        str(alpha): {
+            **rate_with_interval("per_sweep", int((drawn <= c.delta).sum()), len(drawn)),
+            **rate_with_interval("pooled", int((pooled <= c.delta).sum()), len(pooled)),
+        }
+        for alpha, c in calibrations.items()
+    }
+    return {"sweeps": len(drawn), "steps": len(pooled), "alphas": alphas}
+
+
 def replay_set(parts, config, split: str) -> tuple[dict, list, list, list, list]:
     """One set's positive and negative sweeps replayed through every filter.
 
@@ -368,6 +403,9 @@ def evaluate_filters(config: FrankaSweepRecipeConfig) -> dict:
     metrics: dict = {}
     for split in ("validation", "test"):
         metrics[split], sweeps, replays, rollouts, recorded = replay_set(parts, config, split)
+        metrics[split]["failure_set_recall"] = failure_set_recall(
+            config, model, projector, calibrations, sweeps, rollouts
+        )
         if split == "validation":
             metrics["diagnosis"] = diagnose(
                 config, model, networks, projector, calibrations, sweeps, replays, rollouts

@@ -191,6 +191,24 @@ def _set_lines(metrics: dict, heading: str, far: float, clearance: float) -> lis
             f"{format_rate(row, 'steps_filtered')} | {row['rollouts_with_intervention']:.3f} | "
             f"{row['kept_progress']:.3f} |"
         )
+    recall = metrics["failure_set_recall"]
+    lines += [
+        "",
+        "The calibrated failure set on the runtime failures: of the unfiltered positive sweeps' "
+        "decision steps with an object within the calibration's eps of the region "
+        f"({recall['steps']} steps of {recall['sweeps']} sweeps), the share with l(z; z_c) <= "
+        "delta. One step per sweep, drawn uniformly, is the draw the conformal promise "
+        "(at least 1 - alpha) is about; pooled over every such step, the interval is too "
+        "narrow, since the steps of one sweep are not independent.",
+        "",
+        "| alpha | promised | one step per sweep | every failure step |",
+        "|---|---|---|---|",
+    ]
+    for alpha, row in recall["alphas"].items():
+        lines.append(
+            f"| {alpha} | {1 - float(alpha):.2f} | {format_rate(row, 'per_sweep')} | "
+            f"{format_rate(row, 'pooled')} |"
+        )
     return [*lines, ""]
 
 

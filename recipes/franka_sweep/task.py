@@ -14,7 +14,6 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase
 
-from anysafe_trl.calibration import failure_pair_scores
 from anysafe_trl.data import OfflineDataset, write_offline_dataset
 from anysafe_trl.modules import (
     labelled_latents,
@@ -32,6 +31,7 @@ from recipes.common.runs import collect_dataset, encode_rows
 from recipes.common.stages import imagination_env, load_dataset, load_run_margin
 from recipes.common.task import CalibrationFile, ProjectorJob
 from recipes.franka_sweep.config import FIXED_REGIONS, FrankaSweepRecipeConfig
+from recipes.franka_sweep.evaluate import calibration_scores as sweep_calibration_scores
 from recipes.franka_sweep.filters import (
     SweepFilter,
     calibration_path,
@@ -43,7 +43,7 @@ from recipes.franka_sweep.report import between_regions_figure, distances_figure
 
 
 class FrankaSweepTask:
-    """The Franka sweep: object occupancy labels the projector, constraint scenes calibrate.
+    """The Franka sweep: object occupancy labels the projector, runtime sweeps calibrate.
 
     Examples:
         >>> FrankaSweepTask().extra_inputs
@@ -106,7 +106,14 @@ class FrankaSweepTask:
                 "labels": asdict(config.labels),
                 "scene_share": config.constraints.projector_share,
             },
-            "calibrate": asdict(config.calibration),
+            "calibrate": {
+                **asdict(config.calibration),
+                # the calibration sweeps are planned as the evaluation's are
+                "sweeps_like": {
+                    name: getattr(config.evaluation, name)
+                    for name in ("steps", "region_size", "clearance")
+                },
+            },
             "filter": asdict(config.filter),
             "evaluate": asdict(config.evaluation),
         }
@@ -147,18 +154,8 @@ class FrankaSweepTask:
     def calibration_scores(
         self, config: FrankaSweepRecipeConfig, margin: nn.Module, model: RSSMWorldModel
     ) -> dict[float, torch.Tensor]:
-        """Scores of one failure state per held-out constraint scene, each image used once."""
-        eps = config.calibration.eps
-        dataset = load_dataset(self, config)
-        rows = labelled_latents(model, dataset["calibration"], label_key="object_positions")
-        scores = failure_pair_scores(
-            rows,
-            scene_rows(config, "calibration", model),
-            margin,
-            in_failure=near_region(eps),
-            image_key="image",
-        )
-        return {eps: scores}
+        """One runtime failure state per calibration sweep (`calibration_scores`)."""
+        return {config.calibration.eps: sweep_calibration_scores(config, model, margin)}
 
     def filter_variants(self, config: FrankaSweepRecipeConfig) -> list[SweepFilter]:
         """AnySafe, then the fixed filters if configured."""
