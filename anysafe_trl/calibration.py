@@ -302,7 +302,8 @@ def failure_pair_scores(
     a ``group_key`` value are used at most once: group by episode, so that no episode (and no
     image of it) enters two pairs, since the frames of one episode are not independent draws.
     Split conformal prediction on these scores bounds the probability that a new failure
-    state, drawn the same way for a new constraint, is missed: ``P(l(z; z_c) > delta | z in the failure of c) <= alpha``.
+    state, drawn the same way for a new constraint, is missed:
+    ``P(l(z; z_c) > delta | z in the failure of c) <= alpha``.
 
     Args:
         rows: held-out states: ``"latent"`` and whatever ``in_failure`` reads.
