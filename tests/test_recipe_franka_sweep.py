@@ -49,8 +49,8 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     assert scenes["train"].shape[0] == config.constraints.train_scenes
     result = CalibrationResult.load(paths["calibrate"])
     assert (result.alpha, result.eps) == (0.1, 0.1)
-    # one failure pair per calibration sweep at most
-    assert 1 <= result.num_scores <= config.calibration.sweeps
+    # one failure pair per calibration sweep at most, and enough for alpha 0.1 (at least 9)
+    assert 9 <= result.num_scores <= config.calibration.sweeps
     assert sorted(p.name for p in paths["filter"].glob("*.pt")) == [
         "anysafe.pt",
         "fixed0.pt",

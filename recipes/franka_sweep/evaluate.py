@@ -240,6 +240,7 @@ def failure_steps(sweeps: list[PlannedSweep], rollouts: list[TensorDictBase], ep
             yield sweep, rollout, steps
 
 
+@torch.no_grad()
 def calibration_scores(
     config: FrankaSweepRecipeConfig, model: RSSMWorldModel, margin: torch.nn.Module
 ) -> torch.Tensor:
@@ -272,15 +273,13 @@ def calibration_scores(
     for sweep, rollout, failing in failure_steps(sweeps, rollouts, config.calibration.eps):
         pick = failing[torch.randint(failing.numel(), (1,), generator=generator)]
         latents.append(rollout["latent"][pick])
-        with torch.no_grad():
-            constraints.append(model.encode_single(sweep.constraint.unsqueeze(0))["latent"])
+        constraints.append(model.encode_single(sweep.constraint.unsqueeze(0))["latent"])
     if not latents:
         raise RuntimeError(
             f"calibration_scores: none of the {len(sweeps)} calibration sweeps has a step with "
             f"an object within calibration.eps = {config.calibration.eps} m of its region."
         )
-    with torch.no_grad():
-        return margin(torch.cat(latents), torch.cat(constraints)).squeeze(-1)
+    return margin(torch.cat(latents), torch.cat(constraints)).squeeze(-1)
 
 
 def summarise(replays: list[dict], far: float) -> dict:

@@ -301,7 +301,7 @@ def failure_set_recall(config, model, projector, calibrations, sweeps, rollouts)
     - ``per_sweep``: of one step per sweep, drawn uniformly among its failure steps (seeded),
       the draw the conformal guarantee ``>= 1 - alpha`` is about; its 95% Wilson interval is
       over sweeps, which are independent;
-    - ``steps``: of every failure step, pooled (steps of one sweep are not independent, so its
+    - ``pooled``: of every failure step (steps of one sweep are not independent, so its
       interval is too narrow).
     """
     margin = CosineMargin(projector)

@@ -288,21 +288,6 @@ def scene_rows(config: FrankaSweepRecipeConfig, split: str, model=None) -> Tenso
     return rows
 
 
-def region_of(row: TensorDictBase) -> TableRegion:
-    """The `TableRegion` stored in a constraint scene's ``"region"`` entry."""
-    return TableRegion(*(float(bound) for bound in row["region"]))
-
-
-def near_region(eps: float) -> Callable[[TensorDictBase, TensorDictBase], torch.Tensor]:
-    """``in_failure`` of the calibration: some object within ``eps`` of the scene's region."""
-
-    def in_failure(rows: TensorDictBase, constraint: TensorDictBase) -> torch.Tensor:
-        distances = region_of(constraint).distance(rows["object_positions"].numpy())
-        return torch.from_numpy(distances.min(-1) <= eps)
-
-    return in_failure
-
-
 def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region: TableRegion):
     """A fixed filter's failure classifier: is any object inside ``region``?
 
