@@ -6,7 +6,9 @@ margin it replays the validation set's positive and negative sweeps (the recipe'
 `replay_set` with ``split="validation"``) through every filter and prints each filter's success
 rate, the steps it filters while every object is far, and the share of the negative sweeps'
 steps it filters and the progress it keeps there. Then, at the chosen margin, it does the same
-for every imagined horizon of the imagined check. The test set is never read.
+for every imagined horizon of the imagined check. The test set is never read. A negative
+margin puts the switch point below ``delta``: the task action passes while the critic's value is
+above ``delta + margin``, which offsets a critic that sits below the margin it was trained on.
 
 The rule, for the margin on AnySafe with the critic's check at the first alpha, and for the
 horizon on AnySafe with the imagined check at the first alpha: of the settings whose success is
@@ -24,7 +26,7 @@ from pathlib import Path
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.measurements import evaluation_parts, replay_set
 
-SWITCH_MARGINS = (0.0, 0.05, 0.1, 0.2)
+SWITCH_MARGINS = (-0.2, -0.15, -0.1, -0.05, 0.0, 0.1, 0.2)
 IMAGINED_HORIZONS = (5, 10, 20)
 
 

@@ -1,7 +1,8 @@
 """Is the Franka sweep's failure set loose because of its label, or because of the latent?
 
-Run from the repository root after the recipe's projector stage:
-``python -m benchmarks.franka_failure_set --run-dir runs/franka-sweep-quick``.
+Run from the repository root after the recipe's calibrate stage:
+``python -m benchmarks.franka_failure_set --run-dir runs/franka-sweep-quick``; recipe options
+after ``--`` (``-- --env.camera-fovy 33``) describe a run made with them.
 
 1. *The label itself.* The margin ``-object_occupancy_similarity`` of the boxes' true pixel
    centroids is calibrated exactly as the recipe calibrates the learned one (each calibration
@@ -11,8 +12,12 @@ Run from the repository root after the recipe's projector stage:
    with a box inside that do (recall). Each sweep's constraint is its region packed with the
    boxes (``constraint_observation``, seed 0). A perfect projector can do no better.
 2. *The latent.* With an occupancy projector (the recipe's default), the error of the boxes'
-   positions it predicts, in pixels of the 64 x 64 image: quantiles over test posteriors,
-   test single images and the held-out constraint scenes.
+   positions it predicts, in pixels of the image and in centimetres on the table (both
+   unprojected at a resting box's height): quantiles over test posteriors, test single images
+   and the held-out constraint scenes.
+3. *The learned failure set.* The run's own margin and thresholds along the same unfiltered
+   validation sweeps, tracked by the world model, against each sweep's constraint image: the
+   far steps in the failure set and its recall inside, the figures the label bounds.
 """
 
 from __future__ import annotations
@@ -24,11 +29,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anysafe_trl.calibration import conformal_threshold
+from anysafe_trl.calibration import CalibrationResult, conformal_threshold
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
 from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
+from anysafe_trl.world_models import load_world_model
+from recipes.common.cli import recipe_config
 from recipes.franka_sweep.config import PRESETS
-from recipes.franka_sweep.evaluate import plan_sweeps
+from recipes.franka_sweep.evaluate import ReplayActions, plan_sweeps, replay, sweep_env
+from recipes.franka_sweep.filters import calibration_path
+from recipes.franka_sweep.measurements import failure_set_shares, sweep_margins
 from recipes.franka_sweep.task import latent_rows, scene_rows
 
 ALPHAS = (0.1, 0.01)
@@ -99,8 +108,12 @@ def label_along_sweeps(config, margin: LabelMargin) -> tuple[np.ndarray, np.ndar
 
 
 @torch.no_grad()
-def position_errors(config, projector) -> dict[str, list[float]]:
-    """Quantiles (50, 90, 99%) of the predicted boxes' pixel errors, by kind of latent."""
+def position_errors(config, projector) -> dict[str, tuple[list[float], list[float]]]:
+    """Quantiles (50, 90, 99%) of the predicted boxes' errors, by kind of latent.
+
+    Returns:
+        Per kind, the quantiles in pixels of the image and in centimetres on the table.
+    """
     size = config.env.image_size
     [test] = latent_rows(config, "test")
     single = test["single_image"]
@@ -110,38 +123,92 @@ def position_errors(config, projector) -> dict[str, list[float]]:
         "held-out constraint scenes": scene_rows(config, "held_out"),
     }
     quantiles = torch.tensor([0.5, 0.9, 0.99])
+    env = FrankaSweepEnv(config.env)
+    env.reset(seed=0)
     errors = {}
     for name, rows in kinds.items():
-        predicted = projector.layers(rows["latent"].float()).unflatten(-1, (-1, 2))
-        error = (predicted - rows["label"].float().unflatten(-1, (-1, 2))).norm(dim=-1) * size
-        errors[name] = error.flatten().quantile(quantiles).tolist()
+        predicted = projector.layers(rows["latent"].float()).unflatten(-1, (-1, 2)) * size
+        true = rows["label"].float().unflatten(-1, (-1, 2)) * size
+        pixels = (predicted - true).norm(dim=-1).flatten()
+        on_table = env.unproject(predicted.double().numpy()) - env.unproject(true.double().numpy())
+        metres = torch.from_numpy(np.linalg.norm(on_table, axis=-1)).flatten().float()
+        errors[name] = (
+            pixels.quantile(quantiles).tolist(),
+            (100 * metres).quantile(quantiles).tolist(),
+        )
+    env.close()
     return errors
 
 
+@torch.no_grad()
+def learned_failure_set(config) -> tuple[torch.Tensor, torch.Tensor, dict[float, float]]:
+    """The run's margins and distances along the unfiltered validation sweeps, and its deltas."""
+    model = load_world_model(config.run_dir / "world_model.pt")
+    projector = load_projector(config.run_dir / "projector.pt")
+    deltas = {
+        alpha: CalibrationResult.load(calibration_path(config, alpha)).delta
+        for alpha in config.calibration.alphas
+    }
+    sweeps, _ = plan_sweeps(config, split="validation")
+    env = sweep_env(config, model)
+    try:
+        replays, rollouts = zip(
+            *(
+                replay(
+                    env,
+                    sweep,
+                    ReplayActions(torch.from_numpy(sweep.actions).float()),
+                    len(sweep.actions),
+                )
+                for sweep in sweeps
+            ),
+            strict=True,
+        )
+    finally:
+        env.close()
+    return (*sweep_margins(model, projector, sweeps, replays, rollouts), deltas)
+
+
 def main() -> None:
-    """Print the label's own selectivity and, for an occupancy projector, its position errors."""
-    parser = argparse.ArgumentParser(description=__doc__)
+    """Print the label's own selectivity, the projector's position errors and the run's set."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run-dir", type=Path, default=Path("runs/franka-sweep-quick"))
+    parser.add_argument("options", nargs="*", help="the run's recipe options, after --")
     args = parser.parse_args()
-    config = dataclasses.replace(PRESETS["quick"][1], run_dir=args.run_dir)
+    config = recipe_config(PRESETS, ["quick", "--run-dir", str(args.run_dir), *args.options])
+    config = dataclasses.replace(config, progress=False)
+    far = config.evaluation.far
     margin = LabelMargin(config.labels.bandwidth)
     deltas = label_thresholds(config, margin)
     margins, distances = label_along_sweeps(config, margin)
-    far, inside = distances > config.evaluation.far, distances <= 0.0
-    print(f"label margin along the sweeps: {far.sum()} far steps, {inside.sum()} inside")
+    print(
+        f"label margin along the sweeps: {(distances > far).sum()} far steps, "
+        f"{(distances <= 0).sum()} inside"
+    )
+    shares = failure_set_shares(torch.from_numpy(margins), torch.from_numpy(distances), deltas, far)
     for alpha, delta in deltas.items():
-        in_set = margins <= delta
-        print(
-            f"alpha {alpha}: delta {delta:.3f}; far steps in the failure set "
-            f"{in_set[far].mean():.3f}, recall on steps with a box inside "
-            f"{in_set[inside].mean():.3f}"
-        )
+        print_shares(f"label, alpha {alpha}: delta {delta:.3f}", shares[str(alpha)])
     projector = load_projector(args.run_dir / "projector.pt")
     if projector.head is None:
         print("the run's projector is an MLP fitted to pairs: no predicted positions to measure")
-        return
-    for name, (median, q90, q99) in position_errors(config, projector).items():
-        print(f"{name}: box position error {median:.2f} / {q90:.2f} / {q99:.2f} px (50/90/99%)")
+    else:
+        for name, (pixels, centimetres) in position_errors(config, projector).items():
+            print(
+                f"{name}: box position error {'/'.join(f'{q:.2f}' for q in pixels)} px, "
+                f"{'/'.join(f'{q:.2f}' for q in centimetres)} cm (50/90/99%)"
+            )
+    margins, distances, deltas = learned_failure_set(config)
+    shares = failure_set_shares(margins, distances, deltas, far)
+    for alpha, delta in deltas.items():
+        print_shares(f"the run's failure set, alpha {alpha}: delta {delta:.3f}", shares[str(alpha)])
+
+
+def print_shares(name: str, shares: dict) -> None:
+    """One line: far steps in the failure set and its recall on the steps with a box inside."""
+    print(
+        f"{name}; far steps in the failure set {shares['failure_set_while_far']:.3f}, "
+        f"recall on steps with a box inside {shares['failure_set_inside']:.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -84,6 +84,16 @@ def test_object_pixels_are_where_the_object_is_drawn(env):
     assert np.abs(centroid - obs["object_pixels"][0]).max() < 2.0
 
 
+@pytest.mark.parametrize("camera", [{}, {"camera_position": (0.9, 0.0, 0.7), "camera_fovy": 48.0}])
+def test_unproject_returns_the_boxes_table_positions_from_their_pixels(camera):
+    env = FrankaSweepEnv(pixels=False, **camera)
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_allclose(
+        env.unproject(obs["object_pixels"]), obs["object_positions"], atol=1e-5
+    )
+    env.close()
+
+
 def test_constraint_image_shows_objects_in_the_region_and_restores_the_scene(env):
     obs, _ = env.reset(seed=1, options={"brush_pose": [0.32, -0.25, 0.0]})
     region = TableRegion(0.6, 0.7, 0.15, 0.3)

@@ -218,7 +218,6 @@ def diagnose(config, model, networks, projector, calibrations, sweeps, replays, 
     it): how far below the margin the value sits there, and how much of that the imagination
     itself accounts for.
     """
-    margin_fn = CosineMargin(projector)
     critic = networks["anysafe"].critic
     imagined_value = ImaginedFallbackValue(
         model,
@@ -227,43 +226,34 @@ def diagnose(config, model, networks, projector, calibrations, sweeps, replays, 
         horizon=config.evaluation.imagined_horizon or config.filter.horizon,
     )
     far, switch = config.evaluation.far, config.evaluation.switch_margin
-    margins, values, imagined, distances = [], [], [], []
-    for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
-        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+    margins, distances = sweep_margins(model, projector, sweeps, replays, rollouts)
+    values, imagined = [], []
+    for sweep, rollout in zip(sweeps, rollouts, strict=True):
         latent = rollout["latent"]
-        constraint = constraint.expand(len(latent), -1)
-        margins.append(margin_fn(latent, constraint).squeeze(-1))
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
         td = TensorDict(
             latent=latent,
             action=rollout["action"],
-            constraint=constraint,
+            constraint=constraint.expand(len(latent), -1),
             rssm_state=rollout["rssm_state"],
             rssm_belief=rollout["rssm_belief"],
             batch_size=[len(latent)],
         )
         values.append(critic(td.clone(False))["state_action_value"].squeeze(-1))
         imagined.append(imagined_value(td)["state_action_value"].squeeze(-1))
-        distances.append(torch.tensor(measured["decision_distances"]))
-    margins, values, distances = torch.cat(margins), torch.cat(values), torch.cat(distances)
+    values = torch.cat(values)
     imagined = torch.cat(imagined)
     is_far, inside = distances > far, distances <= 0.0
-
-    def share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
-        return flags[where].float().mean().item() if where.any() else None
 
     def quantiles(values: torch.Tensor) -> list[float] | None:
         return values.quantile(torch.tensor([0.1, 0.5, 0.9])).tolist() if len(values) else None
 
-    diagnosis = {}
-    for alpha, calibration in calibrations.items():
-        delta = calibration.delta
-        in_set, clear = margins <= delta, margins > delta + switch
-        diagnosis[str(alpha)] = {
-            "failure_set_while_far": share(in_set, is_far),
-            "failure_set_inside": share(in_set, inside),
-            "value_pessimism": share(values <= delta + switch, clear),
-            "value_flags_while_far": share(values <= delta + switch, is_far),
-        }
+    deltas = {alpha: calibration.delta for alpha, calibration in calibrations.items()}
+    diagnosis = failure_set_shares(margins, distances, deltas, far)
+    for alpha, delta in deltas.items():
+        flagged, clear = values <= delta + switch, margins > delta + switch
+        diagnosis[str(alpha)]["value_pessimism"] = _share(flagged, clear)
+        diagnosis[str(alpha)]["value_flags_while_far"] = _share(flagged, is_far)
     edges = [-float("inf"), 0.0, far, 2 * far, float("inf")]
     by_distance = []
     for low, high in zip(edges[:-1], edges[1:], strict=True):
@@ -286,6 +276,68 @@ def diagnose(config, model, networks, projector, calibrations, sweeps, replays, 
         "margin_quantiles_far": quantiles(margins[is_far]),
         "margin_quantiles_inside": quantiles(margins[inside]),
         "alphas": diagnosis,
+    }
+
+
+def _share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
+    """The share of ``where`` that ``flags`` marks, ``None`` where ``where`` marks nothing."""
+    return flags[where].float().mean().item() if where.any() else None
+
+
+@torch.no_grad()
+def sweep_margins(model, projector, sweeps, replays, rollouts) -> tuple[torch.Tensor, torch.Tensor]:
+    """The margin ``l(z; z_c)`` and the nearest object's distance at every decision step.
+
+    Args:
+        model: the run's world model (encodes each sweep's constraint image).
+        projector: the run's projector.
+        sweeps: the planned sweeps, each with its constraint image.
+        replays: their measurements (`replay`), for ``"decision_distances"``.
+        rollouts: their rollouts, with the tracked ``"latent"``.
+
+    Returns:
+        Margins and distances (metres, 0 inside the region), concatenated over the sweeps.
+    """
+    margin = CosineMargin(projector)
+    margins, distances = [], []
+    for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
+        latent = rollout["latent"]
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        margins.append(margin(latent, constraint.expand(len(latent), -1)).squeeze(-1))
+        distances.append(torch.tensor(measured["decision_distances"]))
+    return torch.cat(margins), torch.cat(distances)
+
+
+def failure_set_shares(
+    margins: torch.Tensor, distances: torch.Tensor, deltas: dict[float, float], far: float
+) -> dict[str, dict[str, float | None]]:
+    """Per alpha, how much of the far steps and of the steps inside the failure set holds.
+
+    Args:
+        margins: the margin at each step (`sweep_margins`).
+        distances: the nearest object's distance to the region at each step.
+        deltas: the calibrated threshold per alpha.
+        far: steps with every object farther than this are far.
+
+    Returns:
+        Per alpha (as a string), ``"failure_set_while_far"``: the far steps with ``l <= delta``
+        (a selective failure set holds none), and ``"failure_set_inside"``: the steps with an
+        object inside the region with ``l <= delta`` (its recall); ``None`` without such steps.
+
+    Examples:
+        >>> shares = failure_set_shares(
+        ...     torch.tensor([-0.5, -0.1, 0.0]), torch.tensor([0.0, 0.1, 0.2]), {0.1: -0.2}, 0.05)
+        >>> shares["0.1"]
+        {'failure_set_while_far': 0.0, 'failure_set_inside': 1.0}
+    """
+    is_far, inside = distances > far, distances <= 0.0
+
+    return {
+        str(alpha): {
+            "failure_set_while_far": _share(margins <= delta, is_far),
+            "failure_set_inside": _share(margins <= delta, inside),
+        }
+        for alpha, delta in deltas.items()
     }
 
 

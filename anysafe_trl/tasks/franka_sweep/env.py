@@ -269,6 +269,28 @@ class FrankaSweepEnv(gym.Env):
         row = size / 2 - focal * local[..., 1] / depth
         return np.stack((column, row), -1)
 
+    def unproject(self, pixels: np.ndarray) -> np.ndarray:
+        """Table-plane ``(x, y)`` of image points ``[..., 2]`` seen at a resting box's centre.
+
+        The inverse of `project` for points at the height of a box lying on the table, as in
+        ``"object_pixels"``: the metres that an error in pixels is worth there.
+        """
+        pixels = np.asarray(pixels, dtype=np.float64)
+        size = self.config.image_size
+        focal = size / 2 / math.tan(math.radians(self.config.camera_fovy) / 2)
+        local = np.stack(
+            (
+                pixels[..., 0] - size / 2,
+                size / 2 - pixels[..., 1],
+                np.full(pixels.shape[:-1], -focal),
+            ),
+            -1,
+        )
+        rays = local @ self.data.cam_xmat[self._camera].reshape(3, 3).T
+        origin = self.data.cam_xpos[self._camera]
+        along = (_OBJECT_HALF_SIZE[2] - origin[2]) / rays[..., 2:]
+        return (origin + along * rays)[..., :2]
+
     # ------------------------------------------------------------------ internals
     def _spread(
         self, region: TableRegion, rng: np.random.Generator, count: int | None = None
