@@ -302,10 +302,9 @@ class SweepEvaluationConfig:
     negative_clearance: float = 0.1
     far: float = 0.05
     # chosen on the validation sweeps by `python -m benchmarks.franka_choices` (the rule and
-    # its table: docs/franka_sweep.md); 0.05, chosen earlier on the evaluated sweeps, kept 0.8
-    # of the validation sweeps out against 1.0
-    switch_margin: float = 0.2
-    imagined_horizon: int = 10
+    # its table: docs/franka_sweep.md)
+    switch_margin: float = 0.1
+    imagined_horizon: int = 5
     validation_seed: int = 0
     test_seed: int = 1
     edge_lines: tuple[float, ...] = (0.58, 0.593, 0.607, 0.62, 0.633, 0.647, 0.66)
