@@ -1,4 +1,4 @@
-"""The task boundary: generic parts never import a task, and moved names keep their old paths."""
+"""The task boundary: generic parts never import a task, and task names have one import path."""
 
 import ast
 import subprocess
@@ -51,29 +51,21 @@ def test_importing_the_generic_packages_loads_no_task():
 
 
 @pytest.mark.parametrize(
-    ("old", "name"),
+    "statement",
     [
-        ("anysafe_trl.envs", "DubinsCarEnv"),
-        ("anysafe_trl.envs", "render_dubins"),
-        ("anysafe_trl.data", "collect_dubins_dataset"),
-        ("anysafe_trl.evaluation", "EulerAvoidSet"),
-        ("anysafe_trl.evaluation", "check_rollouts"),
-        ("anysafe_trl.evaluation", "dubins_probe_targets"),
-        ("anysafe_trl.modules", "dubins_position_similarity"),
-        ("anysafe_trl.envs.franka_sweep", "FrankaSweepEnv"),
-        ("anysafe_trl.envs.franka_sweep", "TableRegion"),
-        ("anysafe_trl.envs.sweeping", "sweep_toward"),
-        ("anysafe_trl.data.franka_sweep", "collect_franka_sweep_dataset"),
+        "from anysafe_trl.envs import DubinsCarEnv",
+        "from anysafe_trl.data import collect_dubins_dataset",
+        "from anysafe_trl.evaluation import EulerAvoidSet",
+        "from anysafe_trl.modules import dubins_position_similarity",
+        "import anysafe_trl.envs.franka_sweep",
+        "import anysafe_trl.envs.sweeping",
+        "import anysafe_trl.data.franka_sweep",
     ],
 )
-def test_moved_names_still_import_from_their_documented_paths(old, name):
-    import importlib
-
-    import anysafe_trl.tasks.dubins as dubins
-    import anysafe_trl.tasks.franka_sweep as franka_sweep
-
-    task = franka_sweep if "franka" in old or "sweeping" in old else dubins
-    assert getattr(importlib.import_module(old), name) is getattr(task, name)
+def test_the_old_import_paths_are_gone(statement):
+    assert not (PACKAGE / "_moved.py").exists()
+    with pytest.raises(ImportError):
+        exec(statement, {})
 
 
 def test_the_franka_sweep_env_is_registered_without_importing_the_task():
@@ -86,10 +78,3 @@ def test_the_franka_sweep_env_is_registered_without_importing_the_task():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.split()
     assert printed == ["anysafe_trl.tasks.franka_sweep.env:FrankaSweepEnv", "False"]
-
-
-def test_an_unknown_name_is_still_an_attribute_error():
-    import anysafe_trl.envs
-
-    with pytest.raises(AttributeError, match="has no attribute 'Nowhere'"):
-        anysafe_trl.envs.Nowhere  # noqa: B018

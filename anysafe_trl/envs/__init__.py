@@ -5,17 +5,9 @@ Importing this package registers the Franka sweep task
 ``anysafe_trl/FrankaSweep-v0``, without importing MuJoCo.
 """
 
-from anysafe_trl._moved import moved_to
 from anysafe_trl.envs.imagination import LatentImaginationEnv
 from anysafe_trl.envs.registration import FRANKA_SWEEP_ID, register_envs
 
 register_envs()
 
 __all__ = ["FRANKA_SWEEP_ID", "LatentImaginationEnv"]
-
-# The Dubins car now lives in anysafe_trl.tasks.dubins.
-__getattr__ = moved_to(
-    __name__,
-    "anysafe_trl.tasks.dubins",
-    ["DubinsCarEnv", "DubinsCarParams", "DubinsCarSprite", "dubins_step", "render_dubins"],
-)

@@ -1,6 +1,5 @@
 """Evaluation: filter metrics and the world-model probe, for any task."""
 
-from anysafe_trl._moved import moved_to
 from anysafe_trl.evaluation.intervals import format_rate, rate_with_interval, wilson_interval
 from anysafe_trl.evaluation.latent_probe import LatentProbeReport, probe_world_model
 from anysafe_trl.evaluation.metrics import (
@@ -23,22 +22,3 @@ __all__ = [
     "rollout_metrics",
     "wilson_interval",
 ]
-
-# The Dubins ground truth and protocol now live in anysafe_trl.tasks.dubins.
-__getattr__ = moved_to(
-    __name__,
-    "anysafe_trl.tasks.dubins",
-    [
-        "AvoidGrid",
-        "AvoidSet",
-        "ConstantTurnPolicy",
-        "DubinsAvoidSet",
-        "EulerAvoidSet",
-        "PursuitPolicy",
-        "check_rollouts",
-        "dubins_probe_targets",
-        "heading_slice_states",
-        "plot_heading_slices",
-        "sample_safe_starts",
-    ],
-)

@@ -1,6 +1,5 @@
 """Modules that carry the constraint: projector, margin, prototypes, networks and the filter."""
 
-from anysafe_trl._moved import moved_to
 from anysafe_trl.modules.classifier import (
     FailureClassifier,
     load_failure_classifier,
@@ -70,8 +69,3 @@ __all__ = [
     "train_failure_classifier",
     "train_projector",
 ]
-
-# The Dubins labels now live in anysafe_trl.tasks.dubins.
-__getattr__ = moved_to(
-    __name__, "anysafe_trl.tasks.dubins", ["dubins_position_similarity", "dubins_positions_within"]
-)
