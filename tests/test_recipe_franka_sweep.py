@@ -25,6 +25,14 @@ def smoke(tmp_path, **changes):
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 
+def test_the_occupancy_head_predicts_every_box_at_the_label_bandwidth():
+    config = PRESETS["smoke"][1]
+    labels = dataclasses.replace(config.labels, occupancy_projector=True, bandwidth=0.07)
+    training = labels.projector(config.projector, num_objects=4)
+    assert (training.out_dim, training.occupancy_bandwidth) == (8, 0.07)
+    assert config.labels.projector(config.projector, num_objects=4) == config.projector
+
+
 def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     tmp_path, capsys, check_smoke_metrics
 ):
@@ -42,9 +50,9 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     [rows] = latent_rows(config, "test")
     assert rows["label"].shape[-1] == 2 * config.env.num_objects
     assert rows["label"].min() >= 0 and rows["label"].max() <= 1
-    # The projector predicts every box's position and ends in their occupancy map.
-    assert projector.layers(rows["latent"][:2]).shape == (2, 2 * config.env.num_objects)
-    assert projector(rows["latent"][:2]).shape == (2, projector.head.out_dim)
+    # The default projector is the paper's MLP fitted to pairs, with no position head.
+    assert projector.head is None
+    assert projector(rows["latent"][:2]).shape == (2, config.projector.out_dim)
     scenes = OfflineDataset.load(paths["constraints"])
     assert scenes["train"].shape[0] == config.constraints.train_scenes
     result = CalibrationResult.load(paths["calibrate"])

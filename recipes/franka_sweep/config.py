@@ -154,7 +154,9 @@ class SweepLabelConfig:
     """
 
     bandwidth: float = 0.05
-    occupancy_projector: bool = True
+    # chosen on the validation sweeps by `python -m benchmarks.training_choices --recipe
+    # franka_sweep --setting projector-head` (its table: docs/franka_sweep.md)
+    occupancy_projector: bool = False
 
     def projector(
         self, training: ProjectorTrainingConfig, num_objects: int
