@@ -35,7 +35,7 @@ from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 from anysafe_trl.world_models import load_world_model
 from recipes.common.cli import recipe_config
 from recipes.franka_sweep.config import PRESETS
-from recipes.franka_sweep.evaluate import ReplayActions, plan_sweeps, replay, sweep_env
+from recipes.franka_sweep.evaluate import plan_sweeps, unfiltered_replays
 from recipes.franka_sweep.filters import calibration_path
 from recipes.franka_sweep.measurements import failure_set_shares, sweep_margins
 from recipes.franka_sweep.task import latent_rows, scene_rows
@@ -150,22 +150,7 @@ def learned_failure_set(config) -> tuple[torch.Tensor, torch.Tensor, dict[float,
         for alpha in config.calibration.alphas
     }
     sweeps, _ = plan_sweeps(config, split="validation")
-    env = sweep_env(config, model)
-    try:
-        replays, rollouts = zip(
-            *(
-                replay(
-                    env,
-                    sweep,
-                    ReplayActions(torch.from_numpy(sweep.actions).float()),
-                    len(sweep.actions),
-                )
-                for sweep in sweeps
-            ),
-            strict=True,
-        )
-    finally:
-        env.close()
+    replays, rollouts = unfiltered_replays(config, model, sweeps, "validation sweeps")
     return (*sweep_margins(model, projector, sweeps, replays, rollouts), deltas)
 
 

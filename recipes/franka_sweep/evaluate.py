@@ -227,6 +227,30 @@ def replay(
     return measurements, rollout
 
 
+def unfiltered_replays(
+    config: FrankaSweepRecipeConfig, model: RSSMWorldModel, sweeps: list[PlannedSweep], desc: str
+) -> tuple[list[dict], list[TensorDictBase]]:
+    """Each sweep's recorded actions replayed on the real env with the latent tracked.
+
+    Returns:
+        Per sweep, its measurements and its rollout (`replay`).
+    """
+    env = sweep_env(config, model)
+    try:
+        replays = [
+            replay(
+                env,
+                sweep,
+                ReplayActions(torch.from_numpy(sweep.actions).float()),
+                len(sweep.actions),
+            )
+            for sweep in tqdm(sweeps, desc=desc, disable=not config.progress)
+        ]
+    finally:
+        env.close()
+    return [measured for measured, _ in replays], [rollout for _, rollout in replays]
+
+
 def failure_steps(sweeps: list[PlannedSweep], rollouts: list[TensorDictBase], eps: float):
     """Per sweep, the decision steps with an object within ``eps`` of the region.
 
@@ -259,15 +283,7 @@ def calibration_scores(
         The scores, one per calibration sweep that reaches the failure set.
     """
     sweeps, _ = plan_sweeps(config, split="calibration")
-    env = sweep_env(config, model)
-    steps = config.evaluation.steps
-    try:
-        rollouts = [
-            replay(env, sweep, ReplayActions(torch.from_numpy(sweep.actions).float()), steps)[1]
-            for sweep in tqdm(sweeps, desc="calibration sweeps", disable=not config.progress)
-        ]
-    finally:
-        env.close()
+    _, rollouts = unfiltered_replays(config, model, sweeps, "calibration sweeps")
     generator = torch.Generator().manual_seed(config.calibration.seed)
     latents, constraints = [], []
     for sweep, rollout, failing in failure_steps(sweeps, rollouts, config.calibration.eps):
