@@ -34,6 +34,7 @@ nav:
       - anysafe_trl.modules: api/modules.md
       - anysafe_trl.transforms: api/transforms.md
       - anysafe_trl.objectives: api/objectives.md
+      - anysafe_trl.pipeline: api/pipeline.md
       - Checkpoints, recordings, threads and memory: api/utilities.md
       - anysafe_trl.tasks.dubins: api/tasks_dubins.md
       - anysafe_trl.tasks.franka_sweep: api/tasks_franka_sweep.md

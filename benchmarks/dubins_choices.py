@@ -22,7 +22,7 @@ from pathlib import Path
 
 from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
-from recipes.common.stages import filter_path
+from anysafe_trl.pipeline.stages import filter_path
 from recipes.dubins.config import PRESETS
 from recipes.dubins.evaluate import closed_loop, load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant

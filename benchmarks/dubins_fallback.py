@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from anysafe_trl.objectives import load_safety_networks
-from recipes.common.stages import filter_path
+from anysafe_trl.pipeline.stages import filter_path
 from recipes.dubins.config import PRESETS
 from recipes.dubins.evaluate import (
     grid_inputs,

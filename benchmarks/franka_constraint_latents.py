@@ -27,9 +27,9 @@ import torch.nn.functional as F
 
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
+from anysafe_trl.pipeline.runs import encode_rows
 from anysafe_trl.tasks.franka_sweep import render_constraint_scenes
 from anysafe_trl.world_models import load_world_model
-from recipes.common.runs import encode_rows
 from recipes.franka_sweep.config import PRESETS
 
 

@@ -31,9 +31,9 @@ import torch
 
 from anysafe_trl.calibration import CalibrationResult, conformal_threshold
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
+from anysafe_trl.pipeline.cli import recipe_config
 from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
 from anysafe_trl.world_models import load_world_model
-from recipes.common.cli import recipe_config
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.evaluate import plan_sweeps, unfiltered_replays
 from recipes.franka_sweep.filters import calibration_path

@@ -49,12 +49,12 @@ from pathlib import Path
 from anysafe_trl._io import atomic_path
 from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
+from anysafe_trl.pipeline.cli import recipe_config
+from anysafe_trl.pipeline.provenance import is_current, record_inputs
+from anysafe_trl.pipeline.stages import filter_path
 from anysafe_trl.threads import use_threads
 from benchmarks.franka_choices import within_one_sweep
 from benchmarks.seeds import seed_options, spread
-from recipes.common.cli import recipe_config
-from recipes.common.provenance import is_current, record_inputs
-from recipes.common.stages import filter_path
 from recipes.dubins.config import PRESETS as DUBINS_PRESETS
 from recipes.dubins.evaluate import closed_loop, grid_confusion, hard_config, load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant

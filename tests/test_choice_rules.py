@@ -1,9 +1,9 @@
 import pytest
 
+from anysafe_trl.pipeline.cli import recipe_config
 from benchmarks.franka_choices import choose
 from benchmarks.training_choices import choose as training_choose
 from benchmarks.training_choices import recipes, run_folder
-from recipes.common.cli import recipe_config
 from recipes.dubins.config import PRESETS
 
 

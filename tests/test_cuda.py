@@ -16,6 +16,7 @@ from anysafe_trl.checkpoints import load_checkpoint
 from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.modules import CosineMargin
 from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
+from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.dubins import DubinsCarParams, collect_dubins_dataset
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import (
@@ -26,7 +27,6 @@ from anysafe_trl.world_models import (
     train_world_model,
 )
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
-from recipes.common.runs import SMOKE_REACH_AVOID
 from recipes.dubins import PRESETS
 from recipes.dubins.pipeline import RECIPE
 

@@ -36,8 +36,29 @@ def test_no_module_outside_tasks_imports_a_task():
     assert generic_modules() and not offenders, offenders
 
 
+def test_the_package_imports_nothing_from_the_repository_around_it():
+    # The wheel ships anysafe_trl alone: recipes, benchmarks, examples and tests stay behind.
+    outside = ("recipes", "benchmarks", "examples", "tests")
+    offenders = [
+        f"{path.relative_to(PACKAGE.parent)} imports {name}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for name in imported_modules(path)
+        if name.split(".")[0] in outside
+    ]
+    assert not offenders, offenders
+
+
 def test_importing_the_generic_packages_loads_no_task():
-    packages = ["envs", "data", "evaluation", "modules", "transforms", "objectives", "world_models"]
+    packages = [
+        "envs",
+        "data",
+        "evaluation",
+        "modules",
+        "transforms",
+        "objectives",
+        "world_models",
+        "pipeline",
+    ]
     code = (
         "import sys\n"
         + "".join(f"import anysafe_trl.{name}\n" for name in packages)

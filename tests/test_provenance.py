@@ -1,4 +1,4 @@
-from recipes.common.provenance import is_current, record_inputs, record_resumable
+from anysafe_trl.pipeline.provenance import is_current, record_inputs, record_resumable
 
 
 def test_saving_and_logging_intervals_do_not_make_an_artefact_stale(tmp_path):
@@ -19,7 +19,7 @@ def test_saving_and_logging_intervals_do_not_make_an_artefact_stale(tmp_path):
 def test_an_artefact_changed_on_disk_is_not_current_and_its_readers_refuse_it(tmp_path):
     import pytest
 
-    from recipes.common.provenance import ArtefactChanged, check_unchanged, has_changed
+    from anysafe_trl.pipeline.provenance import ArtefactChanged, check_unchanged, has_changed
 
     artefact, source = tmp_path / "metrics.json", tmp_path / "filter.pt"
     artefact.write_text('{"success": 0.9}')
@@ -45,7 +45,7 @@ def test_a_resumable_artefact_relies_on_its_own_check(tmp_path):
 
 
 def _trained(tmp_path, settings):
-    from recipes.common.runs import replacing
+    from anysafe_trl.pipeline.runs import replacing
 
     path, source = tmp_path / "world_model.pt", tmp_path / "dataset.json"
     source.write_text("rows")
@@ -57,7 +57,7 @@ def _trained(tmp_path, settings):
 def test_a_change_that_fails_before_writing_puts_the_finished_artefact_back(tmp_path):
     import pytest
 
-    from recipes.common.runs import replacing
+    from anysafe_trl.pipeline.runs import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     before = {p.name: p.read_text() for p in tmp_path.iterdir()}
@@ -74,7 +74,7 @@ def test_a_change_that_fails_before_writing_puts_the_finished_artefact_back(tmp_
 def test_an_interrupted_change_keeps_the_old_artefact_until_asked_for_again(tmp_path):
     import pytest
 
-    from recipes.common.runs import replacing
+    from anysafe_trl.pipeline.runs import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     for steps in (5, 6):  # two interrupted changes: the first artefact set aside is kept
@@ -92,7 +92,7 @@ def test_an_interrupted_change_keeps_the_old_artefact_until_asked_for_again(tmp_
 
 
 def test_a_finished_change_removes_what_it_replaced(tmp_path):
-    from recipes.common.runs import replacing
+    from anysafe_trl.pipeline.runs import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     with replacing("world_model", [path], [source], {"steps": 5}, redo=False):

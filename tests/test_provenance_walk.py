@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from anysafe_trl.pipeline.provenance import BOOKKEEPING, normalise
 from recipes import dubins, franka_sweep, point_mass
-from recipes.common.provenance import BOOKKEEPING, normalise
 from recipes.dubins.pipeline import RECIPE as DUBINS
 from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 

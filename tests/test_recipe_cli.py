@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from recipes.common.cli import run_recipe
-from recipes.common.runs import RunFolderBusy, run_folder_lock, run_in_processes, run_stages
+from anysafe_trl.pipeline.cli import run_recipe
+from anysafe_trl.pipeline.runs import RunFolderBusy, run_folder_lock, run_in_processes, run_stages
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ def _process_and_threads(job):
 
 _KILLED_CALLER = """
 import os, sys, time
-from recipes.common.runs import run_in_processes
+from anysafe_trl.pipeline.runs import run_in_processes
 
 def job(path):
     path.write_text(str(os.getpid()))

@@ -9,10 +9,10 @@ from typing import Literal, get_args
 from anysafe_trl._checks import require_counts, require_level, require_positive
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.pipeline.config import RunOptions
+from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.dubins import AvoidGrid, DubinsCarParams
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
-from recipes.common.config import RunOptions
-from recipes.common.runs import SMOKE_REACH_AVOID
 from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
 
 SPLITS = ("train", "val", "calibration", "test")

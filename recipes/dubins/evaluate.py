@@ -23,6 +23,8 @@ from anysafe_trl.evaluation import (
 )
 from anysafe_trl.modules import CriticRefinedActor, LeastRestrictiveFilter
 from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
+from anysafe_trl.pipeline.runs import encode_rows
+from anysafe_trl.pipeline.stages import filter_path
 from anysafe_trl.tasks.dubins import (
     ConstantTurnPolicy,
     DubinsCarEnv,
@@ -36,8 +38,6 @@ from anysafe_trl.tasks.dubins import (
 )
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model
-from recipes.common.runs import encode_rows
-from recipes.common.stages import filter_path
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.filters import (
     FIXED_CENTRE,

@@ -26,13 +26,13 @@ from anysafe_trl.modules import (
     load_projector,
     train_failure_classifier,
 )
+from anysafe_trl.pipeline.provenance import is_current, record_inputs
+from anysafe_trl.pipeline.runs import encode_rows
+from anysafe_trl.pipeline.stages import imagination_env
+from anysafe_trl.pipeline.task import FilterVariant
 from anysafe_trl.tasks.dubins import DubinsCarEnv, render_dubins
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMWorldModel
-from recipes.common.provenance import is_current, record_inputs
-from recipes.common.runs import encode_rows
-from recipes.common.stages import imagination_env
-from recipes.common.task import FilterVariant
 
 if TYPE_CHECKING:
     from recipes.dubins.config import DubinsRecipeConfig
@@ -246,7 +246,7 @@ def training_env(
     between = [] if parts.latent_map is None else [project_latent_transform(parts.latent_map)]
     sample = config.filter.sample
     return imagination_env(
-        config, world_model, start_latents, relabel, sample=sample, between=between
+        world_model, start_latents, relabel, config.filter, sample=sample, between=between
     )
 
 

@@ -16,6 +16,9 @@ from torchrl.envs import EnvBase
 from anysafe_trl.calibration import similar_pair_scores
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import labelled_rows, position_kernel_similarity, row_latents
+from anysafe_trl.pipeline.runs import remove_stale
+from anysafe_trl.pipeline.stages import labelled_split, load_dataset
+from anysafe_trl.pipeline.task import CalibrationFile, ProjectorJob
 from anysafe_trl.tasks.dubins import (
     DubinsAvoidSet,
     collect_dubins_dataset,
@@ -23,9 +26,6 @@ from anysafe_trl.tasks.dubins import (
     dubins_positions_within,
 )
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
-from recipes.common.runs import remove_stale
-from recipes.common.stages import labelled_split, load_dataset
-from recipes.common.task import CalibrationFile, ProjectorJob
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.evaluate import (
     calibration_name,

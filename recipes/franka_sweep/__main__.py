@@ -4,7 +4,7 @@ Without a preset name the ``quick`` preset runs; options after the preset overri
 (``python -m recipes.franka_sweep quick --help`` lists them).
 """
 
-from recipes.common.cli import run_recipe
+from anysafe_trl.pipeline.cli import run_recipe
 from recipes.franka_sweep.config import PRESETS
 from recipes.franka_sweep.pipeline import run
 

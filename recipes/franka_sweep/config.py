@@ -10,10 +10,10 @@ from anysafe_trl._checks import require_counts, require_level
 from anysafe_trl.calibration import conformal_rank
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
+from anysafe_trl.pipeline.config import RunOptions
+from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
-from recipes.common.config import RunOptions
-from recipes.common.runs import SMOKE_REACH_AVOID
 
 Stage = Literal[
     "collect",

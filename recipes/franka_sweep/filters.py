@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from anysafe_trl.data import OfflineDataset
-from recipes.common.stages import bank_rows
-from recipes.common.task import FilterVariant
+from anysafe_trl.pipeline.stages import bank_rows
+from anysafe_trl.pipeline.task import FilterVariant
 from recipes.franka_sweep.config import FIXED_REGIONS, FrankaSweepRecipeConfig
 
 

@@ -26,9 +26,9 @@ from anysafe_trl.modules import (
     similarity_margin,
 )
 from anysafe_trl.objectives import load_safety_networks
+from anysafe_trl.pipeline.runs import encode_rows
+from anysafe_trl.pipeline.stages import filter_path
 from anysafe_trl.world_models import load_world_model
-from recipes.common.runs import encode_rows
-from recipes.common.stages import filter_path
 from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
 from recipes.franka_sweep.evaluate import (
     ReplayActions,

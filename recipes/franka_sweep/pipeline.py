@@ -1,6 +1,6 @@
 """The Franka sweep recipe's pipeline: the shared stages, bound to its task, and its scenes."""
 
-from recipes.common.stages import Recipe
+from anysafe_trl.pipeline.stages import Recipe
 from recipes.franka_sweep.task import TASK, constraints
 
 RECIPE = Recipe(TASK, {"constraints": constraints})

@@ -20,6 +20,9 @@ from anysafe_trl.modules import (
     object_occupancy_similarity,
     train_failure_classifier,
 )
+from anysafe_trl.pipeline.runs import collect_dataset, encode_rows
+from anysafe_trl.pipeline.stages import imagination_env, load_dataset, load_run_margin
+from anysafe_trl.pipeline.task import CalibrationFile, ProjectorJob
 from anysafe_trl.tasks.franka_sweep import (
     TableRegion,
     collect_franka_sweep_dataset,
@@ -27,9 +30,6 @@ from anysafe_trl.tasks.franka_sweep import (
 )
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel, load_world_model
-from recipes.common.runs import collect_dataset, encode_rows
-from recipes.common.stages import imagination_env, load_dataset, load_run_margin
-from recipes.common.task import CalibrationFile, ProjectorJob
 from recipes.franka_sweep.config import FIXED_REGIONS, FrankaSweepRecipeConfig
 from recipes.franka_sweep.evaluate import calibration_scores as sweep_calibration_scores
 from recipes.franka_sweep.filters import (
@@ -197,7 +197,7 @@ class FrankaSweepTask:
             constraints = inputs["bank"][:1]
         seed = config.filter.training.seed
         relabel = ConstraintRelabel(constraints, margin, seed=seed)
-        return imagination_env(config, model, start_latents, relabel, sample=False)
+        return imagination_env(model, start_latents, relabel, config.filter, sample=False)
 
     def evaluate(self, config: FrankaSweepRecipeConfig) -> dict:
         """Replayed sweeps, selectivity, the edge sweep and the diagnosis."""

@@ -1,6 +1,6 @@
 """The point-mass recipe: ``python -m recipes.point_mass [smoke|quick] [--options]``."""
 
-from recipes.common.cli import run_recipe
+from anysafe_trl.pipeline.cli import run_recipe
 from recipes.point_mass.recipe import PRESETS, RECIPE
 
 if __name__ == "__main__":

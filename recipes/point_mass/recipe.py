@@ -14,22 +14,20 @@ from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.modules import ProjectorTrainingConfig, position_kernel_similarity
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
-from anysafe_trl.tasks.point_mass import collect_point_mass_dataset, render_point_mass
-from anysafe_trl.transforms import ConstraintRelabel
-from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
-from recipes.common.config import FilterStage, RunOptions, WorldModelStage
-from recipes.common.runs import SMOKE_REACH_AVOID, encode_rows
-from recipes.common.stages import (
+from anysafe_trl.pipeline.config import FilterStage, RunOptions, WorldModelStage
+from anysafe_trl.pipeline.defaults import AnySafeDefaults
+from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID, encode_rows
+from anysafe_trl.pipeline.stages import (
     Recipe,
-    bank_rows,
     filter_path,
-    imagination_env,
     labelled_split,
     load_dataset,
     load_run_margin,
     load_run_world_model,
 )
-from recipes.common.task import CalibrationFile, FilterVariant, ProjectorJob
+from anysafe_trl.pipeline.task import FilterVariant, ProjectorJob
+from anysafe_trl.tasks.point_mass import collect_point_mass_dataset, render_point_mass
+from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 
 Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
 
@@ -84,7 +82,7 @@ class PointMassRecipeConfig(RunOptions):
     stages: tuple[Stage, ...] = get_args(Stage)
 
 
-class PointMassTask:
+class PointMassTask(AnySafeDefaults):
     """Positions label the projector; disjoint pairs closer than ``eps`` calibrate.
 
     Examples:
@@ -92,8 +90,6 @@ class PointMassTask:
         >>> [file.name for file in task.calibration_files(PRESETS["smoke"][1])]
         ['calibration.pt']
     """
-
-    extra_inputs: tuple[str, ...] = ()
 
     def dataset_expectations(self, config):
         """The splits and episode length a cached dataset must have."""
@@ -129,10 +125,6 @@ class PointMassTask:
         similarity = functools.partial(position_kernel_similarity, bandwidth=config.label_bandwidth)
         return ProjectorJob(rows, test, config.projector, similarity, label_key="state")
 
-    def calibration_files(self, config):
-        """One threshold, ``calibration.pt``."""
-        return [CalibrationFile("calibration.pt", config.alpha, config.eps)]
-
     def calibration_scores(self, config, margin, model):
         """Scores of disjoint pairs of calibration images closer than ``eps``."""
 
@@ -144,21 +136,6 @@ class PointMassTask:
             rows, margin, eps=config.eps, num_pairs=config.pairs, similar=similar, label_key="state"
         )
         return {config.eps: scores}
-
-    def filter_variants(self, config):
-        """AnySafe only."""
-        return [FilterVariant("anysafe")]
-
-    def filter_inputs(self, config, model, dataset, variants):
-        """A constraint bank of training images (seeded)."""
-        train = dataset["train"]
-        return {"bank": encode_rows(model, train[bank_rows(config, len(train))])["latent"]}
-
-    def filter_env(self, config, variant, inputs, model, start_latents):
-        """Imagination under the projector's cosine margin."""
-        margin, seed = load_run_margin(config), config.filter.training.seed
-        relabel = ConstraintRelabel(inputs["bank"], margin, seed=seed)
-        return imagination_env(config, model, start_latents, relabel, sample=False)
 
     @torch.no_grad()
     def evaluate(self, config):

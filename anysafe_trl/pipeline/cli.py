@@ -12,8 +12,8 @@ import tyro
 
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import DatasetError
-from recipes.common.provenance import ArtefactChanged, RecordUnreadable
-from recipes.common.runs import RunFolderBusy, RunFolderUnusable
+from anysafe_trl.pipeline.provenance import ArtefactChanged, RecordUnreadable
+from anysafe_trl.pipeline.runs import RunFolderBusy, RunFolderUnusable
 
 
 def run_recipe(
@@ -60,7 +60,9 @@ def run_recipe(
         signal.signal(signal.SIGTERM, previous)
 
 
-def recipe_config(presets: dict[str, tuple[str, Any]], args: list[str], description: str = ""):
+def recipe_config(
+    presets: dict[str, tuple[str, Any]], args: list[str], description: str = ""
+) -> Any:
     """The configuration that ``[preset] [--options]`` names (``quick`` when no preset is named).
 
     What the recipes' command line parses, for tools that run a recipe and then read its run
@@ -76,9 +78,15 @@ def recipe_config(presets: dict[str, tuple[str, Any]], args: list[str], descript
         with a one-line message.
 
     Examples:
-        >>> from recipes.dubins.config import PRESETS
-        >>> recipe_config(PRESETS, ["smoke", "--filter.horizon", "3"]).filter.horizon
+        >>> from dataclasses import dataclass
+        >>> @dataclass(frozen=True)
+        ... class Config:
+        ...     steps: int = 100
+        >>> presets = {"smoke": ("seconds", Config(steps=2)), "quick": ("the default", Config())}
+        >>> recipe_config(presets, ["smoke", "--steps", "3"]).steps
         3
+        >>> recipe_config(presets, []).steps
+        100
     """
     if args and not args[0].startswith("-") and args[0] not in presets:
         sys.exit(f"error: unknown preset {args[0]!r}; the presets are {', '.join(presets)}.")

@@ -1,4 +1,4 @@
-"""What a task supplies to the shared stages of `recipes.common.stages`.
+"""What a task supplies to the shared stages of `anysafe_trl.pipeline.stages`.
 
 A recipe is a task, a configuration and an evaluation. The shared stages collect the dataset,
 train the world model and the projector, calibrate the threshold, train the filters and write
@@ -100,10 +100,15 @@ class CalibrationFile:
 class Task(Protocol):
     """What differs between recipes; the shared stages call it for each such piece.
 
+    A task is any class with these methods; ``examples/own_pixel_task.py`` is a whole one, and
+    the architecture page walks through writing one.
+
     Examples:
-        >>> from recipes.point_mass.recipe import PointMassTask
-        >>> [variant.name for variant in PointMassTask().filter_variants(None)]
-        ['anysafe']
+        >>> class OneFilter:  # one of the methods, as a task writes it
+        ...     def filter_variants(self, config):
+        ...         return [FilterVariant("anysafe"), FilterVariant("fixed", calibrated=False)]
+        >>> [variant.name for variant in OneFilter().filter_variants(None)]
+        ['anysafe', 'fixed']
 
     ``config`` is the recipe's configuration. The shared stages read its ``run_dir``,
     ``redo``, ``progress``, ``device``, ``world_model.training`` and ``filter`` (``training``,

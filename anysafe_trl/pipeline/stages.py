@@ -1,7 +1,7 @@
 """The stages every recipe runs; each asks the recipe's `Task` for what differs.
 
 Each stage caches its artefact in the run folder and records what it was made from
-(`recipes.common.provenance`), so a later run reuses what is current and remakes what is
+(`anysafe_trl.pipeline.provenance`), so a later run reuses what is current and remakes what is
 not. `Recipe` binds them to a task, in pipeline order.
 """
 
@@ -33,10 +33,9 @@ from anysafe_trl.modules import (
     train_projector,
 )
 from anysafe_trl.objectives import train_reach_avoid
-from anysafe_trl.recording import RerunLogger
-from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
-from recipes.common.provenance import ArtefactChanged, digest, is_current, record_inputs
-from recipes.common.runs import (
+from anysafe_trl.pipeline.config import FilterStage
+from anysafe_trl.pipeline.provenance import ArtefactChanged, digest, is_current, record_inputs
+from anysafe_trl.pipeline.runs import (
     collect_dataset,
     encode_rows,
     load_metrics,
@@ -48,7 +47,9 @@ from recipes.common.runs import (
     training_device,
     unfinished_filters,
 )
-from recipes.common.task import FilterVariant, Task
+from anysafe_trl.pipeline.task import FilterVariant, Task
+from anysafe_trl.recording import RerunLogger
+from anysafe_trl.world_models import RSSMWorldModel, load_world_model, train_world_model
 
 Stage = Callable[[Any], Path]
 
@@ -97,7 +98,7 @@ def stage_records(task: Task, config: Any) -> dict[str, StageRecord]:
 
     The one place that says what each stage reads: the stages record it, and a run checks
     before any work that no stage it runs would read a stale artefact
-    ([`Recipe.check_inputs`][recipes.common.stages.Recipe.check_inputs]).
+    ([`Recipe.check_inputs`][anysafe_trl.pipeline.stages.Recipe.check_inputs]).
     """
     settings = task.settings(config)
     dataset = (_path(config, "dataset"), *(_path(config, name) for name in task.extra_inputs))
@@ -231,16 +232,22 @@ def filter_path(config: Any, variant: FilterVariant) -> Path:
     return _path(config, "filters") / f"{variant.name}.pt"
 
 
-def start_latents(config: Any, model: RSSMWorldModel, dataset: OfflineDataset) -> TensorDict:
-    """The imagination's start latents, seeded.
+def start_latents(model: RSSMWorldModel, train: TensorDictBase, stage: FilterStage) -> TensorDict:
+    """The imagination's start latents, seeded by ``stage.training.seed``.
 
-    They are every training episode's posteriors, then single-image latents of
-    ``filter.single_image_starts`` training images.
+    Args:
+        model: the world model that encodes them.
+        train: the training split's rows (``"pixels"``, ``"proprio"`` where the model reads it,
+            and the episode layout `RSSMWorldModel.observe_episodes` reads).
+        stage: the filter stage's settings (``single_image_starts``, ``training.seed``).
+
+    Returns:
+        ``"state"`` and ``"belief"`` of every training episode's posteriors, then of
+        ``stage.single_image_starts`` single training images.
     """
-    train = dataset["train"]
-    generator = torch.Generator().manual_seed(config.filter.training.seed + 1)
+    generator = torch.Generator().manual_seed(stage.training.seed + 1)
     single = torch.randperm(train.shape[0], generator=generator)
-    single = single[: config.filter.single_image_starts].sort().values
+    single = single[: stage.single_image_starts].sort().values
     return torch.cat(
         (
             model.observe_episodes(train).select("state", "belief"),
@@ -250,30 +257,29 @@ def start_latents(config: Any, model: RSSMWorldModel, dataset: OfflineDataset) -
 
 
 def imagination_env(
-    config: Any,
     model: RSSMWorldModel,
     start_latents: TensorDictBase,
     relabel: Transform,
+    stage: FilterStage,
     *,
     sample: bool,
     between: Sequence[Transform] = (),
 ) -> TransformedEnv:
-    """A filter's training env: ``filter.horizon`` imagined steps from the start latents.
+    """A filter's training env: ``stage.horizon`` imagined steps from the start latents.
 
     Args:
-        config: the recipe configuration (its ``filter`` settings).
         model: the world model that imagines.
         start_latents: the `start_latents`.
-        relabel: the `ConstraintRelabel` that draws the
-            constraints and writes the margins.
+        relabel: the `ConstraintRelabel` that draws the constraints and writes the margins.
+        stage: the filter stage's settings (``imagined_envs``, ``horizon``, ``training.seed``).
         sample: sample the stochastic states in imagination (else follow the prior means).
         between: transforms between the step counter and ``relabel``.
     """
-    seed = config.filter.training.seed
+    seed = stage.training.seed
     base = LatentImaginationEnv(
-        model, start_latents, num_envs=config.filter.imagined_envs, sample=sample, seed=seed
+        model, start_latents, num_envs=stage.imagined_envs, sample=sample, seed=seed
     )
-    steps = StepCounter(max_steps=config.filter.horizon)
+    steps = StepCounter(max_steps=stage.horizon)
     return TransformedEnv(base, Compose(steps, *between, relabel))
 
 
@@ -327,7 +333,7 @@ def _train_variants(task: Task, config: Any, todo: list[FilterVariant], folder: 
     dataset = load_dataset(task, config)
     shared = {"task": task.filter_inputs(config, model, dataset, todo), "start_latents": None}
     if any(variant.imagined for variant in todo):
-        shared["start_latents"] = start_latents(config, model, dataset)
+        shared["start_latents"] = start_latents(model, dataset["train"], config.filter)
     shared["delta"] = None
     if any(variant.calibrated for variant in todo):
         threshold = _path(config, task.calibration_files(config)[0].name)
@@ -383,9 +389,12 @@ class Recipe:
             configuration, run after collect in the given order.
 
     Examples:
-        >>> from recipes.dubins.task import TASK, ground_truth
-        >>> list(Recipe(TASK, {"ground_truth": ground_truth}).stages)[:3]
-        ['collect', 'ground_truth', 'world_model']
+        >>> def ground_truth(config):  # a task's own stage, returning its artefact's path
+        ...     return config.run_dir / "ground_truth.pt"
+        >>> recipe = Recipe(task=None, own={"ground_truth": ground_truth})
+        >>> list(recipe.stages)  # doctest: +NORMALIZE_WHITESPACE
+        ['collect', 'ground_truth', 'world_model', 'projector', 'calibrate', 'filter',
+         'evaluate', 'report']
     """
 
     def __init__(self, task: Task, own: Mapping[str, Stage] | None = None) -> None:
@@ -457,7 +466,7 @@ class Recipe:
     def run(self, config: Any) -> dict[str, Path]:
         """Run the stages in ``config.stages``, in pipeline order; returns their artefacts.
 
-        Before any stage, [`check_inputs`][recipes.common.stages.Recipe.check_inputs] refuses
+        Before any stage, [`check_inputs`][anysafe_trl.pipeline.stages.Recipe.check_inputs] refuses
         a run that would read a stale artefact.
         """
         return run_stages(self.stages, config, check=self.check_inputs)

@@ -26,9 +26,7 @@ from anysafe_trl.allocator import reuse_freed_memory
 from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
-from anysafe_trl.threads import usable_cores, use_threads
-from anysafe_trl.world_models import RSSMWorldModel
-from recipes.common.provenance import (
+from anysafe_trl.pipeline.provenance import (
     check_records,
     check_unchanged,
     has_changed,
@@ -36,6 +34,8 @@ from recipes.common.provenance import (
     record_path,
     record_resumable,
 )
+from anysafe_trl.threads import usable_cores, use_threads
+from anysafe_trl.world_models import RSSMWorldModel
 
 # Seconds over which a run measures the cores other processes keep busy.
 THREAD_CHECK_SECONDS = 0.25

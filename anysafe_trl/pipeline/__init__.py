@@ -1,0 +1,36 @@
+"""The pipeline a task runs: shared stages, the `Task` protocol, run folders and the CLI.
+
+A task supplies what differs (its data, labels, constraint bank, filter envs and evaluation)
+through the `Task` protocol; `Recipe` binds the shared stages to it (collect, world model,
+projector, calibration, filters, evaluation, report). Each stage caches its artefact in the
+run folder with a record of what it was made from, so a rerun remakes only what is stale.
+`run_recipe` is the command line of a recipe: a preset, then overrides of its fields.
+
+The repository's recipes (`recipes/dubins`, `recipes/franka_sweep`, `recipes/point_mass`) are
+built on this module only; a task of your own is built the same way in your own project.
+"""
+
+from anysafe_trl.pipeline.cli import recipe_config, run_recipe
+from anysafe_trl.pipeline.config import FilterStage, RunOptions, WorldModelStage
+from anysafe_trl.pipeline.defaults import AnySafeDefaults
+from anysafe_trl.pipeline.runs import encode_rows, load_metrics
+from anysafe_trl.pipeline.stages import Recipe, imagination_env, start_latents
+from anysafe_trl.pipeline.task import CalibrationFile, FilterVariant, ProjectorJob, Task
+
+__all__ = [
+    "AnySafeDefaults",
+    "CalibrationFile",
+    "FilterStage",
+    "FilterVariant",
+    "ProjectorJob",
+    "Recipe",
+    "RunOptions",
+    "Task",
+    "WorldModelStage",
+    "encode_rows",
+    "imagination_env",
+    "load_metrics",
+    "recipe_config",
+    "run_recipe",
+    "start_latents",
+]

@@ -1,0 +1,240 @@
+"""A task of your own on the installed pipeline: a cart with momentum, seen in 32 px images.
+
+The cart moves on a rail, ``v' = clip(v + 0.2 u, -1, 1)`` and ``x' = clip(x + 0.1 v', -1, 1)``
+with ``u`` in ``[-1, 1]``; it must never come within ``eps`` of the cart position shown in a
+constraint image. An image shows where the cart is, not how fast it moves, so the filter must
+learn the momentum from the world model's history: from full speed the cart needs 0.2 to stop.
+The ground truth is exact: a state is safe when braking at full force never enters the
+constraint's interval.
+
+This file is written as a user writes one, outside the repository, against the installed
+``anysafe_trl`` only: its renderer, its data, its `Task` and its evaluation beside the ground
+truth. Run it with ``python own_pixel_task.py [smoke|quick] [--options]``; ``--help`` lists
+the options.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Literal, get_args
+
+import torch
+from tensordict import TensorDict
+
+from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
+from anysafe_trl.data import write_offline_dataset
+from anysafe_trl.evaluation import SafetyConfusion
+from anysafe_trl.modules import ProjectorTrainingConfig, position_kernel_similarity
+from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.pipeline import (
+    AnySafeDefaults,
+    FilterStage,
+    FilterVariant,
+    ProjectorJob,
+    Recipe,
+    RunOptions,
+    WorldModelStage,
+    encode_rows,
+    run_recipe,
+)
+from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
+from anysafe_trl.pipeline.stages import (
+    filter_path,
+    labelled_split,
+    load_dataset,
+    load_run_margin,
+    load_run_world_model,
+)
+from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
+
+Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
+SIZE = 32
+
+
+def render_cart(x: torch.Tensor) -> torch.Tensor:
+    """Images ``[N, 3, 32, 32]`` (uint8) of a cart at positions ``x`` ``[N]`` of ``[-1, 1]``."""
+    centres = (torch.arange(SIZE) + 0.5) / SIZE * 2 - 1
+    column = torch.exp(-((centres - x[:, None]) ** 2) / (2 * (2 / SIZE) ** 2))
+    rows = (centres.abs() < 0.25).float()
+    image = (255 * column[:, None, :] * rows[None, :, None]).to(torch.uint8)
+    return image[:, None].expand(-1, 3, -1, -1).contiguous()
+
+
+def step(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One step of ``[N, 2]`` states ``(x, v)``; the rail's ends stop the cart."""
+    v = (state[:, 1] + 0.2 * u).clamp(-1, 1)
+    x = state[:, 0] + 0.1 * v
+    v = torch.where(x.abs() > 1, torch.zeros_like(v), v)
+    return torch.stack((x.clamp(-1, 1), v), -1)
+
+
+def truly_safe(state: torch.Tensor, centre: torch.Tensor, eps: float) -> torch.Tensor:
+    """Whether braking at full force from each state keeps it ``eps`` away from ``centre``."""
+    safe = (state[:, 0] - centre).abs() >= eps
+    for _ in range(5):  # from |v| <= 1, braking stops the cart within 5 steps
+        state = step(state, (-state[:, 1] / 0.2).clamp(-1, 1))
+        safe &= (state[:, 0] - centre).abs() >= eps
+    return safe
+
+
+@dataclass(frozen=True)
+class CartConfig(RunOptions):
+    """Keep the cart ``eps`` away from where a constraint image shows it.
+
+    Args:
+        episodes: episodes of the train, calibration and test splits.
+        steps: steps per episode.
+        eps: failure radius.
+        alpha: calibration miscoverage.
+        pairs: calibration pairs.
+        constraints: test images used as constraints in the evaluation.
+        world_model: the world model's sizes and training.
+        projector: the projector's training.
+        filter: the filter stage.
+        stages: stages to run, in pipeline order.
+    """
+
+    run_dir: Path = Path("runs/cart-quick")
+    episodes: tuple[int, int, int] = (300, 300, 40)
+    steps: int = 40
+    eps: float = 0.3
+    alpha: float = 0.05
+    pairs: int = 120
+    constraints: int = 20
+    world_model: WorldModelStage = WorldModelStage(
+        RSSMConfig(SIZE, stoch_dim=16, deter_dim=128, hidden_dim=128, channels=16, grayscale=True),
+        WorldModelTrainingConfig(steps=1500, slice_len=24),
+    )
+    projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=2000, hidden=(128,))
+    filter: FilterStage = FilterStage(
+        ReachAvoidTrainingConfig(updates=8000, hidden=(128, 128), next_margin=False), horizon=10
+    )
+    stages: tuple[Stage, ...] = get_args(Stage)
+
+
+class CartTask(AnySafeDefaults):
+    """The cart's data, labels, calibration, filter env and evaluation."""
+
+    def dataset_expectations(self, config):
+        """The splits and episode length a cached dataset must have."""
+        return {"episodes_per_split": self._splits(config), "steps": config.steps}
+
+    def _splits(self, config):
+        return dict(zip(("train", "calibration", "test"), config.episodes, strict=True))
+
+    def collect(self, config, target):
+        """Random forces from random starts, rendered."""
+        generator, splits, first = torch.Generator().manual_seed(0), {}, 0
+        for name, count in self._splits(config).items():
+            u = 2 * torch.rand(count, config.steps, generator=generator) - 1
+            states = [torch.rand(count, 2, generator=generator) * 2 - 1]
+            for t in range(config.steps):
+                states.append(step(states[-1], u[:, t]))
+            state = torch.stack(states, 1).flatten(0, 1)
+            index = torch.arange(config.steps + 1).repeat(count)
+            splits[name] = TensorDict(
+                pixels=render_cart(state[:, 0]),
+                state=state,
+                prev_action=torch.cat((torch.zeros(count, 1), u), 1).reshape(-1, 1),
+                is_init=(index == 0)[:, None],
+                terminated=torch.zeros(len(index), 1, dtype=torch.bool),
+                truncated=(index == config.steps)[:, None],
+                episode=first + torch.arange(count).repeat_interleave(config.steps + 1),
+                batch_size=[len(index)],
+            )
+            first += count
+        return write_offline_dataset(target, splits, self.dataset_expectations(config))
+
+    def world_model_config(self, config, dataset):
+        """32 px images, no proprioception, one action."""
+        return replace(config.world_model.model, image_size=SIZE, proprio_dim=0, action_dim=1)
+
+    def settings(self, config):
+        """What the projector, threshold, filter and metrics are made from."""
+        return {
+            "projector": asdict(config.projector),
+            "calibrate": {"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs},
+            "filter": asdict(config.filter),
+            "evaluate": {"eps": config.eps, "constraints": config.constraints},
+        }
+
+    def projector_job(self, config, model):
+        """Latents labelled by a kernel of the cart positions (not the velocities)."""
+        rows, test = (labelled_split(self, config, s, label_key="state") for s in ("train", "test"))
+        similarity = functools.partial(position_kernel_similarity, bandwidth=config.eps, dims=1)
+        return ProjectorJob(rows, test, config.projector, similarity, label_key="state")
+
+    def calibration_scores(self, config, margin, model):
+        """Scores of disjoint pairs of calibration images less than ``eps`` apart."""
+
+        def similar(a, b):
+            return (a[..., 0] - b[..., 0]).abs() < config.eps
+
+        rows = labelled_split(self, config, "calibration", label_key="state")
+        scores = similar_pair_scores(
+            rows, margin, eps=config.eps, num_pairs=config.pairs, similar=similar, label_key="state"
+        )
+        return {config.eps: scores}
+
+    @torch.no_grad()
+    def evaluate(self, config):
+        """Every test state's posterior latent against the exact safe set, per constraint."""
+        model, test = load_run_world_model(config), load_dataset(self, config)["test"]
+        latents = model.observe_episodes(test)["latent"]
+        chosen = torch.linspace(0, test.shape[0] - 1, config.constraints).long()
+        constraints = encode_rows(model, test[chosen])["latent"]
+        networks = load_safety_networks(filter_path(config, FilterVariant("anysafe")))
+        margin = load_run_margin(config)
+        delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
+        totals = {}
+        for centre, constraint in zip(test["state"][chosen, 0], constraints, strict=True):
+            inputs = TensorDict(latent=latents, constraint=constraint.expand(len(latents), -1))
+            truth = truly_safe(test["state"], centre, config.eps)
+            for name, safe in (
+                ("filter", networks.value(inputs).squeeze(-1) > delta),
+                ("failure_set", margin(latents, inputs["constraint"]).squeeze(-1) > delta),
+                ("always_safe", torch.ones_like(truth)),
+            ):
+                confusion = SafetyConfusion.from_labels(safe, truth)
+                totals[name] = confusion + totals[name] if name in totals else confusion
+        return {"delta": delta, **{name: total.summary() for name, total in totals.items()}}
+
+    def report(self, config, metrics):
+        """The confusion of the filter, its failure set alone and the always-safe guess."""
+        lines = ["# Cart: AnySafe against the exact safe set", "", "| predictor | FPR | recall |"]
+        lines.append("|---|---|---|")
+        for name in ("filter", "failure_set", "always_safe"):
+            lines.append(f"| {name} | {metrics[name]['fpr']:.3f} | {metrics[name]['recall']:.3f} |")
+        return lines
+
+
+RECIPE = Recipe(CartTask())
+SMOKE = CartConfig(
+    run_dir=Path("runs/cart-smoke"),
+    episodes=(16, 40, 4),
+    steps=8,
+    alpha=0.1,
+    pairs=10,
+    constraints=2,
+    world_model=WorldModelStage(
+        RSSMConfig(SIZE, stoch_dim=8, deter_dim=16, hidden_dim=16, channels=4),
+        WorldModelTrainingConfig(steps=4, batch_size=4, slice_len=8),
+    ),
+    projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
+    filter=FilterStage(
+        replace(SMOKE_REACH_AVOID, next_margin=False),
+        imagined_envs=16,
+        horizon=4,
+        single_image_starts=32,
+        constraint_bank=32,
+    ),
+)
+PRESETS = {
+    "smoke": ("Every stage in seconds; its numbers mean nothing.", SMOKE),
+    "quick": ("A full run on a 2-core CPU.", CartConfig()),
+}
+
+if __name__ == "__main__":
+    run_recipe(PRESETS, RECIPE.run, __doc__)

@@ -1,1 +1,0 @@
-"""What every recipe shares: the stages, the `Task` protocol, configuration, runs and the CLI."""
