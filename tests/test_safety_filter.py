@@ -2,7 +2,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.envs import TransformedEnv
+from torchrl.data import Bounded, Categorical, Composite
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from anysafe_trl.modules import LeastRestrictiveFilter
@@ -13,6 +14,7 @@ from anysafe_trl.tasks.dubins import (
     PursuitPolicy,
     sample_safe_starts,
 )
+from anysafe_trl.tasks.point_mass import render_point_mass
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 
@@ -185,6 +187,64 @@ def test_latent_tracker_restarts_only_the_episodes_that_reset(model):
     torch.testing.assert_close(after["latent"][1], before[1])
     single = model.encode_single(after.select("pixels", "proprio")[:1])["latent"]
     torch.testing.assert_close(after["latent"][:1], single)
+
+
+class DotEnv(EnvBase):
+    """A pixel env whose reset can start from given positions (the guide's pattern)."""
+
+    _supports_set_state = True
+
+    def __init__(self, num_envs, state_in_state_spec=True):
+        super().__init__(device="cpu", batch_size=torch.Size([num_envs]))
+        shape = self.batch_size
+        position = Bounded(-1.0, 1.0, (*shape, 2))
+        pixels = Bounded(0, 255, (*shape, 3, 32, 32), dtype=torch.uint8)
+        self.observation_spec = Composite(pixels=pixels, position=position, shape=shape)
+        if state_in_state_spec:
+            self.state_spec = Composite(position=position.clone(), shape=shape)
+        self.action_spec = Bounded(-1.0, 1.0, (*shape, 2))
+        self.reward_spec = Composite(shape=shape)
+        flag = Categorical(2, (*shape, 1), dtype=torch.bool)
+        self.full_done_spec = Composite(done=flag, terminated=flag.clone(), shape=shape)
+
+    def _set_seed(self, seed):
+        pass
+
+    def _observe(self, position):
+        pixels = render_point_mass(position, 32)
+        return TensorDict(pixels=pixels, position=position, batch_size=self.batch_size)
+
+    def _reset(self, tensordict, set_state=False, **kwargs):
+        return self._observe(
+            tensordict["position"] if set_state else torch.zeros(*self.batch_size, 2)
+        )
+
+    def _step(self, tensordict):
+        moved = self._observe((tensordict["position"] + 0.1 * tensordict["action"]).clamp(-1, 1))
+        moved["done"] = moved["terminated"] = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return moved
+
+
+def test_latent_tracker_rolls_a_set_state_env_out_from_given_states():
+    model = RSSMWorldModel(
+        RSSMConfig(
+            32, stoch_dim=4, deter_dim=6, hidden_dim=8, channels=4, action_dim=2, proprio_dim=0
+        )
+    )
+    env = TransformedEnv(DotEnv(3), LatentTracker(model))
+    starts = TensorDict(
+        position=torch.tensor([[0.5, 0.5], [-0.4, 0.2], [0.0, -0.8]]), batch_size=[3]
+    )
+    rollout = env.rollout(4, tensordict=starts.clone(), set_state=True)
+    torch.testing.assert_close(rollout["position"][:, 0], starts["position"])
+    first = model.encode_single(
+        TensorDict(pixels=render_point_mass(starts["position"], 32), batch_size=[3])
+    )
+    torch.testing.assert_close(rollout["latent"][:, 0], first["latent"])
+    # Declared as an observation alone, the state is dropped before the base env's reset.
+    plain = TransformedEnv(DotEnv(3, state_in_state_spec=False), LatentTracker(model))
+    with pytest.raises(KeyError, match="position"):
+        plain.rollout(4, tensordict=starts.clone(), set_state=True)
 
 
 def test_pursuit_policy_drives_into_its_disk_and_safe_starts_are_safe():

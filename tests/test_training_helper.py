@@ -134,3 +134,31 @@ def test_a_callables_fingerprint_holds_what_it_computes_not_where_it_lives():
     assert callable_fingerprint(doubled) != callable_fingerprint(shifted)
     first, second = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)  # other weights
     assert callable_fingerprint(first) != callable_fingerprint(second)
+
+
+def test_a_callables_fingerprint_is_the_same_in_two_processes():
+    # Each process defines the callables afresh (nothing pickled): a partial, a lambda, a
+    # closure; their fingerprints must not depend on addresses or on the process.
+    import subprocess
+    import sys
+
+    code = (
+        "import functools\n"
+        "from anysafe_trl.modules import position_kernel_similarity\n"
+        "from anysafe_trl.training import callable_fingerprint\n"
+        "def scaled(factor):\n"
+        "    def similarity(a, b):\n"
+        "        return factor * (a - b)\n"
+        "    return similarity\n"
+        "kernel = functools.partial(position_kernel_similarity, bandwidth=0.35, dims=2)\n"
+        "for function in (kernel, lambda a, b: a * b, scaled(3.0)):\n"
+        "    print(callable_fingerprint(function))\n"
+    )
+    printed = [
+        subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True
+        ).stdout.splitlines()
+        for _ in range(2)
+    ]
+    assert len(printed[0]) == 3 and printed[0] == printed[1]
+    assert "bandwidth=0.35" in printed[0][0] and " at 0x" not in "".join(printed[0])
