@@ -8,7 +8,9 @@ draws a forbidden angle per episode; the filter is trained either with `train_re
 
 The evaluation counts violations on *savable* starts only: starts outside the forbidden arc
 from which at least one simple strategy (hold a constant torque, or brake) stays out of it
-for the whole horizon, checked on an exact copy of the pendulum's dynamics. Run it from the
+for the whole horizon, checked on an exact copy of the pendulum's dynamics. Each filter's
+switch margin is the smallest that meets a violation target on validation episodes
+(`choose_switch_margin`); other episodes, which no choice looked at, report it. Run it from the
 repository root::
 
     python -m examples.pendulum_filter             # DDPG and TD3, discounts 0.9 and 0.99
@@ -37,6 +39,7 @@ from torchrl.envs import (
 )
 from torchrl.objectives import SoftUpdate
 
+from anysafe_trl.evaluation import choose_switch_margin, wilson_interval
 from anysafe_trl.modules import (
     LeastRestrictiveFilter,
     make_constraint_actor,
@@ -191,53 +194,76 @@ def swing_up(td: TensorDict) -> TensorDict:
     return td.set("action", torch.where(velocity >= 0, 1.0, -1.0))
 
 
-@torch.no_grad()
-def evaluate(
-    networks: SafetyNetworks | None, num_envs: int, switch_margin: float = 0.0
-) -> dict[str, float]:
-    """Violation rate on savable starts (and the share of steps filtered) over one rollout."""
-    env = pendulum_env(num_envs, seed=123)
-    start = env.reset()
-    angle = torch.atan2(start["latent"][:, 1], start["latent"][:, 0])
-    velocity = start["latent"][:, 2]
-    forbidden = torch.rand(num_envs, generator=torch.Generator().manual_seed(7)) * 2 * math.pi
-    keep = savable(angle, velocity, forbidden)
-    constraints = torch.stack((forbidden.cos(), forbidden.sin(), torch.zeros(num_envs)), -1)
-    policy = swing_up
-    if networks is not None:
-        policy = LeastRestrictiveFilter(
+# Seeds of the starts and forbidden angles: the switch margin is chosen on the validation
+# episodes, and the test episodes report the chosen filter.
+SPLIT_SEEDS = {"validation": 123, "test": 456}
+
+
+class Episodes:
+    """One split's pendulums: starts, forbidden angles and the savable starts among them."""
+
+    def __init__(self, num_envs: int, seed: int) -> None:
+        self.env = pendulum_env(num_envs, seed=seed)
+        self.start = self.env.reset()
+        angle = torch.atan2(self.start["latent"][:, 1], self.start["latent"][:, 0])
+        generator = torch.Generator().manual_seed(seed + 7)
+        self.forbidden = torch.rand(num_envs, generator=generator) * 2 * math.pi
+        self.keep = savable(angle, self.start["latent"][:, 2], self.forbidden)
+        zeros = torch.zeros(num_envs)
+        self.constraints = torch.stack((self.forbidden.cos(), self.forbidden.sin(), zeros), -1)
+
+    @torch.no_grad()
+    def rollout(self, policy) -> TensorDict:
+        """``HORIZON`` steps of every pendulum under ``policy``, from the split's starts."""
+        return self.env.rollout(HORIZON, policy, auto_reset=False, tensordict=self.start.clone())
+
+    def violated(self, rollout: TensorDict) -> torch.Tensor:
+        """Whether each savable start's episode entered its forbidden arc."""
+        reached = torch.atan2(rollout["next", "latent"][..., 1], rollout["next", "latent"][..., 0])
+        return inside(reached, self.forbidden.unsqueeze(-1)).any(-1)[self.keep]
+
+    def shield(self, networks: SafetyNetworks):
+        """The swing-up policy filtered by ``networks``, as a function of the switch margin."""
+        return lambda switch_margin: LeastRestrictiveFilter(
             swing_up,
             networks.actor,
             networks.critic,
             threshold=DELTA,
             switch_margin=switch_margin,
-            constraint=constraints,
+            constraint=self.constraints,
         )
-    rollout = env.rollout(HORIZON, policy, auto_reset=False, tensordict=start)
-    reached = torch.atan2(rollout["next", "latent"][..., 1], rollout["next", "latent"][..., 0])
-    violated = inside(reached, forbidden.unsqueeze(-1)).any(-1)
-    filtered = rollout["filtered"].float().mean().item() if networks is not None else 0.0
+
+
+def measured(episodes: Episodes, policy) -> dict[str, float]:
+    """Violations on the savable starts, with their interval, and the share of steps filtered."""
+    rollout = episodes.rollout(policy)
+    violated = episodes.violated(rollout)
+    filtered = rollout["filtered"].float().mean().item() if "filtered" in rollout.keys() else 0.0
+    low, high = wilson_interval(int(violated.sum()), len(violated))
     return {
-        "savable_starts": int(keep.sum()),
-        "violations": violated[keep].float().mean().item(),
+        "savable_starts": len(violated),
+        "violations": violated.float().mean().item(),
+        "violations_ci95": [low, high],
         "steps_filtered": filtered,
     }
 
 
-def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
-    """Train and evaluate each setting; print one line per setting and return the results."""
+def main(argv: list[str] | None = None) -> dict[str, dict]:
+    """Train each setting, choose its switch margin on validation, report it on test."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--updates", type=int, default=20_000)
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.9, 0.99])
     parser.add_argument(
         "--switch-margins", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2, 0.3]
     )
+    parser.add_argument("--violation-target", type=float, default=0.05)
     parser.add_argument("--algorithms", nargs="+", choices=["ddpg", "td3"], default=["ddpg", "td3"])
     parser.add_argument("--own-loop", action="store_true", help="also the hand-written TD3 loop")
     parser.add_argument("--eval-envs", type=int, default=200)
     parser.add_argument("--out", type=Path, default=Path("runs/pendulum"))
     args = parser.parse_args(argv)
-    results = {"unfiltered": evaluate(None, args.eval_envs)}
+    splits = {name: Episodes(args.eval_envs, seed) for name, seed in SPLIT_SEEDS.items()}
+    results = {"unfiltered": {"test": measured(splits["test"], swing_up)}}
     trained = {}
     for algorithm in args.algorithms:
         for gamma in args.gammas:
@@ -253,15 +279,33 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             print(f"trained {name} in {time.perf_counter() - start:.0f} s")
     if args.own_loop:
         trained["own TD3 loop gamma 0.99"] = own_td3_loop(args.updates)
+    validation, test = splits["validation"], splits["test"]
     for name, networks in trained.items():
-        for switch_margin in args.switch_margins:
-            results[f"{name}, switch margin {switch_margin}"] = evaluate(
-                networks, args.eval_envs, switch_margin
-            )
+        choice = choose_switch_margin(
+            validation.shield(networks),
+            validation.rollout,
+            validation.violated,
+            target=args.violation_target,
+            margins=args.switch_margins,
+        )
+        print(f"\n{name}: validation, {len(validation.keep.nonzero())} savable starts\n")
+        print(choice.table())
+        results[name] = {"switch_margin": choice.switch_margin, "validation": choice}
+        if choice.switch_margin is not None:
+            shield = test.shield(networks)(choice.switch_margin)
+            results[name]["test"] = measured(test, shield)
+    print()
     for name, values in results.items():
+        if "test" not in values:
+            print(f"{name:>28}: no switch margin met {args.violation_target} on validation")
+            continue
+        row = values["test"]
+        low, high = row["violations_ci95"]
+        margin = f" at switch margin {values['switch_margin']:g}" if name in trained else ""
         print(
-            f"{name:>42}: violations on {values['savable_starts']} savable starts "
-            f"{values['violations']:.3f}, steps filtered {values['steps_filtered']:.3f}"
+            f"{name:>28}{margin}: test violations on {row['savable_starts']} savable starts "
+            f"{row['violations']:.3f} [{low:.3f}, {high:.3f}], steps filtered "
+            f"{row['steps_filtered']:.3f}"
         )
     return results
 

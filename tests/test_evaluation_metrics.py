@@ -6,6 +6,7 @@ from tensordict import TensorDict
 
 from anysafe_trl.evaluation import (
     SafetyConfusion,
+    choose_switch_margin,
     intervention_selectivity,
     kept_progress,
     rollout_metrics,
@@ -308,3 +309,46 @@ def test_a_fallback_that_shoves_boxes_gets_no_progress_credit():
             assert share <= 0.0
         else:
             assert share == pytest.approx(kept)
+
+
+def _margin_stand_in():
+    risk = torch.linspace(0, 1, 20).reshape(4, 5)
+
+    def make_filter(margin):
+        return lambda td: td.set("filtered", td["risk"] > 1 - margin)
+
+    def rollout(policy):
+        return policy(TensorDict(risk=risk, batch_size=[4, 5]))
+
+    def violated(rollout):
+        return ((rollout["risk"] > 0.7) & ~rollout["filtered"]).any(-1)
+
+    return make_filter, rollout, violated
+
+
+def test_the_switch_margin_chooser_keeps_the_smallest_margin_that_meets_the_target():
+    make_filter, rollout, violated = _margin_stand_in()
+    choice = choose_switch_margin(
+        make_filter, rollout, violated, target=0.0, margins=[0.3, 0.0, 0.25, 0.5]
+    )
+    assert [trial.switch_margin for trial in choice.trials] == [0.0, 0.25, 0.3, 0.5]
+    assert [trial.violations for trial in choice.trials] == [2, 1, 0, 0]
+    assert choice.switch_margin == 0.3
+    # A larger margin filters more steps: the cost the table shows beside the violations.
+    filtered = [trial.steps_filtered for trial in choice.trials]
+    assert filtered == sorted(filtered) and filtered[0] == 0.0
+    assert "| 0.3 | 0.000 [0.000, 0.490] |" in choice.table()
+    unmet = choose_switch_margin(make_filter, rollout, violated, target=0.0, margins=[0.0, 0.1])
+    assert unmet.switch_margin is None and "chosen" not in unmet.table()
+
+
+def test_the_switch_margin_chooser_names_bad_input():
+    make_filter, rollout, violated = _margin_stand_in()
+    with pytest.raises(ValueError, match=r"target must be a violation rate in \[0, 1\]"):
+        choose_switch_margin(make_filter, rollout, violated, target=5.0)
+    with pytest.raises(ValueError, match="margins is empty"):
+        choose_switch_margin(make_filter, rollout, violated, target=0.1, margins=[])
+    with pytest.raises(ValueError, match="no 'applied' entry"):
+        choose_switch_margin(make_filter, rollout, violated, target=0.1, filtered_key="applied")
+    with pytest.raises(ValueError, match=r"one flag per episode, got shape \(4, 5\)"):
+        choose_switch_margin(make_filter, rollout, lambda r: r["filtered"], target=0.1)

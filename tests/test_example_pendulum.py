@@ -33,27 +33,41 @@ def test_savable_starts_are_outside_the_arc_and_can_stay_out():
     assert math.isclose(at_edge, example.DELTA, rel_tol=1e-5)
 
 
-def test_both_training_paths_run_and_the_unfiltered_swing_up_violates(tmp_path):
+def test_both_training_paths_run_and_the_margin_is_chosen_on_validation(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         results = example.main(
             [
-                "--updates", "64", "--gammas", "0.99", "--switch-margins", "0.0",
-                "--algorithms", "ddpg", "td3",
+                "--updates", "64", "--gammas", "0.99", "--switch-margins", "0.3", "0.0",
+                "--violation-target", "1.0", "--algorithms", "ddpg", "td3",
                 "--own-loop", "--eval-envs", "24", "--out", str(tmp_path),
             ]
         )  # fmt: skip
     finally:
         torch.set_num_threads(threads)
-    assert set(results) == {
-        "unfiltered",
-        "ddpg gamma 0.99, switch margin 0.0",
-        "td3 gamma 0.99, switch margin 0.0",
-        "own TD3 loop gamma 0.99, switch margin 0.0",
-    }
-    assert results["unfiltered"]["savable_starts"] > 0
-    assert results["unfiltered"]["violations"] == 1.0  # the swing-up sweeps every angle
-    for values in results.values():
-        assert 0.0 <= values["violations"] <= 1.0 and 0.0 <= values["steps_filtered"] <= 1.0
+    trained = {"ddpg gamma 0.99", "td3 gamma 0.99", "own TD3 loop gamma 0.99"}
+    assert set(results) == {"unfiltered", *trained}
+    unfiltered = results["unfiltered"]["test"]
+    assert unfiltered["savable_starts"] > 0
+    assert unfiltered["violations"] == 1.0  # the swing-up sweeps every angle
+    for name in trained:
+        # Any margin meets a target of 1.0, so the smallest one tried is chosen.
+        choice = results[name]["validation"]
+        assert results[name]["switch_margin"] == choice.switch_margin == 0.0
+        assert [trial.switch_margin for trial in choice.trials] == [0.0, 0.3]
+        test = results[name]["test"]
+        assert test["savable_starts"] == unfiltered["savable_starts"]
+        low, high = test["violations_ci95"]
+        assert (
+            0.0 <= low <= test["violations"] + 1e-9
+            and test["violations"] <= high + 1e-9 <= 1 + 2e-9
+        )
+        assert 0.0 <= test["steps_filtered"] <= 1.0
     assert (tmp_path / "ddpg-gamma0.99.pt").is_file() and (tmp_path / "td3-gamma0.99.pt").is_file()
+
+
+def test_validation_and_test_episodes_differ():
+    validation, test = (example.Episodes(8, seed) for seed in example.SPLIT_SEEDS.values())
+    assert not torch.allclose(validation.start["latent"], test.start["latent"])
+    assert not torch.allclose(validation.forbidden, test.forbidden)

@@ -9,10 +9,18 @@ from anysafe_trl.evaluation.metrics import (
     rescue_rates,
     rollout_metrics,
 )
+from anysafe_trl.evaluation.switch_margin import (
+    MarginTrial,
+    SwitchMarginChoice,
+    choose_switch_margin,
+)
 
 __all__ = [
     "LatentProbeReport",
+    "MarginTrial",
     "SafetyConfusion",
+    "SwitchMarginChoice",
+    "choose_switch_margin",
     "format_rate",
     "intervention_selectivity",
     "kept_progress",
