@@ -24,7 +24,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 from anysafe_trl.checkpoints import load_checkpoint, save_checkpoint
 from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
 from anysafe_trl.objectives import ReachAvoidDDPGLoss, ReachAvoidTrainingConfig
-from anysafe_trl.objectives.training import _CollectionState
+from anysafe_trl.objectives.exact_resume import _CollectionState
 from benchmarks.reach_avoid_update import LATENT, quick_actor, quick_imagination_env
 
 

@@ -115,7 +115,7 @@ class CartConfig(RunOptions):
 
 
 class CartTask(AnySafeDefaults):
-    """The cart's data, labels, calibration, filter env and evaluation."""
+    """The cart's data, labels, calibration pairs and evaluation; the filter is inherited."""
 
     def dataset_expectations(self, config):
         """The splits and episode length a cached dataset must have."""

@@ -263,7 +263,7 @@ def test_a_subset_of_stages_that_would_read_stale_artefacts_is_refused_first(
 KILLED_RUN = """
 import os, signal, sys
 from pathlib import Path
-import anysafe_trl.training as training
+import anysafe_trl.resumable_training as training
 target, after = sys.argv[1], int(sys.argv[2])
 written = []
 save = training.save_checkpoint

@@ -62,7 +62,8 @@ def test_importing_the_generic_packages_loads_no_task():
     code = (
         "import sys\n"
         + "".join(f"import anysafe_trl.{name}\n" for name in packages)
-        + "import anysafe_trl.calibration, anysafe_trl.checkpoints, anysafe_trl.training\n"
+        + "import anysafe_trl.calibration, anysafe_trl.checkpoints\n"
+        + "import anysafe_trl.resumable_training\n"
         + "print(sorted(m for m in sys.modules if m.startswith('anysafe_trl.tasks')))"
     )
     loaded = subprocess.run(

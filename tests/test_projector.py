@@ -239,7 +239,7 @@ def test_row_weights_decide_which_rows_the_pairs_come_from():
 
 
 def test_an_interrupted_projector_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
-    from anysafe_trl.training import ResumableTraining
+    from anysafe_trl.resumable_training import ResumableTraining
 
     rows = synthetic_rows(count=300)
     config = ProjectorTrainingConfig(steps=8, hidden=(16,), batch_size=32)

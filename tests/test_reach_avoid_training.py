@@ -15,8 +15,8 @@ from anysafe_trl.objectives import (
     load_safety_networks,
     train_reach_avoid,
 )
-from anysafe_trl.objectives.training import CHECKPOINT_KIND
-from anysafe_trl.training import ResumableTraining
+from anysafe_trl.objectives.safety_networks import CHECKPOINT_KIND
+from anysafe_trl.resumable_training import ResumableTraining
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 
@@ -289,7 +289,7 @@ def test_user_built_networks_train_with_ddpg_or_td3_and_come_back_trained(tmp_pa
 
 
 def test_td3_keeps_the_actor_still_between_its_delayed_updates(tmp_path):
-    from anysafe_trl.objectives.training import _actor_step_due
+    from anysafe_trl.objectives.reach_avoid_training import _actor_step_due
 
     config = dataclasses.replace(CONFIG, algorithm="td3", td3_policy_delay=2, warmup_updates=2)
     assert [_actor_step_due(config, i) for i in range(6)] == [
@@ -361,7 +361,7 @@ def test_compile_runs_the_compiled_loss_or_falls_back_to_eager_with_a_warning(
 ):
     import warnings
 
-    from anysafe_trl.objectives import training
+    from anysafe_trl.objectives import reach_avoid_training as training
 
     calls = []
 

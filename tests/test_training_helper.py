@@ -4,7 +4,7 @@ from torchrl.record.loggers import CSVLogger
 
 from anysafe_trl.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from anysafe_trl.recording import RerunLogger
-from anysafe_trl.training import ResumableTraining, random_state, set_random_state
+from anysafe_trl.resumable_training import ResumableTraining, random_state, set_random_state
 
 
 def run(path, **overrides):
@@ -122,7 +122,7 @@ def test_a_callables_fingerprint_holds_what_it_computes_not_where_it_lives():
     import functools
 
     from anysafe_trl.modules import position_kernel_similarity
-    from anysafe_trl.training import callable_fingerprint
+    from anysafe_trl.resumable_training import callable_fingerprint
 
     def kernel(width):
         return functools.partial(position_kernel_similarity, bandwidth=width)
@@ -145,7 +145,7 @@ def test_a_callables_fingerprint_is_the_same_in_two_processes():
     code = (
         "import functools\n"
         "from anysafe_trl.modules import position_kernel_similarity\n"
-        "from anysafe_trl.training import callable_fingerprint\n"
+        "from anysafe_trl.resumable_training import callable_fingerprint\n"
         "def scaled(factor):\n"
         "    def similarity(a, b):\n"
         "        return factor * (a - b)\n"

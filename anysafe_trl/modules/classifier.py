@@ -14,7 +14,7 @@ from torchrl.record.loggers import Logger
 
 from anysafe_trl._checks import require_entries
 from anysafe_trl.checkpoints import load_state_strict
-from anysafe_trl.training import (
+from anysafe_trl.resumable_training import (
     ResumableTraining,
     load_finished_checkpoint,
     tensor_fingerprint,
@@ -80,7 +80,7 @@ def train_failure_classifier(
     """Fit a [`FailureClassifier`][] to labelled latents by balanced logistic regression.
 
     With an ``output`` file the run is resumable
-    ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]) and reloads with
+    ([`ResumableTraining`][anysafe_trl.resumable_training.ResumableTraining]) and reloads with
     [`load_failure_classifier`][].
 
     Args:

@@ -15,7 +15,7 @@ from torchrl.record.loggers import Logger
 from anysafe_trl._checks import require_counts, require_entries, require_positive
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.modules.projector import FailureProjector, OccupancyFeatures
-from anysafe_trl.training import (
+from anysafe_trl.resumable_training import (
     ResumableTraining,
     callable_fingerprint,
     load_finished_checkpoint,
@@ -324,7 +324,7 @@ def train_projector(
     objects' flattened positions) by mean squared error, a per-row target that is better posed and
     far cheaper than cosines through the occupancy maps. ``similarity`` must then be that label; it
     is checked on the rows. With an ``output`` file the run is resumable
-    ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]): a checkpoint every
+    ([`ResumableTraining`][anysafe_trl.resumable_training.ResumableTraining]): a checkpoint every
     ``checkpoint_every`` steps, tied to the rows, the weights and the similarity's name.
 
     Args:

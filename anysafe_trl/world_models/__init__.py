@@ -2,7 +2,7 @@
 
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
 from anysafe_trl.world_models.rssm import RSSMConfig, RSSMImagination, RSSMWorldModel
-from anysafe_trl.world_models.training import (
+from anysafe_trl.world_models.world_model_training import (
     WorldModelTrainingConfig,
     load_world_model,
     train_world_model,

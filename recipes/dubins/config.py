@@ -13,7 +13,35 @@ from anysafe_trl.pipeline.config import RunOptions
 from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.dubins import AvoidGrid, DubinsCarParams
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
-from recipes.dubins.filters import TABLE_I, TABLE_II, Variant
+
+# The filters of the report: the method, Table I's baselines and Table II's conditioning
+# ablations (recipes/dubins/filters.py builds each).
+Variant = Literal[
+    "anysafe",
+    "latent_fix",
+    "no_projector",
+    "latent_fix_cont",
+    "z_x_prototypes",
+    "z_x_projected",
+    "projected_x_projected",
+    "privileged_any",
+    "privileged_fix",
+]
+
+TABLE_I: tuple[Variant, ...] = (
+    "privileged_fix",
+    "privileged_any",
+    "latent_fix",
+    "latent_fix_cont",
+    "no_projector",
+    "anysafe",
+)
+TABLE_II: tuple[Variant, ...] = (
+    "anysafe",
+    "z_x_prototypes",
+    "z_x_projected",
+    "projected_x_projected",
+)
 
 SPLITS = ("train", "val", "calibration", "test")
 
@@ -198,22 +226,19 @@ class FilterStageConfig:
     """Training of the safety filters in imagination.
 
     Args:
-        training: networks and reach-avoid DDPG settings. Its ``saturation_penalty`` is
-            ``1e-3``: without it Privileged-Any's actor settled on one constant full turn
-            (safe rate 0.772), with it the same filter kept 0.992 of the cars safe.
+        training: networks and reach-avoid DDPG settings. Its ``saturation_penalty`` keeps the
+            actor off the action bounds: without it Privileged-Any's actor settles on one
+            constant full turn, which keeps far fewer cars safe.
         variants: filters to train and evaluate (``anysafe`` is the method; the others are
             Table I's baselines and Table II's conditioning ablations; ``all`` is every one).
         imagined_envs: imagined rollouts stepped as one batch.
         horizon: imagination horizon (the public code: 16). Each imagined step drifts the
-            margin a little below the real one, and the targets chain the steps; with
-            ``quick``'s world model trained 1,700 steps, horizon 4 kept 0.964 of the head-on
-            starts safe against 0.896 at 16
-            (``benchmarks.dubins_recall`` measures the drift). ``quick``'s 2, with its
-            5,100 world-model steps and 6,000 updates, was chosen on the validation episodes
-            over three seeds (``benchmarks.training_choices --setting combined``).
+            margin a little below the real one, and the targets chain the steps, so a short
+            horizon keeps more of the head-on starts safe (``benchmarks.dubins_recall``
+            measures the drift). ``quick``'s value was chosen on the validation episodes over
+            three seeds (``benchmarks.training_choices --setting combined``; docs/dubins.md).
         sample: sample the stochastic states in imagination; ``False`` (the default) follows
-            the prior means: the min over time of sampled margins is biased low, and on
-            ``quick`` following the means gave a safe rate of 0.992 against 0.948.
+            the prior means, since the min over time of sampled margins is biased low.
         constraint_half_width: constraints are dataset states with ``|x|, |y|`` at most this
             (the public code: 0.5).
         constraint_bank: constraint images drawn from the training split.

@@ -38,11 +38,9 @@ from anysafe_trl.tasks.dubins import (
 )
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMWorldModel, load_world_model
-from recipes.dubins.config import DubinsRecipeConfig
+from recipes.dubins.config import TABLE_I, TABLE_II, DubinsRecipeConfig
 from recipes.dubins.filters import (
     FIXED_CENTRE,
-    TABLE_I,
-    TABLE_II,
     VARIANTS,
     DubinsVariant,
     VariantParts,

@@ -8,7 +8,6 @@ are conditioned on (`VariantParts`).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -33,21 +32,7 @@ from anysafe_trl.pipeline.task import FilterVariant
 from anysafe_trl.tasks.dubins import DubinsCarEnv, render_dubins
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMWorldModel
-
-if TYPE_CHECKING:
-    from recipes.dubins.config import DubinsRecipeConfig
-
-Variant = Literal[
-    "anysafe",
-    "latent_fix",
-    "no_projector",
-    "latent_fix_cont",
-    "z_x_prototypes",
-    "z_x_projected",
-    "projected_x_projected",
-    "privileged_any",
-    "privileged_fix",
-]
+from recipes.dubins.config import DubinsRecipeConfig
 
 
 @dataclass(frozen=True)
@@ -89,20 +74,6 @@ VARIANTS: dict[str, DubinsVariant] = {
     )
 }
 
-TABLE_I: tuple[Variant, ...] = (
-    "privileged_fix",
-    "privileged_any",
-    "latent_fix",
-    "latent_fix_cont",
-    "no_projector",
-    "anysafe",
-)
-TABLE_II: tuple[Variant, ...] = (
-    "anysafe",
-    "z_x_prototypes",
-    "z_x_projected",
-    "projected_x_projected",
-)
 
 # The constraint of the single-constraint variants (the paper's centre disk).
 FIXED_CENTRE = (0.0, 0.0)

@@ -12,7 +12,7 @@ from torchrl.record.loggers import Logger
 from anysafe_trl._checks import require_counts, require_positive
 from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.recording import RerunLogger
-from anysafe_trl.training import ResumableTraining, load_finished_checkpoint
+from anysafe_trl.resumable_training import ResumableTraining, load_finished_checkpoint
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
 from anysafe_trl.world_models.rssm import RSSMConfig, RSSMWorldModel
 

@@ -2,206 +2,42 @@
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from functools import partial
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
-from torchrl.modules import AdditiveGaussianModule, ValueOperator
+from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import LossModule, SoftUpdate
 from torchrl.record.loggers import Logger
 
-from anysafe_trl.checkpoints import CheckpointError, load_state_strict
-from anysafe_trl.modules.conditioned import make_constraint_actor, make_constraint_critic
+from anysafe_trl.objectives.exact_resume import _CollectionState, _TrainedCritic
 from anysafe_trl.objectives.reach_avoid import (
     DiscountSchedule,
     ReachAvoidDDPGLoss,
     ReachAvoidTD3Loss,
 )
-from anysafe_trl.training import (
+from anysafe_trl.objectives.reach_avoid_config import ReachAvoidTrainingConfig
+from anysafe_trl.objectives.safety_networks import (
+    CHECKPOINT_KIND,
+    SafetyNetworks,
+    _build_networks,
+    _structure,
+)
+from anysafe_trl.resumable_training import (
     ResumableTraining,
-    load_finished_checkpoint,
-    random_state,
-    set_random_state,
     state_fingerprint,
 )
 
-__all__ = [
-    "ReachAvoidTrainingConfig",
-    "SafetyNetworks",
-    "check_reach_avoid_batch",
-    "load_safety_networks",
-    "train_reach_avoid",
-]
-
-CHECKPOINT_KIND = "reach_avoid_networks"
-ALGORITHMS = ("ddpg", "td3")
-
-
-@dataclass(frozen=True)
-class ReachAvoidTrainingConfig:
-    """Networks and optimisation of reach-avoid DDPG.
-
-    The collector gathers ``frames_per_batch`` transitions with the exploring actor, then
-    ``updates_per_batch`` updates follow, until ``updates`` updates are done. The first
-    ``random_frames`` transitions use uniformly random actions.
-
-    Args:
-        updates: gradient updates of actor and critic.
-        batch_size: transitions per update.
-        frames_per_batch: transitions collected between rounds of updates.
-        updates_per_batch: updates after each collected batch.
-        random_frames: transitions collected with random actions before the first update.
-        buffer_size: capacity of the replay buffer.
-        hidden: hidden widths of actor and critic (equal).
-        constraint_embed: width of the constraint embedding.
-        actor_lr: Adam learning rate of the actor.
-        critic_lr: Adam learning rate of the critic.
-        grad_clip: largest gradient norm of each network.
-        tau: soft target-update rate.
-        noise_start: std of the Gaussian exploration noise at the start.
-        noise_end: its std at the end (linear anneal over the run's frames).
-        gamma_initial: discount when the anneal starts.
-        gamma_final: discount after the anneal.
-        gamma_anneal_updates: updates of the anneal (0: ``gamma_final`` at once).
-        warmup_updates: updates at ``g = 0`` before the anneal, without actor steps (the
-            public code's warm-up).
-        next_margin: use the next state's margin in the target (see
-            [`ReachAvoidTD0Estimator`][]).
-        algorithm: ``"ddpg"`` ([`ReachAvoidDDPGLoss`][], the paper's) or ``"td3"``
-            ([`ReachAvoidTD3Loss`][]: twin critics, target smoothing, delayed actor).
-        td3_policy_noise: std of TD3's target-action smoothing noise (action units).
-        td3_noise_clip: TD3's clip of that noise.
-        td3_policy_delay: TD3's critic updates per actor update.
-        saturation_penalty: weight of the actor's mean squared output before ``tanh`` (the
-            losses' ``saturation_penalty``): it keeps the actor from settling on one constant
-            full action where ``tanh`` has no gradient left.
-        compile: ``torch.compile`` the loss computation; where compiling fails, a warning
-            says why and the loss runs eagerly.
-        exact_resume: checkpoints also hold the replay buffer, the collector's current
-            transition and the env's random generators, so that a resumed run continues
-            exactly as if it had never stopped. Checkpoints then fall between collected
-            batches (``checkpoint_every`` must be a multiple of ``updates_per_batch``) and
-            grow with the buffer; without it a resumed run refills the buffer and its weights
-            drift from an uninterrupted run's.
-        checkpoint_every: updates between resumable checkpoints.
-        log_every: updates between logged values.
-        seed: seed of initialisation, noise and sampling.
-
-    Examples:
-        >>> config = ReachAvoidTrainingConfig(updates=1000, updates_per_batch=100)
-        >>> config.total_frames
-        12288
-    """
-
-    updates: int = 20_000
-    batch_size: int = 256
-    frames_per_batch: int = 1024
-    updates_per_batch: int = 64
-    random_frames: int = 2048
-    buffer_size: int = 200_000
-    hidden: tuple[int, ...] = (256, 256, 256)
-    constraint_embed: int = 256
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    grad_clip: float = 10.0
-    tau: float = 0.005
-    noise_start: float = 0.5
-    noise_end: float = 0.1
-    gamma_initial: float = 0.85
-    gamma_final: float = 0.9999
-    gamma_anneal_updates: int = 10_000
-    warmup_updates: int = 0
-    next_margin: bool = True
-    algorithm: str = "ddpg"
-    td3_policy_noise: float = 0.2
-    td3_noise_clip: float = 0.5
-    td3_policy_delay: int = 2
-    saturation_penalty: float = 0.0
-    compile: bool = False
-    exact_resume: bool = False
-    checkpoint_every: int = 1000
-    log_every: int = 100
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("updates", "batch_size", "frames_per_batch", "updates_per_batch"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"ReachAvoidTrainingConfig: {name} must be >= 1.")
-        if self.algorithm not in ALGORITHMS:
-            raise ValueError(
-                f"ReachAvoidTrainingConfig: algorithm must be one of {ALGORITHMS}, got "
-                f"{self.algorithm!r}."
-            )
-        if self.exact_resume and self.checkpoint_every % self.updates_per_batch:
-            raise ValueError(
-                "ReachAvoidTrainingConfig: exact_resume needs checkpoint_every to be a multiple "
-                f"of updates_per_batch (got {self.checkpoint_every} and "
-                f"{self.updates_per_batch}), so that checkpoints fall between batches."
-            )
-        if self.td3_policy_delay < 1:
-            raise ValueError("ReachAvoidTrainingConfig: td3_policy_delay must be >= 1.")
-        if self.buffer_size < self.frames_per_batch:
-            raise ValueError("ReachAvoidTrainingConfig: buffer_size < frames_per_batch.")
-        if not (0 <= self.gamma_initial < 1 and 0 <= self.gamma_final < 1):
-            raise ValueError(
-                "ReachAvoidTrainingConfig: discounts must be in [0, 1), got "
-                f"{self.gamma_initial} and {self.gamma_final}."
-            )
-
-    @property
-    def total_frames(self) -> int:
-        """Transitions the collector gathers over the run."""
-        rounds = math.ceil(self.updates / self.updates_per_batch)
-        random_rounds = math.ceil(self.random_frames / self.frames_per_batch)
-        return (rounds + random_rounds) * self.frames_per_batch
-
-
-@dataclass
-class SafetyNetworks:
-    """A trained fallback policy ``pi(z; c)`` and safety critic ``Q(z, a; c)``.
-
-    Args:
-        actor: writes the fallback action.
-        critic: writes ``"state_action_value"``.
-        metadata: what the caller stored with them (for example the constraint variant).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from anysafe_trl.modules import make_constraint_actor, make_constraint_critic
-        >>> sizes = dict(hidden=(16,), constraint_embed=8)
-        >>> networks = SafetyNetworks(make_constraint_actor(6, 6, 1, **sizes),
-        ...                           make_constraint_critic(6, 6, 1, **sizes), {})
-        >>> td = TensorDict(latent=torch.randn(4, 6), constraint=torch.randn(4, 6), batch_size=[4])
-        >>> networks.value(td).shape
-        torch.Size([4, 1])
-    """
-
-    actor: TensorDictModuleBase
-    critic: TensorDictModuleBase
-    metadata: dict[str, Any]
-
-    def eval(self) -> SafetyNetworks:
-        """Put both networks in eval mode; returns ``self``."""
-        self.actor.eval()
-        self.critic.eval()
-        return self
-
-    @torch.no_grad()
-    def value(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The safety value ``V(z; c) = Q(z, pi(z; c); c)`` of each row, shape ``[..., 1]``."""
-        td = self.actor(tensordict.clone(False))
-        return self.critic(td)["state_action_value"]
+__all__ = ["check_reach_avoid_batch", "train_reach_avoid"]
 
 
 def check_reach_avoid_batch(
@@ -279,7 +115,8 @@ def train_reach_avoid(
     trained ones (for TD3 the critic holds the first twin's weights), ready for a
     [`LeastRestrictiveFilter`][anysafe_trl.modules.LeastRestrictiveFilter].
 
-    Training is resumable ([`ResumableTraining`][anysafe_trl.training.ResumableTraining]): every
+    Training is resumable
+    ([`ResumableTraining`][anysafe_trl.resumable_training.ResumableTraining]): every
     ``checkpoint_every`` updates the networks, targets, optimisers, noise and random state
     are written atomically to ``output``; running again resumes from there (the replay buffer
     is refilled, not restored, unless ``config.exact_resume``) and returns at once for a
@@ -488,120 +325,6 @@ def train_reach_avoid(
     return networks.eval()
 
 
-def load_safety_networks(
-    path: str | os.PathLike,
-    device: torch.device | str | None = None,
-    *,
-    actor: TensorDictModuleBase | None = None,
-    critic: TensorDictModuleBase | None = None,
-) -> SafetyNetworks:
-    """Load the networks of a completed [`train_reach_avoid`][] run.
-
-    Args:
-        path: the checkpoint file.
-        device: device of the returned networks (CPU by default).
-        actor: the same-architecture actor, for a run trained with networks of your own
-            (the built-in ones are rebuilt from the checkpoint).
-        critic: the same-architecture critic, likewise.
-
-    Raises:
-        CheckpointError: the file is missing, truncated, of another kind, incomplete, or its
-            weights do not fit the networks; or the run used networks of your own and
-            ``actor``/``critic`` are not given.
-    """
-    checkpoint = load_finished_checkpoint(path, CHECKPOINT_KIND)
-    if actor is None or critic is None:
-        if checkpoint["dims"] is None:
-            raise CheckpointError(
-                f"{path} was trained with networks of your own: pass actor= and critic= of the "
-                "same architecture to load it."
-            )
-        actor, critic = _build_networks(checkpoint["dims"])
-    load_state_strict(actor, checkpoint["state"]["actor"], path)
-    load_state_strict(critic, checkpoint["state"]["critic"], path)
-    return SafetyNetworks(
-        actor.to(device).eval(), critic.to(device).eval(), dict(checkpoint["metadata"])
-    )
-
-
-class _CollectionState:
-    """The replay buffer, the collector's current transition and the env's generators.
-
-    A checkpoint entry: empty unless ``exact`` (a resumed run then refills its buffer). A
-    state loaded before the buffer and collector exist is applied when they are attached,
-    with torch's random state of the checkpoint: building the collector draws from it (the
-    policy runs once to find its outputs).
-    """
-
-    def __init__(self, env: EnvBase, *, exact: bool) -> None:
-        self.env = env
-        self.exact = exact
-        self.buffer: ReplayBuffer | None = None
-        self.collector: Collector | None = None
-        self._loaded: dict[str, Any] = {}
-
-    def _generators(self) -> list[torch.Generator]:
-        """The private generators of the env and its transforms, in module order."""
-        return [
-            value
-            for module in self.env.modules()
-            for value in vars(module).values()
-            if isinstance(value, torch.Generator)
-        ]
-
-    def attach(self, buffer: ReplayBuffer, collector: Collector) -> None:
-        self.buffer, self.collector = buffer, collector
-        if not self._loaded:
-            return
-        transitions = self._loaded["transitions"]
-        if transitions["rows"]:
-            buffer.extend(TensorDict(transitions["data"], batch_size=[transitions["rows"]]))
-        buffer.writer.load_state_dict(self._loaded["writer"])  # where the next write goes
-        # A tensordict's state dict flattens nested keys ("collector.traj_ids") and its
-        # load_state_dict(strict=False) does not put them back: the trajectory ids are set here.
-        carrier = TensorDict(self._loaded["carrier"], batch_size=collector._carrier.batch_size)
-        collector._carrier.update(carrier.unflatten_keys("."))
-        collector._traj_pool.load_state_dict(self._loaded["traj_pool"])  # the next trajectory id
-        for generator, state in zip(self._generators(), self._loaded["generators"], strict=True):
-            generator.set_state(state)
-        set_random_state(self._loaded["random_state"])
-
-    def state_dict(self) -> dict[str, Any]:
-        if not self.exact or self.buffer is None or self.collector is None:
-            return {}
-        return {
-            # The filled rows only, copied: the storage is allocated at its full capacity, and a
-            # view would save all of it.
-            "transitions": {
-                "rows": len(self.buffer),
-                "data": (
-                    self.buffer.storage[: len(self.buffer)].clone().to_dict() if self.buffer else {}
-                ),
-            },
-            "writer": self.buffer.writer.state_dict(),
-            "carrier": self.collector._carrier.state_dict(),
-            "traj_pool": self.collector._traj_pool.state_dict(),
-            "generators": [generator.get_state() for generator in self._generators()],
-            "random_state": random_state(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._loaded = dict(state)
-
-
-class _TrainedCritic:
-    """The loss's trained critic as a checkpoint entry (TD3 keeps its weights in the loss)."""
-
-    def __init__(self, loss: ReachAvoidDDPGLoss | ReachAvoidTD3Loss) -> None:
-        self.loss = loss
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return self.loss.trained_critic().state_dict()
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        self.loss.trained_critic().load_state_dict(state)
-
-
 class _CompiledOrEager:
     """``torch.compile(loss)``, or ``loss`` itself with a one-line warning where compiling fails.
 
@@ -691,27 +414,6 @@ def _actor_step_due(config: ReachAvoidTrainingConfig, update_index: int) -> bool
     if update_index < config.warmup_updates:
         return False
     return config.algorithm != "td3" or (update_index + 1) % config.td3_policy_delay == 0
-
-
-def _structure(module: torch.nn.Module) -> dict[str, Any]:
-    """A module's class, keys and parameter shapes: what a checkpoint of it must match."""
-    return {
-        "class": type(module).__name__,
-        "in_keys": [str(key) for key in module.in_keys],
-        "out_keys": [str(key) for key in module.out_keys],
-        "shapes": {name: tuple(t.shape) for name, t in module.state_dict().items()},
-    }
-
-
-def _build_networks(dims: dict[str, Any]) -> tuple[TensorDictModule, ValueOperator]:
-    shared = {
-        "hidden": tuple(dims["hidden"]),
-        "constraint_embed": dims["constraint_embed"],
-        "latent_key": dims["latent_key"],
-        "constraint_key": dims["constraint_key"],
-    }
-    sizes = (dims["latent_dim"], dims["constraint_dim"], dims["action_dim"])
-    return make_constraint_actor(*sizes, **shared), make_constraint_critic(*sizes, **shared)
 
 
 @torch.no_grad()
