@@ -6,16 +6,17 @@ Importing it imports MuJoCo (the ``franka`` extra). The env is registered with g
 
 from anysafe_trl.tasks.franka_sweep.config import FrankaSweepConfig, franka_assets_dir
 from anysafe_trl.tasks.franka_sweep.data import (
-    SWEEP_GOAL_AREA,
-    SweepEpisodeScript,
     collect_franka_sweep_dataset,
     merge_franka_sweep_shards,
-    random_region,
-    render_constraint_scenes,
-    simulate_sweep_episode,
 )
 from anysafe_trl.tasks.franka_sweep.env import FrankaSweepEnv
+from anysafe_trl.tasks.franka_sweep.episodes import SweepEpisodeScript, simulate_sweep_episode
 from anysafe_trl.tasks.franka_sweep.regions import TableRegion
+from anysafe_trl.tasks.franka_sweep.scenes import (
+    SWEEP_GOAL_AREA,
+    random_region,
+    render_constraint_scenes,
+)
 from anysafe_trl.tasks.franka_sweep.sweeper import (
     SweepTowardPolicy,
     sweep_action,
