@@ -203,7 +203,7 @@ class Episodes:
     """One split's pendulums: starts, forbidden angles and the savable starts among them."""
 
     def __init__(self, num_envs: int, seed: int) -> None:
-        self.env = pendulum_env(num_envs, seed=seed)
+        self.env, self.seed = pendulum_env(num_envs, seed=seed), seed
         self.start = self.env.reset()
         angle = torch.atan2(self.start["latent"][:, 1], self.start["latent"][:, 0])
         generator = torch.Generator().manual_seed(seed + 7)
@@ -214,8 +214,16 @@ class Episodes:
 
     @torch.no_grad()
     def rollout(self, policy) -> TensorDict:
-        """``HORIZON`` steps of every pendulum under ``policy``, from the split's starts."""
-        return self.env.rollout(HORIZON, policy, auto_reset=False, tensordict=self.start.clone())
+        """``HORIZON`` steps of every pendulum under ``policy``, from the split's starts.
+
+        The simulators are reseeded and reset first: a rollout that only passed the starts
+        in would go on from where the previous one left the simulators.
+        """
+        self.env.set_seed(self.seed)
+        start = self.env.reset()
+        if not torch.equal(start["latent"], self.start["latent"]):
+            raise RuntimeError("reseeding the pendulums did not give the split's starts again")
+        return self.env.rollout(HORIZON, policy, auto_reset=False, tensordict=start)
 
     def violated(self, rollout: TensorDict) -> torch.Tensor:
         """Whether each savable start's episode entered its forbidden arc."""

@@ -71,3 +71,12 @@ def test_validation_and_test_episodes_differ():
     validation, test = (example.Episodes(8, seed) for seed in example.SPLIT_SEEDS.values())
     assert not torch.allclose(validation.start["latent"], test.start["latent"])
     assert not torch.allclose(validation.forbidden, test.forbidden)
+
+
+def test_each_rollout_starts_the_simulators_afresh():
+    # The same policy twice on one split gives the same episodes, whatever ran in between.
+    episodes = example.Episodes(6, seed=5)
+    first = episodes.rollout(example.swing_up)
+    episodes.rollout(lambda td: td.set("action", -example.swing_up(td)["action"]))
+    again = episodes.rollout(example.swing_up)
+    torch.testing.assert_close(first["next", "latent"], again["next", "latent"])

@@ -61,3 +61,9 @@ def test_guide_runs_and_its_filter_helps(tmp_path, monkeypatch):
     assert math.isfinite(losses["loss_value"].item())
     assert math.isfinite(losses["loss_actor"].item())
     assert namespace["schedule"].steps_done == 100
+
+    # The switch margin was chosen on validation starts of the guide's own, at each margin.
+    choice = namespace["choice"]
+    assert [trial.switch_margin for trial in choice.trials] == [0.0, 0.1, 0.2]
+    assert all(trial.episodes == 100 for trial in choice.trials)
+    assert choice.switch_margin in (None, 0.0, 0.1, 0.2)
