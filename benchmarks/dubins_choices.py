@@ -23,8 +23,9 @@ from pathlib import Path
 from anysafe_trl.evaluation import rescue_rates
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.pipeline.stages import filter_path
+from recipes.dubins.closed_loop import closed_loop
 from recipes.dubins.config import PRESETS
-from recipes.dubins.evaluate import closed_loop, load_run_context
+from recipes.dubins.context import load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant
 
 SWITCH_MARGINS = (0.0, 0.1, 0.2)

@@ -26,13 +26,9 @@ import torch
 
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.pipeline.stages import filter_path
+from recipes.dubins.closed_loop import whole_rollouts
 from recipes.dubins.config import PRESETS
-from recipes.dubins.evaluate import (
-    grid_inputs,
-    load_run_context,
-    variant_constraints,
-    whole_rollouts,
-)
+from recipes.dubins.context import grid_inputs, load_run_context, variant_constraints
 from recipes.dubins.filters import VARIANTS, build_variant
 
 NEAR = (0.6, 1.2)

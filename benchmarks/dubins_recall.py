@@ -39,13 +39,9 @@ from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.modules import ImaginedFallbackValue
 from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.tasks.dubins import EulerAvoidSet
+from recipes.dubins.closed_loop import closed_loop, rollout_assignment, rollout_env
 from recipes.dubins.config import PRESETS
-from recipes.dubins.evaluate import (
-    closed_loop,
-    load_run_context,
-    rollout_assignment,
-    rollout_env,
-)
+from recipes.dubins.context import load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)

@@ -55,8 +55,10 @@ from anysafe_trl.pipeline.stages import filter_path
 from anysafe_trl.threads import use_threads
 from benchmarks.franka_choices import within_one_sweep
 from benchmarks.seeds import seed_options, spread
+from recipes.dubins.closed_loop import closed_loop, hard_config
 from recipes.dubins.config import PRESETS as DUBINS_PRESETS
-from recipes.dubins.evaluate import closed_loop, grid_confusion, hard_config, load_run_context
+from recipes.dubins.context import load_run_context
+from recipes.dubins.evaluate import grid_confusion
 from recipes.dubins.filters import VARIANTS, build_variant
 from recipes.franka_sweep.config import PRESETS as FRANKA_PRESETS
 from recipes.franka_sweep.measurements import evaluation_parts, replay_set

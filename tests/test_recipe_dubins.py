@@ -240,7 +240,8 @@ def test_every_filter_variant_trains_and_is_reported(finished_dubins_smoke, tmp_
 
 
 def test_failure_set_recall_counts_the_similar_grid_pairs_inside_the_set():
-    from recipes.dubins.evaluate import EvaluationContext, failure_set_recall
+    from recipes.dubins.context import EvaluationContext
+    from recipes.dubins.evaluate import failure_set_recall
 
     grid = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.45, 0.0, 1.0], [0.9, 0.0, 0.0]])
     context = EvaluationContext(
@@ -308,8 +309,9 @@ def test_the_filter_page_export_snippet_runs_the_program_it_writes(
 
 
 def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_dubins_smoke):
-    from recipes.dubins.evaluate import VARIANTS, evaluation_contexts, rollout_assignment
-    from recipes.dubins.filters import filter_parts
+    from recipes.dubins.closed_loop import rollout_assignment
+    from recipes.dubins.context import evaluation_contexts
+    from recipes.dubins.filters import VARIANTS, filter_parts
 
     config = smoke(finished_dubins_smoke)
     model = load_world_model(finished_dubins_smoke / "world_model.pt")

@@ -14,7 +14,8 @@ from anysafe_trl.checkpoints import load_state_strict
 from anysafe_trl.recording import RerunLogger
 from anysafe_trl.resumable_training import ResumableTraining, load_finished_checkpoint
 from anysafe_trl.world_models.loss import RSSMWorldModelLoss
-from anysafe_trl.world_models.rssm import RSSMConfig, RSSMWorldModel
+from anysafe_trl.world_models.rssm import RSSMWorldModel
+from anysafe_trl.world_models.rssm_config import RSSMConfig
 
 if TYPE_CHECKING:
     from anysafe_trl.data import OfflineDataset

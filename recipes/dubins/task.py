@@ -27,13 +27,8 @@ from anysafe_trl.tasks.dubins import (
 )
 from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 from recipes.dubins.config import DubinsRecipeConfig
-from recipes.dubins.evaluate import (
-    calibration_name,
-    evaluate_filters,
-    evaluation_grid,
-    load_truth,
-    truth_radii,
-)
+from recipes.dubins.context import calibration_name, evaluation_grid, load_truth, truth_radii
+from recipes.dubins.evaluate import evaluate_filters
 from recipes.dubins.filters import (
     VARIANTS,
     DubinsVariant,

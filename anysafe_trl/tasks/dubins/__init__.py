@@ -2,12 +2,8 @@
 
 from anysafe_trl.tasks.dubins.data import collect_dubins_dataset, simulate_dubins_episodes
 from anysafe_trl.tasks.dubins.env import DubinsCarEnv, DubinsCarParams, dubins_step
-from anysafe_trl.tasks.dubins.ground_truth import (
-    AvoidGrid,
-    AvoidSet,
-    DubinsAvoidSet,
-    EulerAvoidSet,
-)
+from anysafe_trl.tasks.dubins.euler_avoid_set import EulerAvoidSet
+from anysafe_trl.tasks.dubins.ground_truth import AvoidGrid, AvoidSet, DubinsAvoidSet
 from anysafe_trl.tasks.dubins.labels import (
     dubins_position_similarity,
     dubins_positions_within,
