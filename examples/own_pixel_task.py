@@ -22,11 +22,17 @@ from typing import Literal, get_args
 
 import torch
 from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase, TransformedEnv
 
 from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
 from anysafe_trl.data import write_offline_dataset
-from anysafe_trl.evaluation import SafetyConfusion
-from anysafe_trl.modules import ProjectorTrainingConfig, position_kernel_similarity
+from anysafe_trl.evaluation import SafetyConfusion, choose_switch_margin, rate_with_interval
+from anysafe_trl.modules import (
+    LeastRestrictiveFilter,
+    ProjectorTrainingConfig,
+    position_kernel_similarity,
+)
 from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
 from anysafe_trl.pipeline import (
     AnySafeDefaults,
@@ -47,6 +53,7 @@ from anysafe_trl.pipeline.stages import (
     load_run_margin,
     load_run_world_model,
 )
+from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 
 Stage = Literal["collect", "world_model", "projector", "calibrate", "filter", "evaluate", "report"]
@@ -79,6 +86,85 @@ def truly_safe(state: torch.Tensor, centre: torch.Tensor, eps: float) -> torch.T
     return safe
 
 
+class CartEnv(EnvBase):
+    """Carts seen in images; ``reset(td, set_state=True)`` starts them from ``td["state"]``."""
+
+    _supports_set_state = True
+
+    def __init__(self, num_envs: int, seed: int = 0) -> None:
+        super().__init__(device="cpu", batch_size=torch.Size([num_envs]))
+        shape = self.batch_size
+        pixels = Bounded(0, 255, (*shape, 3, SIZE, SIZE), dtype=torch.uint8)
+        state = Unbounded((*shape, 2))
+        self.observation_spec = Composite(pixels=pixels, state=state, shape=shape)
+        self.state_spec = Composite(state=state.clone(), shape=shape)  # kept under transforms
+        self.action_spec = Bounded(-1.0, 1.0, (*shape, 1))
+        self.reward_spec = Composite(shape=shape)
+        flag = Categorical(2, (*shape, 1), dtype=torch.bool)
+        self.full_done_spec = Composite(done=flag, terminated=flag.clone(), shape=shape)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _set_seed(self, seed):
+        self.generator.manual_seed(seed)
+
+    def _observe(self, state):
+        return TensorDict(pixels=render_cart(state[:, 0]), state=state, batch_size=self.batch_size)
+
+    def _reset(self, tensordict, set_state=False, **kwargs):
+        if set_state:
+            return self._observe(tensordict["state"])
+        return self._observe(torch.rand(*self.batch_size, 2, generator=self.generator) * 2 - 1)
+
+    def _step(self, tensordict):
+        moved = self._observe(step(tensordict["state"], tensordict["action"][:, 0]))
+        moved["done"] = moved["terminated"] = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return moved
+
+
+def drive_right(td: TensorDict) -> TensorDict:
+    """The task policy: full force toward the rail's right end, whatever is in the way."""
+    return td.set("action", torch.ones(*td.batch_size, 1))
+
+
+class CrossingEpisodes:
+    """Carts at rest on the left, each with a constraint between it and the right end."""
+
+    def __init__(self, model, networks, delta, config, seed):
+        generator = torch.Generator().manual_seed(seed)
+        count = config.rollout_episodes
+        x = torch.rand(count, generator=generator) * 0.3 - 0.9
+        self.centres = torch.rand(count, generator=generator) * 0.7 - 0.2
+        self.starts = TensorDict(state=torch.stack((x, torch.zeros(count)), -1), batch_size=[count])
+        pixels = TensorDict(pixels=render_cart(self.centres), batch_size=[count])
+        self.constraints = model.encode_single(pixels)["latent"]
+        self.env = TransformedEnv(CartEnv(count), LatentTracker(model))
+        self.networks, self.delta, self.config = networks, delta, config
+
+    def shield(self, switch_margin):
+        """``drive_right`` filtered by the trained networks at ``switch_margin``."""
+        return LeastRestrictiveFilter(
+            drive_right,
+            self.networks.actor,
+            self.networks.critic,
+            threshold=self.delta,
+            switch_margin=switch_margin,
+            constraint=self.constraints,
+        )
+
+    @torch.no_grad()
+    def rollout(self, policy):
+        """``rollout_steps`` steps of the carts from their starts, tracked by the world model."""
+        starts = self.starts.clone()
+        return self.env.rollout(
+            self.config.rollout_steps, policy, tensordict=starts, set_state=True
+        )
+
+    def violated(self, rollout):
+        """Whether each cart came within ``eps`` of its constraint."""
+        reached = rollout["next", "state"][..., 0]
+        return ((reached - self.centres[:, None]).abs() < self.config.eps).any(-1)
+
+
 @dataclass(frozen=True)
 class CartConfig(RunOptions):
     """Keep the cart ``eps`` away from where a constraint image shows it.
@@ -89,7 +175,11 @@ class CartConfig(RunOptions):
         eps: failure radius.
         alpha: calibration miscoverage.
         pairs: calibration pairs.
-        constraints: test images used as constraints in the evaluation.
+        constraints: test images used as constraints in the grid evaluation.
+        rollout_episodes: carts of each closed-loop set (validation, test).
+        rollout_steps: steps of each closed-loop episode.
+        switch_margins: the filter's switch margins tried on the validation carts.
+        violation_target: the largest violation rate the chosen switch margin may give.
         world_model: the world model's sizes and training.
         projector: the projector's training.
         filter: the filter stage.
@@ -103,6 +193,10 @@ class CartConfig(RunOptions):
     alpha: float = 0.05
     pairs: int = 120
     constraints: int = 20
+    rollout_episodes: int = 100
+    rollout_steps: int = 40
+    switch_margins: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5)
+    violation_target: float = 0.05
     world_model: WorldModelStage = WorldModelStage(
         RSSMConfig(SIZE, stoch_dim=16, deter_dim=128, hidden_dim=128, channels=16, grayscale=True),
         WorldModelTrainingConfig(steps=1500, slice_len=24),
@@ -157,7 +251,13 @@ class CartTask(AnySafeDefaults):
             "projector": asdict(config.projector),
             "calibrate": {"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs},
             "filter": asdict(config.filter),
-            "evaluate": {"eps": config.eps, "constraints": config.constraints},
+            "evaluate": {
+                "eps": config.eps,
+                "constraints": config.constraints,
+                "rollouts": [config.rollout_episodes, config.rollout_steps],
+                "switch_margins": config.switch_margins,
+                "violation_target": config.violation_target,
+            },
         }
 
     def projector_job(self, config, model):
@@ -199,7 +299,34 @@ class CartTask(AnySafeDefaults):
             ):
                 confusion = SafetyConfusion.from_labels(safe, truth)
                 totals[name] = confusion + totals[name] if name in totals else confusion
-        return {"delta": delta, **{name: total.summary() for name, total in totals.items()}}
+        metrics = {"delta": delta, **{name: total.summary() for name, total in totals.items()}}
+        return {**metrics, **self._closed_loop(config, model, networks, delta)}
+
+    def _closed_loop(self, config, model, networks, delta):
+        """The switch margin chosen on validation carts, then the filter on test carts."""
+        validation, test = (
+            CrossingEpisodes(model, networks, delta, config, seed) for seed in (1, 2)
+        )
+        choice = choose_switch_margin(
+            validation.shield,
+            validation.rollout,
+            validation.violated,
+            target=config.violation_target,
+            margins=config.switch_margins,
+        )
+        results = {"switch_margin": choice.switch_margin, "validation": choice.table()}
+        policies = {"unfiltered": drive_right}
+        if choice.switch_margin is not None:
+            policies["filtered"] = test.shield(choice.switch_margin)
+        for name, policy in policies.items():
+            rollout = test.rollout(policy)
+            violated = test.violated(rollout)
+            filtered = rollout.get("filtered", torch.zeros(1)).float().mean().item()
+            results[name] = {
+                **rate_with_interval("violations", int(violated.sum()), len(violated)),
+                "steps_filtered": filtered,
+            }
+        return results
 
     def report(self, config, metrics):
         """The confusion of the filter, its failure set alone and the always-safe guess."""
@@ -207,6 +334,17 @@ class CartTask(AnySafeDefaults):
         lines.append("|---|---|---|")
         for name in ("filter", "failure_set", "always_safe"):
             lines.append(f"| {name} | {metrics[name]['fpr']:.3f} | {metrics[name]['recall']:.3f} |")
+        lines += ["", "## Closed loop: the switch margin on validation carts", ""]
+        lines += [metrics["validation"], "", "## Test carts", ""]
+        lines += ["| policy | violations [95% CI] | steps filtered |", "|---|---|---|"]
+        for name in ("unfiltered", "filtered"):
+            if name in metrics:
+                row = metrics[name]
+                low, high = row["violations_ci95"]
+                lines.append(
+                    f"| {name} | {row['violations']:.3f} [{low:.3f}, {high:.3f}] "
+                    f"| {row['steps_filtered']:.3f} |"
+                )
         return lines
 
 
@@ -218,6 +356,9 @@ SMOKE = CartConfig(
     alpha=0.1,
     pairs=10,
     constraints=2,
+    rollout_episodes=4,
+    rollout_steps=5,
+    switch_margins=(0.0, 0.2),
     world_model=WorldModelStage(
         RSSMConfig(SIZE, stoch_dim=8, deter_dim=16, hidden_dim=16, channels=4),
         WorldModelTrainingConfig(steps=4, batch_size=4, slice_len=8),

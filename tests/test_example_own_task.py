@@ -29,6 +29,7 @@ def test_the_example_imports_only_the_installed_package_and_its_dependencies():
         "typing",
         "torch",
         "tensordict",
+        "torchrl",
         "anysafe_trl",
     }, roots
 
@@ -64,4 +65,22 @@ def test_the_smoke_preset_runs_every_stage_and_reports_beside_the_guess(tmp_path
     assert list(paths) == list(example.RECIPE.stages)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["always_safe"]["recall"] == 1.0 and metrics["always_safe"]["fpr"] == 1.0
-    assert "| filter |" in (tmp_path / "report.md").read_text()
+    assert metrics["switch_margin"] in (None, *config.switch_margins)
+    assert set(metrics["unfiltered"]) >= {"violations", "violations_ci95", "steps_filtered"}
+    report = (tmp_path / "report.md").read_text()
+    assert "| filter |" in report and "| unfiltered |" in report
+
+
+def test_every_unfiltered_cart_crosses_its_constraint_from_the_given_starts():
+    from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+
+    config = example.PRESETS["quick"][1]
+    model = RSSMWorldModel(
+        RSSMConfig(32, stoch_dim=4, deter_dim=8, hidden_dim=8, channels=4, action_dim=1,
+                   proprio_dim=0)
+    )  # fmt: skip
+    episodes = example.CrossingEpisodes(model, None, 0.0, config, seed=1)
+    rollout = episodes.rollout(example.drive_right)
+    torch.testing.assert_close(rollout["state"][:, 0], episodes.starts["state"])
+    assert rollout["latent"].shape == (config.rollout_episodes, config.rollout_steps, 12)
+    assert episodes.violated(rollout).all()  # the free baseline: driving right always violates
