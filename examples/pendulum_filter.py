@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             target=args.violation_target,
             margins=args.switch_margins,
         )
-        print(f"\n{name}: validation, {len(validation.keep.nonzero())} savable starts\n")
+        print(f"\n{name}: validation, {int(validation.keep.sum())} savable starts\n")
         print(choice.table())
         results[name] = {"switch_margin": choice.switch_margin, "validation": choice}
         if choice.switch_margin is not None:
