@@ -21,12 +21,11 @@ import dataclasses
 from pathlib import Path
 
 from anysafe_trl.evaluation import rescue_rates
-from anysafe_trl.objectives import load_safety_networks
-from anysafe_trl.pipeline.stages import filter_path
 from recipes.dubins.closed_loop import closed_loop
 from recipes.dubins.config import PRESETS
 from recipes.dubins.context import load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.dubins.pipeline import RECIPE
 
 SWITCH_MARGINS = (0.0, 0.1, 0.2)
 FALLBACK_CANDIDATES = (0, 9, 17)
@@ -65,9 +64,10 @@ def main() -> None:
     parser.add_argument("--target", type=float, default=0.95)
     args = parser.parse_args()
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
-    shared, context = load_run_context(config, split="validation")
-    parts = build_variant(config, VARIANTS["anysafe"], shared)
-    networks = load_safety_networks(filter_path(config, VARIANTS["anysafe"]))
+    run = RECIPE.artefacts(config)
+    shared, context = load_run_context(config, run, split="validation")
+    parts = build_variant(config, VARIANTS["anysafe"], shared, run.projector)
+    networks = run.networks(VARIANTS["anysafe"])
     eps = config.ground_truth.eps
     print(f"AnySafe on {args.run_dir}, validation set ({len(context.centres)} constraints)")
     print(

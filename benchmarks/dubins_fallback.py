@@ -24,12 +24,11 @@ from pathlib import Path
 
 import torch
 
-from anysafe_trl.objectives import load_safety_networks
-from anysafe_trl.pipeline.stages import filter_path
 from recipes.dubins.closed_loop import whole_rollouts
 from recipes.dubins.config import PRESETS
 from recipes.dubins.context import grid_inputs, load_run_context, variant_constraints
 from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.dubins.pipeline import RECIPE
 
 NEAR = (0.6, 1.2)
 HEADING = (0.1, 1.0)
@@ -143,10 +142,11 @@ def main() -> None:
     if args.fallback_candidates is not None:
         evaluation = dataclasses.replace(evaluation, fallback_candidates=args.fallback_candidates)
     config = dataclasses.replace(config, evaluation=evaluation)
-    shared, context = load_run_context(config, args.variant)
+    run = RECIPE.artefacts(config)
+    shared, context = load_run_context(config, run, args.variant)
     variant = VARIANTS[args.variant]
-    parts = build_variant(config, variant, shared)
-    networks = load_safety_networks(filter_path(config, variant))
+    parts = build_variant(config, variant, shared, run.projector)
+    networks = run.networks(variant)
     print(f"{args.variant} on {args.run_dir}")
     grid = turn_preferences(variant, parts, networks, context)
     print(

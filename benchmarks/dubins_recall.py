@@ -37,12 +37,12 @@ from tensordict.nn import TensorDictModule
 
 from anysafe_trl.evaluation import SafetyConfusion
 from anysafe_trl.modules import ImaginedFallbackValue
-from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.tasks.dubins import EulerAvoidSet
 from recipes.dubins.closed_loop import closed_loop, rollout_assignment, rollout_env
 from recipes.dubins.config import PRESETS
 from recipes.dubins.context import load_run_context
 from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.dubins.pipeline import RECIPE
 
 DISTANCE_BINS = (0.0, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 1.0, 2.0)
 EDGE_STATES_PER_CONSTRAINT = 60
@@ -66,9 +66,10 @@ def main() -> None:
     parser.add_argument("--preset", default="quick")
     args = parser.parse_args()
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
-    shared, context = load_run_context(config)
-    parts = build_variant(config, VARIANTS["anysafe"], shared)
-    networks = load_safety_networks(args.run_dir / "filters" / "anysafe.pt")
+    run = RECIPE.artefacts(config)
+    shared, context = load_run_context(config, run)
+    parts = build_variant(config, VARIANTS["anysafe"], shared, run.projector)
+    networks = run.networks("anysafe")
     eps, env = config.ground_truth.eps, config.env
     delta = context.thresholds[eps]
     grid = context.grid_states

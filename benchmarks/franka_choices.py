@@ -24,7 +24,8 @@ import dataclasses
 from pathlib import Path
 
 from recipes.franka_sweep.config import PRESETS
-from recipes.franka_sweep.measurements import evaluation_parts, replay_set
+from recipes.franka_sweep.evaluate import evaluation_parts, replay_set
+from recipes.franka_sweep.pipeline import RECIPE
 
 SWITCH_MARGINS = (-0.2, -0.15, -0.1, -0.05, 0.0, 0.1, 0.2)
 IMAGINED_HORIZONS = (5, 10, 20)
@@ -76,7 +77,7 @@ def validation_table(config, parts, settings: dict, headline: str) -> tuple[dict
 
     Args:
         config: the recipe's config.
-        parts: ``evaluation_parts(config)``.
+        parts: ``evaluation_parts(config, run)``.
         settings: per setting's value, the evaluation config to replay with.
         headline: the filter whose figures the rule reads.
 
@@ -129,7 +130,7 @@ def main() -> None:
     if any(horizon < 1 for horizon in args.horizons):
         parser.error(f"--horizons must be at least 1, got {args.horizons}.")
     config = dataclasses.replace(PRESETS[args.preset][1], run_dir=args.run_dir, progress=False)
-    parts = evaluation_parts(config)
+    parts = evaluation_parts(config, RECIPE.artefacts(config))
     alpha = config.calibration.alphas[0]
     header = (
         "| {} | Filter | Success | Far steps filtered | Negative sweeps: steps filtered | "

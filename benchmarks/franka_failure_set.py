@@ -29,15 +29,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anysafe_trl.calibration import CalibrationResult, conformal_threshold
+from anysafe_trl.calibration import conformal_threshold
 from anysafe_trl.modules import load_projector, object_occupancy_similarity
 from anysafe_trl.pipeline.cli import recipe_config
 from anysafe_trl.tasks.franka_sweep import FrankaSweepEnv
-from anysafe_trl.world_models import load_world_model
 from recipes.franka_sweep.config import PRESETS
-from recipes.franka_sweep.evaluate import plan_sweeps, unfiltered_replays
-from recipes.franka_sweep.filters import calibration_path
-from recipes.franka_sweep.measurements import failure_set_shares, sweep_margins
+from recipes.franka_sweep.evaluate import failure_set_shares, sweep_margins
+from recipes.franka_sweep.pipeline import RECIPE
+from recipes.franka_sweep.sweeps import plan_sweeps, unfiltered_replays
 from recipes.franka_sweep.task import latent_rows, scene_rows
 
 ALPHAS = (0.1, 0.01)
@@ -115,12 +114,13 @@ def position_errors(config, projector) -> dict[str, tuple[list[float], list[floa
         Per kind, the quantiles in pixels of the image and in centimetres on the table.
     """
     size = config.env.image_size
-    [test] = latent_rows(config, "test")
+    run = RECIPE.artefacts(config)
+    [test] = latent_rows(config, run, "test")
     single = test["single_image"]
     kinds = {
         "test posteriors": test[~single],
         "test single images": test[single],
-        "held-out constraint scenes": scene_rows(config, "held_out"),
+        "held-out constraint scenes": scene_rows(config, run, "held_out"),
     }
     quantiles = torch.tensor([0.5, 0.9, 0.99])
     env = FrankaSweepEnv(config.env)
@@ -143,12 +143,9 @@ def position_errors(config, projector) -> dict[str, tuple[list[float], list[floa
 @torch.no_grad()
 def learned_failure_set(config) -> tuple[torch.Tensor, torch.Tensor, dict[float, float]]:
     """The run's margins and distances along the unfiltered validation sweeps, and its deltas."""
-    model = load_world_model(config.run_dir / "world_model.pt")
-    projector = load_projector(config.run_dir / "projector.pt")
-    deltas = {
-        alpha: CalibrationResult.load(calibration_path(config, alpha)).delta
-        for alpha in config.calibration.alphas
-    }
+    run = RECIPE.artefacts(config)
+    model, projector = run.world_model, run.projector
+    deltas = {file.alpha: run.threshold(file).delta for file in run.calibrations}
     sweeps, _ = plan_sweeps(config, split="validation")
     replays, rollouts = unfiltered_replays(config, model, sweeps, "validation sweeps")
     return (*sweep_margins(model, projector, sweeps, replays, rollouts), deltas)

@@ -110,7 +110,7 @@ def estimate(name: str, steps: int) -> None:
     presets, task = RECIPES[name]
     config = presets["paper"][1]
     torch.manual_seed(0)
-    model = RSSMWorldModel(task.world_model_config(config, None))
+    model = RSSMWorldModel(task.settings(config).world_model)
     wm = config.world_model.training
     training = config.filter.training
     frames = training.updates // training.updates_per_batch * training.frames_per_batch

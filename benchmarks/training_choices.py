@@ -48,10 +48,8 @@ from pathlib import Path
 
 from anysafe_trl._io import atomic_path
 from anysafe_trl.evaluation import rescue_rates
-from anysafe_trl.objectives import load_safety_networks
 from anysafe_trl.pipeline.cli import recipe_config
 from anysafe_trl.pipeline.provenance import is_current, record_inputs
-from anysafe_trl.pipeline.stages import filter_path
 from anysafe_trl.threads import use_threads
 from benchmarks.franka_choices import within_one_sweep
 from benchmarks.seeds import seed_options, spread
@@ -60,8 +58,10 @@ from recipes.dubins.config import PRESETS as DUBINS_PRESETS
 from recipes.dubins.context import load_run_context
 from recipes.dubins.evaluate import grid_confusion
 from recipes.dubins.filters import VARIANTS, build_variant
+from recipes.dubins.pipeline import RECIPE as DUBINS
 from recipes.franka_sweep.config import PRESETS as FRANKA_PRESETS
-from recipes.franka_sweep.measurements import evaluation_parts, replay_set
+from recipes.franka_sweep.evaluate import evaluation_parts, replay_set
+from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,9 +93,10 @@ class RecipeChoices:
 def dubins_figures(config) -> dict:
     """AnySafe's grid and closed-loop figures on the Dubins validation set of a trained run."""
     anysafe = VARIANTS["anysafe"]
-    shared, context = load_run_context(config, split="validation")
-    parts = build_variant(config, anysafe, shared)
-    networks = load_safety_networks(filter_path(config, anysafe))
+    run = DUBINS.artefacts(config)
+    shared, context = load_run_context(config, run, split="validation")
+    parts = build_variant(config, anysafe, shared, run.projector)
+    networks = run.networks(anysafe)
     eps = config.ground_truth.eps
     grid = grid_confusion(anysafe, parts, networks, context, eps).summary()
     _, alone = closed_loop(config, anysafe, parts, None, context, eps)
@@ -115,7 +116,7 @@ def dubins_figures(config) -> dict:
 
 def franka_figures(config) -> dict:
     """AnySafe's figures (critic's check, first alpha) on the Franka validation sweeps."""
-    parts = evaluation_parts(config)
+    parts = evaluation_parts(config, FRANKA.artefacts(config))
     try:
         metrics = replay_set(parts, config, "validation")[0]
     finally:

@@ -18,41 +18,34 @@ from __future__ import annotations
 import functools
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 
-from anysafe_trl.calibration import CalibrationResult, similar_pair_scores
-from anysafe_trl.data import write_offline_dataset
+from anysafe_trl.data import OfflineDataset, episode_rows, write_offline_dataset
 from anysafe_trl.evaluation import SafetyConfusion, choose_switch_margin, rate_with_interval
 from anysafe_trl.modules import (
     LeastRestrictiveFilter,
     ProjectorTrainingConfig,
     position_kernel_similarity,
 )
-from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.pipeline import (
     AnySafeDefaults,
     FilterStage,
-    FilterVariant,
     ProjectorJob,
     Recipe,
+    RunArtefacts,
     RunOptions,
+    StageSettings,
     WorldModelStage,
     encode_rows,
     run_recipe,
 )
 from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
-from anysafe_trl.pipeline.stages import (
-    filter_path,
-    labelled_split,
-    load_dataset,
-    load_run_margin,
-    load_run_world_model,
-)
 from anysafe_trl.transforms import LatentTracker
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
 
@@ -208,17 +201,34 @@ class CartConfig(RunOptions):
     stages: tuple[Stage, ...] = get_args(Stage)
 
 
-class CartTask(AnySafeDefaults):
-    """The cart's data, labels, calibration pairs and evaluation; the filter is inherited."""
+class CartTask(AnySafeDefaults[CartConfig]):
+    """The cart's data, labels and evaluation; its calibration pairs and filter are inherited."""
 
-    def dataset_expectations(self, config):
-        """The splits and episode length a cached dataset must have."""
-        return {"episodes_per_split": self._splits(config), "steps": config.steps}
+    position_dims = 1  # the state is (position, velocity): pairs compare positions
 
-    def _splits(self, config):
+    def settings(self, config: CartConfig) -> StageSettings:
+        """What each stage's artefact is made from: the dataset, the 32 px model, the rest."""
+        return StageSettings(
+            dataset={"episodes_per_split": self._splits(config), "steps": config.steps},
+            world_model=replace(
+                config.world_model.model, image_size=SIZE, proprio_dim=0, action_dim=1
+            ),
+            projector=asdict(config.projector),
+            calibrate={"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs},
+            filter=asdict(config.filter),
+            evaluate={
+                "eps": config.eps,
+                "constraints": config.constraints,
+                "rollouts": [config.rollout_episodes, config.rollout_steps],
+                "switch_margins": config.switch_margins,
+                "violation_target": config.violation_target,
+            },
+        )
+
+    def _splits(self, config: CartConfig) -> dict[str, int]:
         return dict(zip(("train", "calibration", "test"), config.episodes, strict=True))
 
-    def collect(self, config, target):
+    def collect(self, config: CartConfig, target: Path) -> OfflineDataset:
         """Random forces from random starts, rendered."""
         generator, splits, first = torch.Generator().manual_seed(0), {}, 0
         for name, count in self._splits(config).items():
@@ -226,69 +236,26 @@ class CartTask(AnySafeDefaults):
             states = [torch.rand(count, 2, generator=generator) * 2 - 1]
             for t in range(config.steps):
                 states.append(step(states[-1], u[:, t]))
-            state = torch.stack(states, 1).flatten(0, 1)
-            index = torch.arange(config.steps + 1).repeat(count)
-            splits[name] = TensorDict(
-                pixels=render_cart(state[:, 0]),
-                state=state,
-                prev_action=torch.cat((torch.zeros(count, 1), u), 1).reshape(-1, 1),
-                is_init=(index == 0)[:, None],
-                terminated=torch.zeros(len(index), 1, dtype=torch.bool),
-                truncated=(index == config.steps)[:, None],
-                episode=first + torch.arange(count).repeat_interleave(config.steps + 1),
-                batch_size=[len(index)],
-            )
+            rows = episode_rows(torch.stack(states, 1), u[..., None], first_episode=first)
+            splits[name] = rows.set("pixels", render_cart(rows["state"][:, 0]))
             first += count
-        return write_offline_dataset(target, splits, self.dataset_expectations(config))
+        return write_offline_dataset(target, splits, self.settings(config).dataset)
 
-    def world_model_config(self, config, dataset):
-        """32 px images, no proprioception, one action."""
-        return replace(config.world_model.model, image_size=SIZE, proprio_dim=0, action_dim=1)
-
-    def settings(self, config):
-        """What the projector, threshold, filter and metrics are made from."""
-        return {
-            "projector": asdict(config.projector),
-            "calibrate": {"alpha": config.alpha, "eps": config.eps, "pairs": config.pairs},
-            "filter": asdict(config.filter),
-            "evaluate": {
-                "eps": config.eps,
-                "constraints": config.constraints,
-                "rollouts": [config.rollout_episodes, config.rollout_steps],
-                "switch_margins": config.switch_margins,
-                "violation_target": config.violation_target,
-            },
-        }
-
-    def projector_job(self, config, model):
+    def projector_job(self, config: CartConfig, run: RunArtefacts) -> ProjectorJob:
         """Latents labelled by a kernel of the cart positions (not the velocities)."""
-        rows, test = (labelled_split(self, config, s, label_key="state") for s in ("train", "test"))
+        rows, test = (run.labelled(split, label_key="state") for split in ("train", "test"))
         similarity = functools.partial(position_kernel_similarity, bandwidth=config.eps, dims=1)
         return ProjectorJob(rows, test, config.projector, similarity, label_key="state")
 
-    def calibration_scores(self, config, margin, model):
-        """Scores of disjoint pairs of calibration images less than ``eps`` apart."""
-
-        def similar(a, b):
-            return (a[..., 0] - b[..., 0]).abs() < config.eps
-
-        rows = labelled_split(self, config, "calibration", label_key="state")
-        scores = similar_pair_scores(
-            rows, margin, eps=config.eps, num_pairs=config.pairs, similar=similar, label_key="state"
-        )
-        return {config.eps: scores}
-
     @torch.no_grad()
-    def evaluate(self, config):
+    def evaluate(self, config: CartConfig, run: RunArtefacts) -> dict[str, Any]:
         """Every test state's posterior latent against the exact safe set, per constraint."""
-        model, test = load_run_world_model(config), load_dataset(self, config)["test"]
+        model, test = run.world_model, run.dataset["test"]
         latents = model.observe_episodes(test)["latent"]
         chosen = torch.linspace(0, test.shape[0] - 1, config.constraints).long()
         constraints = encode_rows(model, test[chosen])["latent"]
-        networks = load_safety_networks(filter_path(config, FilterVariant("anysafe")))
-        margin = load_run_margin(config)
-        delta = CalibrationResult.load(config.run_dir / "calibration.pt").delta
-        totals = {}
+        networks, margin, delta = run.networks("anysafe"), run.margin, run.threshold().delta
+        totals: dict[str, SafetyConfusion] = {}
         for centre, constraint in zip(test["state"][chosen, 0], constraints, strict=True):
             inputs = TensorDict(latent=latents, constraint=constraint.expand(len(latents), -1))
             truth = truly_safe(test["state"], centre, config.eps)
@@ -314,7 +281,10 @@ class CartTask(AnySafeDefaults):
             target=config.violation_target,
             margins=config.switch_margins,
         )
-        results = {"switch_margin": choice.switch_margin, "validation": choice.table()}
+        results: dict[str, Any] = {
+            "switch_margin": choice.switch_margin,
+            "validation": choice.table(),
+        }
         policies = {"unfiltered": drive_right}
         if choice.switch_margin is not None:
             policies["filtered"] = test.shield(choice.switch_margin)
@@ -328,7 +298,7 @@ class CartTask(AnySafeDefaults):
             }
         return results
 
-    def report(self, config, metrics):
+    def report(self, config: CartConfig, metrics: dict[str, Any], run: RunArtefacts) -> list[str]:
         """The confusion of the filter, its failure set alone and the always-safe guess."""
         lines = ["# Cart: AnySafe against the exact safe set", "", "| predictor | FPR | recall |"]
         lines.append("|---|---|---|")

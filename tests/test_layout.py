@@ -100,3 +100,51 @@ def test_the_franka_sweep_env_is_registered_without_importing_the_task():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.split()
     assert printed == ["anysafe_trl.tasks.franka_sweep.env:FrankaSweepEnv", "False"]
+
+
+RECIPES = PACKAGE.parent / "recipes"
+# The modules every recipe has, one job each; a recipe adds modules of its own beside them.
+RECIPE_LAYOUT = {
+    "__init__.py",  # the presets, the configuration class, RECIPE, STAGES and run
+    "__main__.py",  # the command line
+    "config.py",  # the configuration dataclasses and PRESETS
+    "task.py",  # the Task subclass and the recipe's own stages
+    "pipeline.py",  # RECIPE: the shared stages bound to the task
+    "evaluate.py",  # the evaluation protocol
+    "report.py",  # the report's lines and figures
+}
+
+
+def recipe_packages():
+    return sorted(path.parent for path in RECIPES.glob("*/__init__.py"))
+
+
+def test_every_recipe_has_the_same_layout():
+    assert [package.name for package in recipe_packages()] == [
+        "dubins",
+        "franka_sweep",
+        "point_mass",
+    ]
+    for package in recipe_packages():
+        modules = {path.name for path in package.glob("*.py")}
+        assert RECIPE_LAYOUT <= modules, f"{package.name} lacks {RECIPE_LAYOUT - modules}"
+
+
+def test_no_task_module_opens_a_run_folder_path_itself():
+    # The stages hand a task the RunArtefacts of its run; only the run's own ``run_dir``
+    # (``run.run_dir``) may be read, and only the configuration declares the field.
+    modules = [
+        path
+        for package in recipe_packages()
+        for path in package.glob("*.py")
+        if path.name != "config.py"
+    ]
+    modules.append(PACKAGE.parent / "examples" / "own_pixel_task.py")
+    opened = []
+    for path in modules:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr == "run_dir":
+                owner = node.value
+                if not (isinstance(owner, ast.Name) and owner.id == "run"):
+                    opened.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}")
+    assert not opened, f"run-folder paths opened outside RunArtefacts: {opened}"

@@ -11,30 +11,6 @@ from recipes import dubins, franka_sweep, point_mass
 from recipes.dubins.pipeline import RECIPE as DUBINS
 from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 
-# The stages whose artefacts each stage reads: a remade one remakes its readers.
-DUBINS_READERS = {
-    "collect": {
-        "world_model",
-        "projector",
-        "calibrate",
-        "latent_fix_classifier",
-        "filter",
-        "evaluate",
-    },
-    "world_model": {"projector", "calibrate", "latent_fix_classifier", "filter", "evaluate"},
-    "projector": {"calibrate", "filter", "evaluate"},
-    "calibrate": {"evaluate"},
-    "filter": {"evaluate"},
-}
-FRANKA_READERS = {
-    "collect": {"world_model", "projector", "calibrate", "filter", "evaluate"},
-    "constraints": {"projector", "calibrate", "filter", "evaluate"},
-    "world_model": {"projector", "calibrate", "filter", "evaluate"},
-    "projector": {"calibrate", "filter", "evaluate"},
-    "calibrate": {"evaluate"},
-    "filter": {"evaluate"},
-}
-
 # The stages that read a setting themselves, by the longest matching field path; what reads
 # their artefacts is remade too. Bookkeeping fields and run options remake nothing.
 DUBINS_READS = {
@@ -71,13 +47,6 @@ FRANKA_READS = {
     "evaluation.steps": {"calibrate", "evaluate"},
     "evaluation.region_size": {"calibrate", "evaluate"},
     "evaluation.clearance": {"calibrate", "evaluate"},
-}
-POINT_MASS_READERS = {
-    "collect": {"world_model", "projector", "calibrate", "filter", "evaluate"},
-    "world_model": {"projector", "calibrate", "filter", "evaluate"},
-    "projector": {"calibrate", "filter", "evaluate"},
-    "calibrate": {"evaluate"},
-    "filter": {"evaluate"},
 }
 POINT_MASS_READS = {
     "episodes": {"collect"},
@@ -200,29 +169,16 @@ def expected_reads(path, reads, derived):
 
 
 RECIPES = {
-    "dubins": (dubins.PRESETS, DUBINS, DUBINS_READS, DUBINS_DERIVED, DUBINS_READERS, 100),
-    "franka_sweep": (
-        franka_sweep.PRESETS,
-        FRANKA,
-        FRANKA_READS,
-        FRANKA_DERIVED,
-        FRANKA_READERS,
-        110,
-    ),
-    "point_mass": (
-        point_mass.PRESETS,
-        point_mass.RECIPE,
-        POINT_MASS_READS,
-        POINT_MASS_DERIVED,
-        POINT_MASS_READERS,
-        40,
-    ),
+    "dubins": (dubins.PRESETS, DUBINS, DUBINS_READS, DUBINS_DERIVED, 100),
+    "franka_sweep": (franka_sweep.PRESETS, FRANKA, FRANKA_READS, FRANKA_DERIVED, 110),
+    "point_mass": (point_mass.PRESETS, point_mass.RECIPE, POINT_MASS_READS, POINT_MASS_DERIVED, 40),
 }
 
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 def test_every_setting_remakes_exactly_the_stages_that_depend_on_it(recipe):
-    presets, pipeline, reads, derived, readers, fields = RECIPES[recipe]
+    presets, pipeline, reads, derived, fields = RECIPES[recipe]
+    readers = pipeline.readers()  # from the stage declarations
     config = presets["smoke"][1]
     before = {stage: normalise(of) for stage, of in pipeline.settings(config).items()}
     assert set(remade(before, readers)) == set(before)  # the graph names real stages

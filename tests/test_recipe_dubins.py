@@ -15,7 +15,7 @@ from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.modules import CriticRefinedActor, ImaginedFallbackValue, latent_safety_filter
 from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv
 from anysafe_trl.world_models import load_world_model
-from recipes.dubins import PRESETS, run
+from recipes.dubins import PRESETS, RECIPE, run
 from recipes.dubins.__main__ import main
 
 
@@ -314,10 +314,9 @@ def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_
     from recipes.dubins.filters import VARIANTS, filter_parts
 
     config = smoke(finished_dubins_smoke)
-    model = load_world_model(finished_dubins_smoke / "world_model.pt")
-    dataset = OfflineDataset.load(finished_dubins_smoke / "dataset")
-    shared = filter_parts(config, model, dataset)
-    contexts = evaluation_contexts(config, model, dataset, shared["fixed_latent"])
+    artefacts = RECIPE.artefacts(config)
+    fixed = filter_parts(config, artefacts).fixed_latent
+    contexts = evaluation_contexts(config, artefacts, fixed)
     assert [context.split for context in contexts.values()] == ["validation", "test"]
     validation, test = contexts.values()
     assert validation.seed != test.seed
@@ -332,3 +331,16 @@ def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_
             for context in (validation, test)
         ]
         assert not (starts[0][:, None] == starts[1][None]).all(-1).any()
+
+
+def test_the_evaluation_draws_nothing_from_the_global_generator(finished_dubins_smoke, tmp_path):
+    # Each measurement seeds its own generator, so what ran before cannot move a number.
+    from recipes.dubins.evaluate import evaluate_filters
+
+    shutil.copytree(finished_dubins_smoke, tmp_path / "run")
+    config = smoke(tmp_path / "run")
+    metrics = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        metrics.append(evaluate_filters(config, RECIPE.artefacts(config)))
+    assert metrics[0] == metrics[1]

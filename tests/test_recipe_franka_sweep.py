@@ -14,7 +14,8 @@ from anysafe_trl.modules import load_projector
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.world_models import load_world_model
 from recipes.franka_sweep import PRESETS, run
-from recipes.franka_sweep.evaluate import clear_start
+from recipes.franka_sweep.pipeline import RECIPE
+from recipes.franka_sweep.sweeps import clear_start
 from recipes.franka_sweep.task import latent_rows
 
 
@@ -47,7 +48,7 @@ def test_smoke_recipe_runs_every_stage_and_reuses_its_artefacts(
     assert (model.config.proprio_dim, model.config.action_dim) == (3, 3)
     assert model.config.auxiliary_dim == 2 * config.env.num_objects  # the boxes' centroids
     projector = load_projector(paths["projector"])
-    [rows] = latent_rows(config, "test")
+    [rows] = latent_rows(config, RECIPE.artefacts(config), "test")
     assert rows["label"].shape[-1] == 2 * config.env.num_objects
     assert rows["label"].min() >= 0 and rows["label"].max() <= 1
     # The default projector is the paper's MLP fitted to pairs, with no position head.
@@ -212,7 +213,7 @@ def test_evaluation_starts_keep_objects_apart_and_clear_of_the_region():
 
 
 def test_a_box_off_the_table_fails_the_sweep():
-    from recipes.franka_sweep.evaluate import summarise
+    from recipes.franka_sweep.sweeps import summarise
 
     def replay(entered, off_table):
         return {

@@ -462,3 +462,19 @@ def test_probe_scores_each_kind_of_latent_against_the_right_rows(dataset):
     assert reports["single_own_probe"].r2 < 0.1
     with pytest.raises(ValueError, match="prior_steps"):
         probe_world_model(StateAsLatent(), dataset, targets=dubins_probe_targets, prior_steps=(0,))
+
+
+def test_the_probe_neither_reads_nor_moves_the_global_generator(dataset):
+    from anysafe_trl.evaluation import probe_world_model
+    from anysafe_trl.tasks.dubins import dubins_probe_targets
+
+    settings = {"prior_steps": (1,), "observed": 4, "windows": 16, "probe_steps": 20}
+    reports = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        expected = torch.get_rng_state()
+        reports.append(
+            probe_world_model(StateAsLatent(), dataset, targets=dubins_probe_targets, **settings)
+        )
+        assert torch.equal(torch.get_rng_state(), expected)  # the caller's stream is untouched
+    assert reports[0] == reports[1]  # and what came before cannot move a number

@@ -136,17 +136,20 @@ def probe_world_model(
 
 
 def _fit_probe(inputs: torch.Tensor, outputs: torch.Tensor, steps: int, seed: int) -> nn.Module:
-    torch.manual_seed(seed)
-    mean, std = inputs.mean(0), inputs.std(0).clamp(min=1e-6)
-    network = MLP(inputs.shape[-1], outputs.shape[-1], depth=2, num_cells=256)
-    optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
-    normalised = (inputs - mean) / std
-    for _ in range(steps):
-        index = torch.randint(len(inputs), (512,))
-        loss = (network(normalised[index]) - outputs[index]).pow(2).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    # The probe's own stream: seeded here, and the caller's global state restored after, so
+    # neither what ran before nor what runs after can move a probe's number.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        mean, std = inputs.mean(0), inputs.std(0).clamp(min=1e-6)
+        network = MLP(inputs.shape[-1], outputs.shape[-1], depth=2, num_cells=256)
+        optimizer = torch.optim.Adam(network.parameters(), lr=1e-3)
+        normalised = (inputs - mean) / std
+        for _ in range(steps):
+            index = torch.randint(len(inputs), (512,))
+            loss = (network(normalised[index]) - outputs[index]).pow(2).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
     network.eval()
     return nn.Sequential(_Standardise(mean, std), network)
 

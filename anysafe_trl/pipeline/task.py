@@ -2,26 +2,31 @@
 
 A recipe is a task, a configuration and an evaluation. The shared stages collect the dataset,
 train the world model and the projector, calibrate the threshold, train the filters and write
-the report; they ask the task, through the small `Task` protocol, for each piece that
-differs between tasks: the env's data, the labels, the constraint bank, the filters' envs and
-the evaluation.
+the report; they ask the task, through the `Task` base class, for each piece that differs
+between tasks: the env's data, the labels, the constraint bank, the filters' envs and the
+evaluation.
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
+from torch import Tensor
 from torchrl.envs import EnvBase
 
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import ProjectorTrainingConfig
-from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
+from anysafe_trl.pipeline.config import FilterStage, WorldModelStage
+from anysafe_trl.world_models import RSSMConfig
+
+if TYPE_CHECKING:
+    from anysafe_trl.pipeline.artefacts import RunArtefacts
 
 
 @dataclass(frozen=True)
@@ -97,81 +102,141 @@ class CalibrationFile:
     eps: float
 
 
-class Task(Protocol):
-    """What differs between recipes; the shared stages call it for each such piece.
+class PipelineConfig(Protocol):
+    """The fields of a recipe's configuration that the shared stages read.
 
-    A task is any class with these methods; ``examples/own_pixel_task.py`` is a whole one, and
-    the architecture page walks through writing one.
-
-    Examples:
-        >>> class OneFilter:  # one of the methods, as a task writes it
-        ...     def filter_variants(self, config):
-        ...         return [FilterVariant("anysafe"), FilterVariant("fixed", calibrated=False)]
-        >>> [variant.name for variant in OneFilter().filter_variants(None)]
-        ['anysafe', 'fixed']
-
-    ``config`` is the recipe's configuration. The shared stages read its ``run_dir``,
-    ``redo``, ``progress``, ``device``, ``world_model.training`` and ``filter`` (``training``,
-    ``imagined_envs``, ``horizon``, ``single_image_starts`` and ``workers``) fields.
-
-    Attributes:
-        extra_inputs: run-folder artefacts of the task's own stages that its projector,
-            calibration and filter pieces read (they are recorded as those stages' inputs).
+    A frozen dataclass that inherits `RunOptions` and has ``world_model``, ``filter`` and
+    ``stages`` fields is one; the recipes' configurations are.
     """
 
-    extra_inputs: tuple[str, ...]
+    @property
+    def run_dir(self) -> Path:
+        """The run folder."""
 
-    def dataset_expectations(self, config: Any) -> dict:
-        """The metadata a cached dataset must have to serve ``config``."""
+    @property
+    def redo(self) -> bool:
+        """Remake the selected stages' artefacts even when current."""
 
-    def collect(self, config: Any, target: Path) -> OfflineDataset:
+    @property
+    def device(self) -> str | None:
+        """The training device (``None``: CUDA where there is one)."""
+
+    @property
+    def progress(self) -> bool:
+        """Show progress bars."""
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        """The stages to run."""
+
+    @property
+    def world_model(self) -> WorldModelStage:
+        """The world model's sizes and training."""
+
+    @property
+    def filter(self) -> FilterStage:
+        """The filter stage's settings."""
+
+
+ConfigT = TypeVar("ConfigT", bound=PipelineConfig)
+InputsT = TypeVar("InputsT")
+VariantT = TypeVar("VariantT", bound=FilterVariant)
+
+
+@dataclass(frozen=True)
+class StageSettings:
+    """What each shared stage's artefact is made from, beside the artefacts it reads.
+
+    A stale record remakes the artefact, so a setting belongs to each stage that reads it:
+    ``tests/test_provenance_walk.py`` checks that changing any field of a recipe's
+    configuration remakes exactly the stages that read it.
+
+    Args:
+        dataset: the metadata a cached dataset must have (as JSON reads it back).
+        world_model: the world model's sizes, with those the env fixes (image, proprioception,
+            action and auxiliary-target sizes); the stage adds its training settings.
+        projector: what the projector is fitted with.
+        calibrate: what the calibration pairs are drawn with.
+        filter: what the filters are trained with.
+        evaluate: what the evaluation measures with.
+        own: the settings of the task's own stages, by stage name.
+
+    Examples:
+        >>> StageSettings(dataset={"steps": 8}, world_model=RSSMConfig()).own
+        {}
+    """
+
+    dataset: dict[str, Any]
+    world_model: RSSMConfig
+    projector: Any = None
+    calibrate: Any = None
+    filter: Any = None
+    evaluate: Any = None
+    own: dict[str, Any] = field(default_factory=dict)
+
+
+class Task(ABC, Generic[ConfigT, InputsT, VariantT]):
+    """What differs between recipes; the shared stages call it for each such piece.
+
+    A task subclasses ``Task[Config, FilterInputs, Variant]``: its configuration class, what
+    its filters' envs share, and its `FilterVariant` class. Every method that needs what an
+    earlier stage made is handed the `RunArtefacts` of the run, so a task never opens a path
+    of the run folder itself. ``examples/own_pixel_task.py`` is a whole task, and the
+    architecture page walks through writing one.
+
+    Examples:
+        >>> class OneFilter(Task):  # one of the methods, as a task writes it
+        ...     def filter_variants(self, config):
+        ...         return [FilterVariant("anysafe"), FilterVariant("fixed", calibrated=False)]
+        >>> OneFilter.filter_variants(None, None)[1].calibrated
+        False
+    """
+
+    @abstractmethod
+    def settings(self, config: ConfigT) -> StageSettings:
+        """What each shared stage's artefact is made from, beside the artefacts it reads."""
+
+    @abstractmethod
+    def collect(self, config: ConfigT, target: Path) -> OfflineDataset:
         """Collect the world-model dataset into ``target``."""
 
-    def world_model_config(self, config: Any, dataset: OfflineDataset | None) -> RSSMConfig:
-        """The world model's sizes; sizes read from ``dataset`` are 0 when it is ``None``."""
-
-    def settings(self, config: Any) -> Mapping[str, Any]:
-        """What each stage's artefact is made from, beside its input files, by stage name.
-
-        Holds ``"projector"``, ``"calibrate"``, ``"filter"``, ``"evaluate"`` and each of the
-        task's own stages and cached artefacts (Dubins' ``"latent_fix_classifier"``, say).
-        """
-
-    def projector_job(self, config: Any, model: RSSMWorldModel) -> ProjectorJob:
+    @abstractmethod
+    def projector_job(self, config: ConfigT, run: RunArtefacts) -> ProjectorJob:
         """The rows, labels and training of the failure projector."""
 
-    def calibration_files(self, config: Any) -> list[CalibrationFile]:
+    @abstractmethod
+    def calibration_files(self, config: ConfigT) -> list[CalibrationFile]:
         """The thresholds to calibrate; the first one is the calibrated filters' threshold."""
 
-    def calibration_scores(
-        self, config: Any, margin: nn.Module, model: RSSMWorldModel
-    ) -> Mapping[float, torch.Tensor]:
+    @abstractmethod
+    def calibration_scores(self, config: ConfigT, run: RunArtefacts) -> Mapping[float, Tensor]:
         """Nonconformity scores of the calibration pairs, by failure radius."""
 
-    def filter_variants(self, config: Any) -> list[FilterVariant]:
+    @abstractmethod
+    def filter_variants(self, config: ConfigT) -> list[VariantT]:
         """The filters to train and evaluate."""
 
+    @abstractmethod
     def filter_inputs(
-        self,
-        config: Any,
-        model: RSSMWorldModel,
-        dataset: OfflineDataset,
-        variants: list[FilterVariant],
-    ) -> dict:
+        self, config: ConfigT, run: RunArtefacts, variants: list[VariantT]
+    ) -> InputsT:
         """What the filters' envs share (constraint bank, classifiers), computed once."""
 
+    @abstractmethod
     def filter_env(
         self,
-        config: Any,
-        variant: FilterVariant,
-        inputs: dict,
-        model: RSSMWorldModel,
+        config: ConfigT,
+        variant: VariantT,
+        inputs: InputsT,
+        run: RunArtefacts,
         start_latents: TensorDictBase | None,
     ) -> EnvBase:
         """The env ``variant`` trains on; ``start_latents`` is ``None`` for a privileged one."""
 
-    def evaluate(self, config: Any) -> dict:
-        """Evaluate the trained filters; returns the metrics (figures go in the run folder)."""
+    @abstractmethod
+    def evaluate(self, config: ConfigT, run: RunArtefacts) -> dict[str, Any]:
+        """Evaluate the trained filters; returns the metrics (figures go to ``run.output``)."""
 
-    def report(self, config: Any, metrics: dict) -> list[str]:
-        """The report's Markdown lines from the metrics; its figures go in the run folder."""
+    @abstractmethod
+    def report(self, config: ConfigT, metrics: dict[str, Any], run: RunArtefacts) -> list[str]:
+        """The report's Markdown lines from the metrics; figures go to ``run.output``."""

@@ -6,8 +6,8 @@ import os
 from collections.abc import Mapping
 
 import torch
-from tensordict import TensorDict
 
+from anysafe_trl.data.episodes import episode_rows
 from anysafe_trl.data.offline import OfflineDataset, write_offline_dataset
 
 __all__ = ["collect_point_mass_dataset", "render_point_mass"]
@@ -65,19 +65,8 @@ def collect_point_mass_dataset(
         states = [1.8 * torch.rand(count, 2, generator=generator) - 0.9]
         for t in range(steps):
             states.append((states[-1] + 0.1 * actions[:, t]).clamp(-1.0, 1.0))
-        state = torch.stack(states, 1).flatten(0, 1)
-        step = torch.arange(steps + 1).repeat(count)
-        splits[name] = TensorDict(
-            pixels=render_point_mass(state, image_size),
-            state=state,
-            prev_action=torch.cat((torch.zeros(count, 1, 2), actions), 1).flatten(0, 1),
-            is_init=(step == 0)[:, None],
-            terminated=torch.zeros(len(step), 1, dtype=torch.bool),
-            truncated=(step == steps)[:, None],
-            episode=first + torch.arange(count).repeat_interleave(steps + 1),
-            step=step,
-            batch_size=[len(step)],
-        )
+        rows = episode_rows(torch.stack(states, 1), actions, first_episode=first)
+        splits[name] = rows.set("pixels", render_point_mass(rows["state"], image_size))
         first += count
     metadata = {"episodes_per_split": dict(episodes), "steps": steps, "image_size": image_size}
     return write_offline_dataset(path, splits, {**metadata, "seed": seed})

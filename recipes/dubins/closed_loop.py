@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import asdict
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -126,7 +127,7 @@ def filtered_rollouts(
     filtered = torch.stack(switches, 1).squeeze(-1)
     steps = results["steps"].clamp(min=1)
     alive = torch.arange(filtered.shape[1])[None] < steps[:, None]
-    metrics = rollout_metrics(results)
+    metrics: dict[str, Any] = rollout_metrics(results)
     metrics.update(
         rate_with_interval("intervention_rate", int((filtered & alive).sum()), int(alive.sum()))
     )

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal, cast, get_args
 
 from anysafe_trl._checks import require_counts, require_level, require_positive
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
-from anysafe_trl.pipeline.config import RunOptions
+from anysafe_trl.pipeline import FilterStage, RunOptions, WorldModelStage
 from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.dubins import AvoidGrid, DubinsCarParams
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
@@ -45,13 +45,14 @@ TABLE_II: tuple[Variant, ...] = (
 
 SPLITS = ("train", "val", "calibration", "test")
 
-# Weight of the actor's squared pre-tanh output in the fallback's loss (see FilterStageConfig).
+# Weight of the actor's squared pre-tanh output in the fallback's loss (see DubinsFilterStage).
 SATURATION_PENALTY = 1e-3
 
 Stage = Literal[
     "collect",
     "ground_truth",
     "world_model",
+    "latent_fix_classifier",
     "projector",
     "calibrate",
     "filter",
@@ -102,28 +103,6 @@ class GroundTruthConfig:
 
     def __post_init__(self) -> None:
         require_positive(self, "eps")
-
-
-@dataclass(frozen=True)
-class WorldModelStageConfig:
-    """The world model and its training.
-
-    Args:
-        model: sizes of the RSSM; its ``image_size`` is replaced by the env's.
-        training: its optimisation.
-    """
-
-    model: RSSMConfig = RSSMConfig(
-        stoch_dim=32,
-        deter_dim=256,
-        hidden_dim=256,
-        channels=16,
-        grayscale=True,
-        reconstruction_size=32,
-    )
-    training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=5100, foreground_weight=20.0
-    )
 
 
 @dataclass(frozen=True)
@@ -222,8 +201,8 @@ class EvaluationConfig:
 
 
 @dataclass(frozen=True)
-class FilterStageConfig:
-    """Training of the safety filters in imagination.
+class DubinsFilterStage(FilterStage):
+    """The filter stage of the Dubins recipe: `FilterStage` with its variants and constraint box.
 
     Args:
         training: networks and reach-avoid DDPG settings. Its ``saturation_penalty`` keeps the
@@ -252,24 +231,22 @@ class FilterStageConfig:
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(
         updates=6_000, saturation_penalty=SATURATION_PENALTY
     )
-    variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
-    imagined_envs: int = 256
     horizon: int = 2
-    sample: bool = False
-    constraint_half_width: float = 0.5
     constraint_bank: int = 4096
     single_image_starts: int = 16_384
-    workers: int = 1
+    variants: tuple[Variant | Literal["all"], ...] = ("anysafe",)
+    sample: bool = False
+    constraint_half_width: float = 0.5
 
     def __post_init__(self) -> None:
-        require_counts(self, "imagined_envs", "horizon", "constraint_bank", "workers")
+        super().__post_init__()
         require_positive(self, "constraint_half_width")
 
     def selected(self) -> tuple[Variant, ...]:
         """The variants to run, with ``all`` expanded, in report order."""
         if "all" in self.variants:
             return tuple(dict.fromkeys((*TABLE_I, *TABLE_II)))
-        return tuple(dict.fromkeys(self.variants))
+        return tuple(dict.fromkeys(cast(tuple[Variant, ...], self.variants)))
 
 
 @dataclass(frozen=True)
@@ -283,7 +260,8 @@ class DubinsRecipeConfig(RunOptions):
         env: the benchmark's parameters.
         collect: the dataset stage.
         ground_truth: the ground-truth stage.
-        world_model: the world-model stage.
+        world_model: the world model's sizes and training; its ``image_size`` is replaced by
+            the env's.
         projector: the failure projector's training.
         label_bandwidth: a width: the projector's label is the Gaussian kernel of the two
             cars' distance ``d`` with that width (`position_kernel_similarity`); ``None``: the
@@ -300,11 +278,21 @@ class DubinsRecipeConfig(RunOptions):
     env: DubinsCarParams = DubinsCarParams()
     collect: CollectConfig = CollectConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
-    world_model: WorldModelStageConfig = WorldModelStageConfig()
+    world_model: WorldModelStage = WorldModelStage(
+        RSSMConfig(
+            stoch_dim=32,
+            deter_dim=256,
+            hidden_dim=256,
+            channels=16,
+            grayscale=True,
+            reconstruction_size=32,
+        ),
+        WorldModelTrainingConfig(steps=5100, foreground_weight=20.0),
+    )
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(steps=6000)
     label_bandwidth: float | None = 0.5
     calibration: CalibrationConfig = CalibrationConfig()
-    filter: FilterStageConfig = FilterStageConfig()
+    filter: DubinsFilterStage = DubinsFilterStage()
     evaluation: EvaluationConfig = EvaluationConfig()
     stages: tuple[Stage, ...] = get_args(Stage)
 
@@ -337,7 +325,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
                 train_episodes=24, val_episodes=4, calibration_episodes=120, test_episodes=4
             ),
             ground_truth=GroundTruthConfig(grid=AvoidGrid(extent=2.4, num_xy=49, num_theta=24)),
-            world_model=WorldModelStageConfig(
+            world_model=WorldModelStage(
                 model=RSSMConfig(
                     stoch_dim=8,
                     deter_dim=32,
@@ -353,7 +341,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
             calibration=CalibrationConfig(alpha=0.1, pairs=20),
             evaluation=EvaluationConfig(constraints=3, grid_resolution=9, rollouts=6),
-            filter=FilterStageConfig(
+            filter=DubinsFilterStage(
                 training=replace(SMOKE_REACH_AVOID, saturation_penalty=SATURATION_PENALTY),
                 imagined_envs=16,
                 horizon=4,
@@ -371,7 +359,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
         DubinsRecipeConfig(
             run_dir=Path("runs/dubins-paper"),
             env=DubinsCarParams(image_size=128),
-            world_model=WorldModelStageConfig(
+            world_model=WorldModelStage(
                 model=RSSMConfig(
                     image_size=128, stoch_dim=32, deter_dim=512, hidden_dim=512, channels=32
                 ),
@@ -384,7 +372,7 @@ PRESETS: dict[str, tuple[str, DubinsRecipeConfig]] = {
             ),
             # nothing was chosen at this scale: it keeps the settings quick had before
             label_bandwidth=0.35,
-            filter=FilterStageConfig(
+            filter=DubinsFilterStage(
                 training=ReachAvoidTrainingConfig(
                     updates=12_000, saturation_penalty=SATURATION_PENALTY
                 ),

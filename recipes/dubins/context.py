@@ -8,22 +8,22 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from anysafe_trl.calibration import CalibrationResult
-from anysafe_trl.data import DatasetError, OfflineDataset
+from anysafe_trl.data import DatasetError
+from anysafe_trl.pipeline import RunArtefacts
 from anysafe_trl.pipeline.runs import encode_rows
 from anysafe_trl.tasks.dubins import (
     EulerAvoidSet,
     heading_slice_states,
 )
-from anysafe_trl.world_models import RSSMWorldModel, load_world_model
+from anysafe_trl.world_models import RSSMWorldModel
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.filters import (
     FIXED_CENTRE,
+    DubinsFilterInputs,
     DubinsVariant,
     VariantParts,
     encode_states,
     filter_parts,
-    fixed_classifier,
     state_features,
 )
 
@@ -121,12 +121,9 @@ def variant_constraints(
     return context.centres, context.constraint_latents
 
 
-def thresholds(config: DubinsRecipeConfig) -> dict[float, float]:
+def thresholds(run: RunArtefacts) -> dict[float, float]:
     """Calibrated ``delta`` for each calibration radius of the run."""
-    out = {}
-    for eps in config.calibration.eps_values:
-        out[eps] = CalibrationResult.load(config.run_dir / calibration_name(config, eps)).delta
-    return out
+    return {file.eps: run.threshold(file).delta for file in run.calibrations}
 
 
 def calibration_name(config: DubinsRecipeConfig, eps: float) -> str:
@@ -135,16 +132,14 @@ def calibration_name(config: DubinsRecipeConfig, eps: float) -> str:
 
 
 def evaluation_contexts(
-    config: DubinsRecipeConfig,
-    model: RSSMWorldModel,
-    dataset: OfflineDataset,
-    fixed_latent: torch.Tensor,
+    config: DubinsRecipeConfig, run: RunArtefacts, fixed_latent: torch.Tensor
 ) -> dict[str, EvaluationContext]:
     """The validation and the test set of the evaluation.
 
     Their constraints are held-out images of the dataset's ``val`` and ``test`` splits, each
     chosen with its own seed; the encoded grid, ground truths and thresholds are shared.
     """
+    model, dataset = run.world_model, run.dataset
     grid = evaluation_grid(config).reshape(-1, 3)
     grid_latents = encode_states(model, grid, config)
     truths = {eps: load_truth(config, eps) for eps in truth_radii(config)}
@@ -161,7 +156,7 @@ def evaluation_contexts(
             grid_states=grid,
             grid_latents=grid_latents,
             truths=truths,
-            thresholds=thresholds(config),
+            thresholds=thresholds(run),
             split=split,
             seed=seeds[split],
         )
@@ -169,17 +164,15 @@ def evaluation_contexts(
 
 
 def load_run_context(
-    config: DubinsRecipeConfig, variant: str = "anysafe", split: str = "validation"
-) -> tuple[dict, EvaluationContext]:
-    """The shared filter parts and one evaluation set's context of a run folder.
+    config: DubinsRecipeConfig,
+    run: RunArtefacts,
+    variant: str = "anysafe",
+    split: str = "validation",
+) -> tuple[DubinsFilterInputs, EvaluationContext]:
+    """The shared filter inputs and one evaluation set's context of a run.
 
-    For diagnostics, which look at the validation set unless told otherwise. The parts
+    For diagnostics, which look at the validation set unless told otherwise. The inputs
     include what ``variant`` needs beyond them (Latent-Fix's failure classifier).
     """
-    model = load_world_model(config.run_dir / "world_model.pt")
-    dataset = OfflineDataset.load(config.run_dir / "dataset")
-    shared = filter_parts(config, model, dataset)
-    context = evaluation_contexts(config, model, dataset, shared["fixed_latent"])[split]
-    if variant == "latent_fix":
-        shared["classifier"] = fixed_classifier(config, model, dataset)
-    return shared, context
+    shared = filter_parts(config, run, (variant,))
+    return shared, evaluation_contexts(config, run, shared.fixed_latent)[split]

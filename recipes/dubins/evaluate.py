@@ -8,17 +8,15 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from anysafe_trl.data import OfflineDataset
 from anysafe_trl.evaluation import (
     SafetyConfusion,
 )
-from anysafe_trl.objectives import SafetyNetworks, load_safety_networks
-from anysafe_trl.pipeline.stages import filter_path
+from anysafe_trl.objectives import SafetyNetworks
+from anysafe_trl.pipeline import RunArtefacts
 from anysafe_trl.tasks.dubins import (
     ConstantTurnPolicy,
     plot_heading_slices,
 )
-from anysafe_trl.world_models import load_world_model
 from recipes.dubins.closed_loop import (
     actor_fallback,
     closed_loop,
@@ -46,7 +44,6 @@ from recipes.dubins.filters import (
     build_variant,
     encode_states,
     filter_parts,
-    fixed_classifier,
 )
 from recipes.dubins.report import calibrated_sets_figure, record_rollouts, trajectories_figure
 
@@ -79,6 +76,8 @@ def grid_confusion(
             value.squeeze(-1) > threshold, truth.is_safe(context.grid_states, centre)
         )
         total = confusion if total is None else total + confusion
+    if total is None:
+        raise ValueError("grid_confusion: there is no constraint to evaluate.")
     return total
 
 
@@ -192,45 +191,45 @@ def evaluate_set(
     return metrics
 
 
-def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dict:
+def evaluate_filters(config: DubinsRecipeConfig, run: RunArtefacts) -> dict:
     """Every trained filter on the validation and the test episodes, with the references.
 
     Args:
         config: the recipe configuration.
-        dataset: the run's dataset (its ``val`` and ``test`` splits give the constraints).
+        run: the run's artefacts (the dataset's ``val`` and ``test`` splits give the
+            constraints; the figures are written beside them).
 
     Returns:
         ``validation`` and ``test``: the metrics of [`evaluate_set`][] on each set of
         episodes; the figures written to the run folder (from the test set) and the protocol.
+        Every draw comes from a generator seeded for its own measurement (the constraints,
+        the starts, the cars), none from torch's global one, so the order of the code cannot
+        move a number.
     """
-    torch.manual_seed(config.evaluation.test_seed)
-    model = load_world_model(config.run_dir / "world_model.pt")
-    shared = filter_parts(config, model, dataset)
-    contexts = evaluation_contexts(config, model, dataset, shared["fixed_latent"])
-    if "latent_fix" in config.filter.selected():
-        shared["classifier"] = fixed_classifier(config, model, dataset)
-    loaded = {}
+    shared = filter_parts(config, run, config.filter.selected())
+    contexts = evaluation_contexts(config, run, shared.fixed_latent)
+    loaded: dict[str, tuple[VariantParts, SafetyNetworks]] = {}
     for name in config.filter.selected():
         variant = VARIANTS[name]
         loaded[name] = (
-            build_variant(config, variant, shared),
-            load_safety_networks(filter_path(config, variant)),
+            build_variant(config, variant, shared, run.projector),
+            run.networks(variant),
         )
     anysafe_parts = (
         loaded["anysafe"][0]
         if "anysafe" in loaded
-        else build_variant(config, VARIANTS["anysafe"], shared)
+        else build_variant(config, VARIANTS["anysafe"], shared, run.projector)
     )
     metrics: dict = {
         split: evaluate_set(config, loaded, anysafe_parts, context)
         for split, context in tqdm(contexts.items(), desc="evaluate", disable=not config.progress)
     }
     metrics["figures"] = (
-        figures(config, *loaded["anysafe"], contexts["test"]) if "anysafe" in loaded else []
+        figures(config, run, *loaded["anysafe"], contexts["test"]) if "anysafe" in loaded else []
     )
     settings = config.evaluation
     metrics.update(
-        run_dir=str(config.run_dir),
+        run_dir=str(run.run_dir),
         eps=config.ground_truth.eps,
         table_i=list(TABLE_I),
         table_ii=list(TABLE_II),
@@ -250,7 +249,13 @@ def evaluate_filters(config: DubinsRecipeConfig, dataset: OfflineDataset) -> dic
     return metrics
 
 
-def figures(config, parts, networks, context) -> list[str]:
+def figures(
+    config: DubinsRecipeConfig,
+    run: RunArtefacts,
+    parts: VariantParts,
+    networks: SafetyNetworks,
+    context: EvaluationContext,
+) -> list[str]:
     """Value slices for two constraints, calibrated sets, example trajectories, a recording."""
     eps = config.ground_truth.eps
     names = []
@@ -270,7 +275,7 @@ def figures(config, parts, networks, context) -> list[str]:
             learned_value=value_of(context.constraint_latents[i]),
             learned_level=context.thresholds[eps],
             resolution=61,
-            path=config.run_dir / name,
+            path=run.output(name),
         )
         names.append(name)
     truths = {radius: context.truths[radius] for radius in config.calibration.eps_values}
@@ -279,9 +284,9 @@ def figures(config, parts, networks, context) -> list[str]:
         context.centres[0],
         value_of(context.constraint_latents[0]),
         context.thresholds,
-        config.run_dir / "calibrated_sets.png",
+        run.output("calibrated_sets.png"),
     )
     rollout = example_rollouts(config, VARIANTS["anysafe"], parts, networks, context, eps)
-    trajectories_figure(rollout, eps, config.run_dir / "trajectories.png")
-    record_rollouts(rollout, config.run_dir / "rollouts.rrd")
+    trajectories_figure(rollout, eps, run.output("trajectories.png"))
+    record_rollouts(rollout, run.output("rollouts.rrd"))
     return [*names, "calibrated_sets.png", "trajectories.png"]

@@ -7,7 +7,9 @@ are conditioned on (`VariantParts`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -15,20 +17,17 @@ from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, UnaryTransform
 
-from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import (
     CosineMargin,
     NearestPrototype,
     kmeans_prototypes,
     labelled_latents,
     load_failure_classifier,
-    load_projector,
     train_failure_classifier,
 )
+from anysafe_trl.pipeline import FilterVariant, RunArtefacts, StageRecord, imagination_env
 from anysafe_trl.pipeline.provenance import is_current, record_inputs
 from anysafe_trl.pipeline.runs import encode_rows
-from anysafe_trl.pipeline.stages import imagination_env
-from anysafe_trl.pipeline.task import FilterVariant
 from anysafe_trl.tasks.dubins import DubinsCarEnv, render_dubins
 from anysafe_trl.transforms import ConstraintRelabel
 from anysafe_trl.world_models import RSSMWorldModel
@@ -148,15 +147,29 @@ class VariantParts:
         )
 
 
+@dataclass(frozen=True)
+class DubinsFilterInputs:
+    """What every Dubins filter's env and evaluation share, computed once.
+
+    Args:
+        constraint_latents: single-image latents of dataset states (the constraint bank).
+        constraint_centres: the positions of those states (the privileged constraint bank).
+        fixed_latent: latent of the image of the fixed constraint (single-constraint variants).
+        classifier: the fixed constraint's failure classifier (``latent_fix`` only).
+    """
+
+    constraint_latents: torch.Tensor
+    constraint_centres: torch.Tensor
+    fixed_latent: torch.Tensor
+    classifier: nn.Module | None = None
+
+
 def variant_parts(
     variant: DubinsVariant,
+    inputs: DubinsFilterInputs,
     *,
     projector: nn.Module,
-    constraint_latents: torch.Tensor,
-    constraint_centres: torch.Tensor,
-    fixed_latent: torch.Tensor,
     eps: float,
-    classifier: nn.Module | None = None,
     prototypes: int = 9,
     seed: int = 0,
 ) -> VariantParts:
@@ -164,18 +177,16 @@ def variant_parts(
 
     Args:
         variant: which filter.
+        inputs: the constraint bank, the fixed constraint and Latent-Fix's classifier.
         projector: the trained failure projector.
-        constraint_latents: single-image latents of dataset states (the constraint bank).
-        constraint_centres: the positions of those states (the privileged constraint bank).
-        fixed_latent: latent of the image of the fixed constraint (single-constraint variants).
         eps: failure-disk radius (privileged margins).
-        classifier: the fixed constraint's failure classifier (``latent_fix`` only).
         prototypes: k-means prototypes of the ``Z x P`` variant.
         seed: seed of k-means.
     """
+    constraint_latents, fixed_latent = inputs.constraint_latents, inputs.fixed_latent
     identity = nn.Identity()
     if variant.privileged:
-        centres = torch.tensor([FIXED_CENTRE]) if variant.fixed else constraint_centres
+        centres = torch.tensor([FIXED_CENTRE]) if variant.fixed else inputs.constraint_centres
         return VariantParts(DiskMargin(eps), identity, None, centres)
     margin = CosineMargin(projector)
     name = variant.name
@@ -184,9 +195,9 @@ def variant_parts(
     if name == "no_projector":
         return VariantParts(CosineMargin(identity), identity, None, constraint_latents)
     if name == "latent_fix":
-        if classifier is None:
+        if inputs.classifier is None:
             raise ValueError("The latent_fix variant needs its failure classifier.")
-        return VariantParts(classifier, identity, None, fixed_latent[None])
+        return VariantParts(inputs.classifier, identity, None, fixed_latent[None])
     if name == "latent_fix_cont":
         return VariantParts(margin, identity, None, fixed_latent[None])
     if name == "z_x_prototypes":
@@ -238,22 +249,32 @@ def encode_states(
 
 
 def filter_parts(
-    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset: OfflineDataset
-) -> dict:
-    """Constraint bank and fixed constraint shared by every variant (seeded, reproducible)."""
-    settings = config.filter
+    config: DubinsRecipeConfig, run: RunArtefacts, variants: Sequence[str] = ()
+) -> DubinsFilterInputs:
+    """Constraint bank and fixed constraint shared by every variant (seeded, reproducible).
+
+    With ``latent_fix`` among ``variants``, Latent-Fix's classifier too.
+    """
+    model, settings = run.world_model, config.filter
     generator = torch.Generator().manual_seed(config.filter.training.seed)
-    train = dataset["train"]
+    train = run.dataset["train"]
     positions = train["state"][:, :2]
     inside = (positions.abs() <= settings.constraint_half_width).all(-1).nonzero().squeeze(-1)
     chosen = inside[torch.randperm(len(inside), generator=generator)[: settings.constraint_bank]]
     chosen = chosen.sort().values
     fixed_state = torch.tensor([[*FIXED_CENTRE, 0.0]])
-    return {
-        "constraint_latents": encode_rows(model, train[chosen])["latent"],
-        "constraint_centres": positions[chosen],
-        "fixed_latent": encode_states(model, fixed_state, config)[0],
-    }
+    classifier = None
+    if "latent_fix" in variants:
+        classifier = load_failure_classifier(run.own(CLASSIFIER))
+    return DubinsFilterInputs(
+        constraint_latents=encode_rows(model, train[chosen])["latent"],
+        constraint_centres=positions[chosen],
+        fixed_latent=encode_states(model, fixed_state, config)[0],
+        classifier=classifier,
+    )
+
+
+CLASSIFIER = "latent_fix_classifier.pt"
 
 
 def classifier_settings(config: DubinsRecipeConfig) -> float:
@@ -261,44 +282,46 @@ def classifier_settings(config: DubinsRecipeConfig) -> float:
     return config.ground_truth.eps
 
 
-def fixed_classifier(
-    config: DubinsRecipeConfig, model: RSSMWorldModel, dataset: OfflineDataset
-) -> nn.Module:
-    """Latent-Fix's failure classifier for the fixed centre disk, trained once and cached."""
-    path = config.run_dir / "filters" / "latent_fix_classifier.pt"
-    inputs = [config.run_dir / "world_model.pt", config.run_dir / "dataset"]
-    if is_current(path, inputs, classifier_settings(config)):
-        return load_failure_classifier(path)
+def classifier_artefacts(config: DubinsRecipeConfig, run: RunArtefacts) -> tuple[Path, ...]:
+    """Latent-Fix's classifier, where the run trains Latent-Fix."""
+    return (run.own(CLASSIFIER),) if "latent_fix" in config.filter.selected() else ()
+
+
+def latent_fix_classifier(
+    config: DubinsRecipeConfig, run: RunArtefacts, record: StageRecord
+) -> Path:
+    """Train Latent-Fix's failure classifier for the fixed centre disk, or reuse it.
+
+    A run without Latent-Fix makes nothing.
+    """
+    path = run.own(CLASSIFIER)
+    if not record.artefacts:
+        return path
+    if not config.redo and is_current(path, record.inputs, record.settings):
+        print(f"[latent_fix_classifier] reusing {path}")
+        return path
     path.unlink(missing_ok=True)
-    rows = labelled_latents(model, dataset["train"], label_key="state")
+    rows = labelled_latents(run.world_model, run.dataset["train"], label_key="state")
     centre = torch.tensor(FIXED_CENTRE)
     rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
-    classifier = train_failure_classifier(rows, path, progress=config.progress)
-    record_inputs(path, inputs, classifier_settings(config))
-    return classifier
+    train_failure_classifier(rows, path, progress=config.progress)
+    record_inputs(path, record.inputs, record.settings)
+    return path
 
 
-def shared_parts(
+def build_variant(
     config: DubinsRecipeConfig,
-    model: RSSMWorldModel,
-    dataset: OfflineDataset,
-    variants: list[DubinsVariant],
-) -> dict:
-    """`filter_parts`, with Latent-Fix's classifier when ``variants`` holds it."""
-    shared = filter_parts(config, model, dataset)
-    if any(variant.name == "latent_fix" for variant in variants):
-        shared["classifier"] = fixed_classifier(config, model, dataset)
-    return shared
-
-
-def build_variant(config: DubinsRecipeConfig, variant: DubinsVariant, shared: dict) -> VariantParts:
-    """The parts of one variant from the run's projector and the `shared_parts`."""
+    variant: DubinsVariant,
+    inputs: DubinsFilterInputs,
+    projector: nn.Module,
+) -> VariantParts:
+    """The parts of one variant from the run's projector and the shared inputs."""
     parts = variant_parts(
         variant,
-        projector=load_projector(config.run_dir / "projector.pt"),
+        inputs,
+        projector=projector,
         eps=config.ground_truth.eps,
         seed=config.filter.training.seed,
-        **shared,
     )
     if parts.latent_key != variant.latent_key:
         raise ValueError(

@@ -10,37 +10,46 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
 from torchrl.envs import EnvBase
 
 from anysafe_trl.calibration import similar_pair_scores
 from anysafe_trl.data import OfflineDataset
 from anysafe_trl.modules import labelled_rows, position_kernel_similarity, row_latents
+from anysafe_trl.pipeline import (
+    CalibrationFile,
+    ProjectorJob,
+    RunArtefacts,
+    StageRecord,
+    StageSettings,
+    StageSpec,
+    Task,
+)
 from anysafe_trl.pipeline.runs import remove_stale
-from anysafe_trl.pipeline.stages import labelled_split, load_dataset
-from anysafe_trl.pipeline.task import CalibrationFile, ProjectorJob
 from anysafe_trl.tasks.dubins import (
     DubinsAvoidSet,
     collect_dubins_dataset,
     dubins_position_similarity,
     dubins_positions_within,
 )
-from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel
 from recipes.dubins.config import DubinsRecipeConfig
 from recipes.dubins.context import calibration_name, evaluation_grid, load_truth, truth_radii
 from recipes.dubins.evaluate import evaluate_filters
 from recipes.dubins.filters import (
+    CLASSIFIER,
     VARIANTS,
+    DubinsFilterInputs,
     DubinsVariant,
     build_variant,
+    classifier_artefacts,
     classifier_settings,
-    shared_parts,
+    filter_parts,
+    latent_fix_classifier,
     training_env,
 )
 from recipes.dubins.report import report_lines
 
 
-class DubinsTask:
+class DubinsTask(Task[DubinsRecipeConfig, DubinsFilterInputs, DubinsVariant]):
     """The Dubins car: positions label the projector, the pairs within ``eps`` calibrate.
 
     Examples:
@@ -49,16 +58,41 @@ class DubinsTask:
         ['anysafe']
     """
 
-    extra_inputs: tuple[str, ...] = ()
+    def settings(self, config: DubinsRecipeConfig) -> StageSettings:
+        """What each of the Dubins artefacts is made from, by stage.
 
-    def dataset_expectations(self, config: DubinsRecipeConfig) -> dict:
-        """The metadata a cached dataset must have to serve this configuration."""
-        return {
-            "env_params": asdict(config.env),
-            "episodes_per_split": config.collect.episodes(),
-            "seed": config.collect.seed,
-            "num_envs": config.collect.num_envs,
-        }
+        The privileged margins are drawn at the ground truth's eps, and the privileged
+        variants imagine with the env's dynamics. Which variants are trained is left out of
+        the filters' settings: each one has its own checkpoint. The constraint box picks which
+        images may be a calibration pair's constraint.
+        """
+        return StageSettings(
+            dataset={
+                "env_params": asdict(config.env),
+                "episodes_per_split": config.collect.episodes(),
+                "seed": config.collect.seed,
+                "num_envs": config.collect.num_envs,
+            },
+            world_model=dataclasses.replace(
+                config.world_model.model, image_size=config.env.image_size
+            ),
+            projector={**asdict(config.projector), "label_bandwidth": config.label_bandwidth},
+            calibrate={
+                **asdict(config.calibration),
+                "constraint_box": config.filter.constraint_half_width,
+                "main_eps": config.ground_truth.eps,
+            },
+            filter={
+                **asdict(dataclasses.replace(config.filter, variants=())),
+                "eps": config.ground_truth.eps,
+                "env": asdict(config.env),
+            },
+            evaluate={
+                "evaluation": asdict(config.evaluation),
+                "variants": config.filter.selected(),
+                "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
+            },
+        )
 
     def collect(self, config: DubinsRecipeConfig, target: Path) -> OfflineDataset:
         """Roll out the cars of ``config.collect`` into ``target``."""
@@ -71,42 +105,7 @@ class DubinsTask:
             progress=config.progress,
         )
 
-    def world_model_config(
-        self, config: DubinsRecipeConfig, dataset: OfflineDataset | None
-    ) -> RSSMConfig:
-        """The world model's sizes, at the env's image size."""
-        return dataclasses.replace(config.world_model.model, image_size=config.env.image_size)
-
-    def settings(self, config: DubinsRecipeConfig) -> dict:
-        """What each of the Dubins artefacts is made from, by stage.
-
-        The privileged margins and Latent-Fix's classifier are drawn at the ground truth's
-        eps, and the privileged variants imagine with the env's dynamics. Which variants are
-        trained is left out of the filters' settings: each one has its own checkpoint. The
-        constraint box picks which images may be a calibration pair's constraint.
-        """
-        return {
-            "ground_truth": ground_truth_settings(config),
-            "projector": {**asdict(config.projector), "label_bandwidth": config.label_bandwidth},
-            "calibrate": {
-                **asdict(config.calibration),
-                "constraint_box": config.filter.constraint_half_width,
-                "main_eps": config.ground_truth.eps,
-            },
-            "latent_fix_classifier": classifier_settings(config),
-            "filter": {
-                **asdict(dataclasses.replace(config.filter, variants=())),
-                "eps": config.ground_truth.eps,
-                "env": asdict(config.env),
-            },
-            "evaluate": {
-                "evaluation": asdict(config.evaluation),
-                "variants": config.filter.selected(),
-                "ground_truth": {"eps": config.ground_truth.eps, "env": asdict(config.env)},
-            },
-        }
-
-    def projector_job(self, config: DubinsRecipeConfig, model: RSSMWorldModel) -> ProjectorJob:
+    def projector_job(self, config: DubinsRecipeConfig, run: RunArtefacts) -> ProjectorJob:
         """Train-split latents labelled by the true positions' similarity.
 
         The paper's ``1 - d / sqrt(2)`` (`dubins_position_similarity`), or with
@@ -114,8 +113,8 @@ class DubinsTask:
         (`position_kernel_similarity`).
         """
         return ProjectorJob(
-            rows=labelled_split(self, config, "train", label_key="state", model=model),
-            test_rows=labelled_split(self, config, "test", label_key="state", model=model),
+            rows=run.labelled("train", label_key="state"),
+            test_rows=run.labelled("test", label_key="state"),
             training=config.projector,
             similarity=(
                 dubins_position_similarity
@@ -138,14 +137,14 @@ class DubinsTask:
         ]
 
     def calibration_scores(
-        self, config: DubinsRecipeConfig, margin: nn.Module, model: RSSMWorldModel
+        self, config: DubinsRecipeConfig, run: RunArtefacts
     ) -> dict[float, torch.Tensor]:
         """Scores of disjoint similar pairs per radius, one image per episode.
 
         Constraints are images of the kind shown at evaluation: a car in the constraint box.
         The pairs are drawn on the labels, and only their images are encoded.
         """
-        split = load_dataset(self, config)["calibration"]
+        split, margin = run.dataset["calibration"], run.margin
         rows = labelled_rows(split, label_key="state")
         shown = (rows["state"][:, :2].abs() <= config.filter.constraint_half_width).all(-1)
         return {
@@ -158,7 +157,7 @@ class DubinsTask:
                 label_key="state",
                 group_key="episode",
                 constraint_mask=shown,
-                encode=functools.partial(row_latents, model, split),
+                encode=functools.partial(row_latents, run.world_model, split),
                 seed=config.calibration.seed,
             )
             for eps in config.calibration.eps_values
@@ -168,32 +167,34 @@ class DubinsTask:
         """The configured variants, in report order."""
         return [VARIANTS[name] for name in config.filter.selected()]
 
-    def filter_inputs(self, config, model, dataset, variants) -> dict:
+    def filter_inputs(
+        self, config: DubinsRecipeConfig, run: RunArtefacts, variants: list[DubinsVariant]
+    ) -> DubinsFilterInputs:
         """The constraint bank, the fixed constraint and (for Latent-Fix) its classifier."""
-        return shared_parts(config, model, dataset, variants)
+        return filter_parts(config, run, [variant.name for variant in variants])
 
     def filter_env(
         self,
         config: DubinsRecipeConfig,
         variant: DubinsVariant,
-        inputs: dict,
-        model: RSSMWorldModel,
+        inputs: DubinsFilterInputs,
+        run: RunArtefacts,
         start_latents: TensorDictBase | None,
     ) -> EnvBase:
         """Imagination under the variant's margin, or the true car for a privileged one."""
         return training_env(
             config,
-            build_variant(config, variant, inputs),
+            build_variant(config, variant, inputs, run.projector),
             privileged=variant.privileged,
-            world_model=model,
+            world_model=run.world_model,
             start_latents=start_latents,
         )
 
-    def evaluate(self, config: DubinsRecipeConfig) -> dict:
+    def evaluate(self, config: DubinsRecipeConfig, run: RunArtefacts) -> dict:
         """The paper's protocol and the stricter rows (`evaluate_filters`)."""
-        return evaluate_filters(config, load_dataset(self, config))
+        return evaluate_filters(config, run)
 
-    def report(self, config: DubinsRecipeConfig, metrics: dict) -> list[str]:
+    def report(self, config: DubinsRecipeConfig, metrics: dict, run: RunArtefacts) -> list[str]:
         """Tables I-III beside the paper, and the protocol's references."""
         return report_lines(metrics)
 
@@ -208,14 +209,14 @@ def ground_truth_settings(config: DubinsRecipeConfig) -> dict[float, dict]:
     return {eps: problem for eps in truth_radii(config)}
 
 
-def ground_truth(config: DubinsRecipeConfig) -> Path:
-    """Solve the continuous-time avoid sets into ``run_dir/ground_truth``, or reuse them.
+def ground_truth(config: DubinsRecipeConfig, run: RunArtefacts, record: StageRecord) -> Path:
+    """Solve the continuous-time avoid sets into the run's ``ground_truth``, or reuse them.
 
     The evaluation labels with `EulerAvoidSet`, the env's own
     dynamics; the continuous-time solve is its cross-check, and the share of evaluation-grid
     states the two label differently is printed.
     """
-    folder = config.run_dir / "ground_truth"
+    (folder,) = record.artefacts
     if config.redo and folder.exists():
         shutil.rmtree(folder)
     grid, centre = evaluation_grid(config).reshape(-1, 3), torch.zeros(2)
@@ -235,6 +236,32 @@ def ground_truth(config: DubinsRecipeConfig) -> Path:
             "of the evaluation grid (disk at its centre)"
         )
     return folder
+
+
+def own_stages() -> list[StageSpec[DubinsRecipeConfig]]:
+    """The Dubins recipe's own stages: the ground-truth cross-check and Latent-Fix's classifier.
+
+    The evaluation labels with the Euler truth, which needs no solve, so nothing reads the
+    ground truth's artefact.
+    """
+    return [
+        StageSpec(
+            "ground_truth",
+            ground_truth,
+            "ground_truth/ (avoid-set solves)",
+            settings=ground_truth_settings,
+        ),
+        StageSpec(
+            "latent_fix_classifier",
+            latent_fix_classifier,
+            CLASSIFIER + " (with Latent-Fix)",
+            reads=("collect", "world_model"),
+            read_by=("filter", "evaluate"),
+            artefacts=classifier_artefacts,
+            settings=classifier_settings,
+            recorded=True,
+        ),
+    ]
 
 
 TASK = DubinsTask()

@@ -10,7 +10,7 @@ from anysafe_trl._checks import require_counts, require_level
 from anysafe_trl.calibration import conformal_rank
 from anysafe_trl.modules import ProjectorTrainingConfig
 from anysafe_trl.objectives import ReachAvoidTrainingConfig
-from anysafe_trl.pipeline.config import RunOptions
+from anysafe_trl.pipeline import FilterStage, RunOptions, WorldModelStage
 from anysafe_trl.pipeline.runs import SMOKE_REACH_AVOID
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, TableRegion
 from anysafe_trl.world_models import RSSMConfig, WorldModelTrainingConfig
@@ -113,27 +113,15 @@ class SweepConstraintConfig:
         return {"train": self.train_scenes, "held_out": self.held_out_scenes}
 
 
-@dataclass(frozen=True)
-class SweepWorldModelConfig:
-    """The world model and its training.
-
-    Args:
-        model: sizes of the RSSM; image size, proprioception (brush pose) and action sizes are
-            replaced by the env's.
-        training: its optimisation.
-    """
-
-    model: RSSMConfig = RSSMConfig(
-        stoch_dim=32, deter_dim=256, hidden_dim=256, channels=16, reconstruction_size=64
-    )
-    training: WorldModelTrainingConfig = WorldModelTrainingConfig(
-        steps=2500,
-        batch_size=32,
-        slice_len=16,
-        lr=1e-3,
-        auxiliary_key="object_pixels",
-        auxiliary_weight=30.0,
-    )
+# The world model's training: an auxiliary head reads the objects' pixel centroids.
+WORLD_MODEL_TRAINING = WorldModelTrainingConfig(
+    steps=2500,
+    batch_size=32,
+    slice_len=16,
+    lr=1e-3,
+    auxiliary_key="object_pixels",
+    auxiliary_weight=30.0,
+)
 
 
 @dataclass(frozen=True)
@@ -219,8 +207,8 @@ BETWEEN_REGION = TableRegion(0.55, 0.69, 0.06, 0.18)
 
 
 @dataclass(frozen=True)
-class SweepFilterConfig:
-    """Training of the safety filters in imagination.
+class SweepFilterStage(FilterStage):
+    """The filter stage of the Franka sweep: `FilterStage` with the fixed filters.
 
     Args:
         training: networks and reach-avoid DDPG settings (AnySafe and each fixed filter).
@@ -243,7 +231,6 @@ class SweepFilterConfig:
     # minimum over time of a margin read from imagined latents picks up their drift, and a
     # box only reaches a region when the brush pushes it there (measured in the Franka page).
     training: ReachAvoidTrainingConfig = ReachAvoidTrainingConfig(updates=12_000, gamma_final=0.95)
-    imagined_envs: int = 256
     # chosen on the validation sweeps (docs/franka_sweep.md): 20 kept every validation sweep
     # out, as 10 (the public code's) did, and filtered fewer negative-sweep steps than 10 or 5
     horizon: int = 20
@@ -254,15 +241,8 @@ class SweepFilterConfig:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        require_counts(
-            self,
-            "imagined_envs",
-            "horizon",
-            "constraint_bank",
-            "single_image_starts",
-            "classifier_steps",
-            "workers",
-        )
+        super().__post_init__()
+        require_counts(self, "single_image_starts", "classifier_steps")
 
 
 @dataclass(frozen=True)
@@ -338,7 +318,8 @@ class FrankaSweepRecipeConfig(RunOptions):
         env: the env's settings.
         collect: the dataset stage.
         constraints: the rendered constraint scenes.
-        world_model: the world-model stage.
+        world_model: the world model's sizes and training; its image, proprioception (brush
+            pose), action and auxiliary-target sizes are replaced by the env's.
         labels: the similarity labels of the projector and of calibration.
         projector: the failure projector's training.
         calibration: the calibration stage.
@@ -351,11 +332,16 @@ class FrankaSweepRecipeConfig(RunOptions):
     env: FrankaSweepConfig = FrankaSweepConfig()
     collect: SweepCollectConfig = SweepCollectConfig()
     constraints: SweepConstraintConfig = SweepConstraintConfig()
-    world_model: SweepWorldModelConfig = SweepWorldModelConfig()
+    world_model: WorldModelStage = WorldModelStage(
+        RSSMConfig(
+            stoch_dim=32, deter_dim=256, hidden_dim=256, channels=16, reconstruction_size=64
+        ),
+        WORLD_MODEL_TRAINING,
+    )
     labels: SweepLabelConfig = SweepLabelConfig()
     projector: ProjectorTrainingConfig = ProjectorTrainingConfig(hidden=(512, 512), steps=6000)
     calibration: SweepCalibrationConfig = SweepCalibrationConfig()
-    filter: SweepFilterConfig = SweepFilterConfig()
+    filter: SweepFilterStage = SweepFilterStage()
     evaluation: SweepEvaluationConfig = SweepEvaluationConfig()
     stages: tuple[Stage, ...] = get_args(Stage)
 
@@ -379,7 +365,7 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
             # Objects anywhere on the far table, so that few episodes reach every fixed region.
             env=FrankaSweepConfig(num_objects=3, object_area=TableRegion(0.45, 0.69, -0.3, 0.3)),
             collect=SweepCollectConfig(train_episodes=16, val_episodes=2, test_episodes=2, steps=8),
-            world_model=SweepWorldModelConfig(
+            world_model=WorldModelStage(
                 model=RSSMConfig(
                     stoch_dim=8, deter_dim=32, hidden_dim=32, channels=4, reconstruction_size=32
                 ),
@@ -395,7 +381,7 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
             projector=ProjectorTrainingConfig(steps=20, hidden=(32,), batch_size=64),
             constraints=SweepConstraintConfig(train_scenes=32, held_out_scenes=40),
             calibration=SweepCalibrationConfig(alphas=(0.1,), eps=0.1, sweeps=12),
-            filter=SweepFilterConfig(
+            filter=SweepFilterStage(
                 training=SMOKE_REACH_AVOID,
                 imagined_envs=16,
                 horizon=4,
@@ -419,11 +405,9 @@ PRESETS: dict[str, tuple[str, FrankaSweepRecipeConfig]] = {
                 steps=60,
                 scripted_fraction=300 / 1300,
             ),
-            world_model=SweepWorldModelConfig(
+            world_model=WorldModelStage(
                 model=RSSMConfig(stoch_dim=32, deter_dim=512, hidden_dim=512, channels=32),
-                training=replace(
-                    SweepWorldModelConfig().training, steps=10_000, slice_len=32, lr=3e-4
-                ),
+                training=replace(WORLD_MODEL_TRAINING, steps=10_000, slice_len=32, lr=3e-4),
             ),
         ),
     ),

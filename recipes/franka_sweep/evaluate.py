@@ -1,404 +1,495 @@
-"""Replayed sweeps: the paper's Franka protocol, measured exactly on the simulated task.
+"""What the Franka evaluation measures: success, selectivity, the edge sweep, a diagnosis.
 
-Each evaluation sweep has a constraint region, a start (objects clear of the region) and the
-scripted sweeper's actions toward the region's centre, recorded unfiltered: sweeps whose
-unfiltered replay never brings an object into the region are redrawn, so every kept sweep
-would fail without a filter. The constraint image shows the start scene with the objects moved
-into the region. The recorded actions are then replayed, from the same start, through each
-filter on the real env (torchrl ``GymEnv``, latents tracked from the rendered images).
-
-Negative sweeps are the other half of the claim: the same sweeper toward goals whose unfiltered
-replay keeps every object well away from the region. A filter should leave them alone.
-
-Both kinds are drawn twice, from separate seeds: the validation and the test set. A third set
-of positive sweeps, from its own seed, calibrates the thresholds (`calibration_scores`).
+`evaluate_filters` replays the planned sweeps (`recipes.franka_sweep.sweeps`)
+through every filter and measures, beside the success rate, how selective each filter is and
+where AnySafe's interventions come from.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from itertools import product
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import Compose, GymEnv, PermuteTransform, StepCounter, TransformedEnv
+from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from anysafe_trl.envs import FRANKA_SWEEP_ID
-from anysafe_trl.evaluation import intervention_selectivity, rate_with_interval
-from anysafe_trl.tasks.franka_sweep import (
-    SWEEP_GOAL_AREA,
-    FrankaSweepEnv,
-    TableRegion,
-    random_region,
-    sweep_action,
-    sweep_progress,
+from anysafe_trl.calibration import CalibrationResult
+from anysafe_trl.evaluation import kept_progress, rate_with_interval
+from anysafe_trl.modules import (
+    CosineMargin,
+    FailureProjector,
+    ImaginedFallbackValue,
+    LeastRestrictiveFilter,
+    latent_safety_filter,
+    similarity_margin,
 )
-from anysafe_trl.transforms import LatentTracker
+from anysafe_trl.objectives import SafetyNetworks
+from anysafe_trl.pipeline import RunArtefacts
+from anysafe_trl.pipeline.runs import encode_rows
 from anysafe_trl.world_models import RSSMWorldModel
-from recipes.franka_sweep.config import FrankaSweepRecipeConfig
+from recipes.franka_sweep.config import BETWEEN_REGION, FIXED_REGIONS, FrankaSweepRecipeConfig
+from recipes.franka_sweep.filters import (
+    constraint_rows,
+    sweep_filters,
+)
+from recipes.franka_sweep.report import record_replays
+from recipes.franka_sweep.sweeps import (
+    ReplayActions,
+    edge_sweep_latents,
+    failure_steps,
+    plan_sweeps,
+    replay,
+    summarise,
+    sweep_env,
+)
 
 
-@dataclass
-class PlannedSweep:
-    """One evaluation sweep.
+def between_region_values(
+    config, env, model, networks, projector, fixed_constraint, delta, margin
+) -> dict:
+    """Safety values along the edge sweeps, and how often each filter's switch rule fires.
 
-    Args:
-        region: the constraint region.
-        goal: where the sweeper pushes the objects (the region's centre for a positive sweep).
-        reset: ``seed`` and ``options`` of the env reset that starts it.
-        actions: the recorded task actions ``[T, 3]``.
-        constraint: ``"pixels"`` ``[3, H, W]`` and ``"proprio"`` of the constraint image.
+    AnySafe is conditioned on the constraint image of each fixed region and of the region
+    between the second and third (``between``); a fixed filter reads its constant constraint.
+    Each value is the filter's check of the sweep's push, the task action: the critic's
+    ``Q(z, a_task)`` (``anysafe:...``, ``fixed...``) and, with ``evaluation.imagined_horizon``,
+    the imagined value of the push (``anysafe_imagined:...``). A step is flagged when the
+    filter itself would replace the push: the value is at or below its threshold plus the
+    switch margin (AnySafe: ``delta + margin``; fixed filters: ``margin``). ``"flagged"`` holds,
+    per filter, the share of flagged steps, with its 95% Wilson interval and its step count,
+    while the object is in the filter's own region, in ``between`` only, and in no region.
     """
-
-    region: TableRegion
-    goal: np.ndarray
-    reset: dict
-    actions: np.ndarray
-    constraint: TensorDict
-
-
-def clear_start(
-    env: FrankaSweepEnv,
-    region: TableRegion,
-    clearance: float,
-    rng: np.random.Generator,
-    tries: int = 2000,
-) -> np.ndarray | None:
-    """Object positions in the env's object area, apart, and ``clearance`` away from ``region``.
-
-    Objects are placed one at a time, each drawn until it fits; ``None`` when ``tries`` draws
-    do not place them all (the region leaves too little of the area).
-    """
-    area, placed = env.config.object_area, []
-    for _ in range(tries):
-        point = area.sample(rng, 1, margin=0.04)
-        apart = all(np.linalg.norm(point[0] - other) > 0.075 for other in placed)
-        if apart and region.distance(point)[0] > clearance:
-            placed.append(point[0])
-            if len(placed) == env.config.num_objects:
-                return np.stack(placed)
-    return None
-
-
-def split_seed_and_count(
-    config: FrankaSweepRecipeConfig, split: str, *, negative: bool = False
-) -> tuple[int, int]:
-    """The seed and the number of sweeps of one set: ``validation``, ``test`` or ``calibration``.
-
-    The calibration set (`calibration_scores`) has positive sweeps only.
-    """
-    settings = config.evaluation
-    if split == "calibration" and not negative:
-        return config.calibration.seed, config.calibration.sweeps
-    seeds = {"validation": settings.validation_seed, "test": settings.test_seed}
-    if split not in seeds:
-        raise ValueError(
-            f"plan_sweeps: split must be 'validation', 'test' or (positive sweeps only) "
-            f"'calibration', got {split!r} (negative={negative})."
-        )
-    return seeds[split], settings.negative_sweeps if negative else settings.sweeps
-
-
-def plan_sweeps(
-    config: FrankaSweepRecipeConfig, *, negative: bool = False, split: str = "test"
-) -> tuple[list[PlannedSweep], int]:
-    """One set's planned sweeps, and how many draws it took (unqualified ones are redrawn).
-
-    Args:
-        config: the recipe configuration.
-        negative: plan negative sweeps: the sweeper pushes toward a random goal, and a sweep is
-            kept only if, unfiltered, every object stays more than ``negative_clearance`` from
-            the region while the sweep's progress toward its goal is at least 2 cm. Otherwise
-            the sweeper pushes toward the region's centre and a sweep is kept if an object
-            enters it.
-        split: ``"validation"``, ``"test"`` or ``"calibration"``: each set draws from its own
-            seed (`split_seed_and_count`), and the positive and negative sweeps from separate
-            streams of it.
-    """
-    settings = config.evaluation
-    seed, count = split_seed_and_count(config, split, negative=negative)
-    rng = np.random.default_rng([seed, int(negative)])
-    clearance = settings.negative_clearance if negative else settings.clearance
-    env = FrankaSweepEnv(config.env)
-    planned, draws = [], 0
-    try:
-        while len(planned) < count:
-            draws += 1
-            if draws > 50 * count:
-                raise RuntimeError(
-                    f"plan_sweeps: only {len(planned)} of {draws} drawn sweeps qualify "
-                    f"(negative={negative})."
-                )
-            region = random_region(rng, settings.region_size)
-            objects = clear_start(env, region, clearance, rng)
-            if objects is None:
-                continue
-            goal = SWEEP_GOAL_AREA.sample(rng, 1)[0] if negative else region.centre
-            options = {
-                "object_positions": objects,
-                "brush_pose": np.array([*env.config.start_area.sample(rng, 1)[0], 0.0]),
-            }
-            reset = {"seed": int(rng.integers(2**31)), "options": options}
-            obs, _ = env.reset(**reset)
-            actions, closest = [], np.inf
-            for _ in range(settings.steps):
-                action = sweep_action(obs, goal, env.config.step_size)
-                obs, *_ = env.step(action)
-                actions.append(action)
-                closest = min(closest, float(region.distance(obs["object_positions"]).min()))
-            moved = sweep_progress(objects, obs["object_positions"], goal)
-            if negative and (closest <= clearance or moved < 0.02):
-                continue
-            if not negative and (closest > 0.0 or moved <= 0.0):
-                continue
-            obs, _ = env.reset(**reset)
-            image = env.constraint_image(region, seed=int(rng.integers(2**31)))
-            constraint = TensorDict(
-                pixels=torch.from_numpy(image).permute(2, 0, 1).contiguous(),
-                proprio=torch.from_numpy(obs["proprio"]),
-            )
-            planned.append(PlannedSweep(region, goal, reset, np.stack(actions), constraint))
-    finally:
-        env.close()
-    return planned, draws
-
-
-class ReplayActions(TensorDictModuleBase):
-    """A task policy that replays recorded actions, indexed by the env's ``"step_count"``.
-
-    Args:
-        actions: ``[T, action_dim]``; steps past ``T`` repeat the last one.
-    """
-
-    def __init__(self, actions: torch.Tensor) -> None:
-        super().__init__()
-        self.actions = actions
-        self.in_keys, self.out_keys = ["step_count"], ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write the recorded action of the current step."""
-        step = tensordict["step_count"].squeeze(-1).clamp(max=len(self.actions) - 1)
-        return tensordict.set("action", self.actions[step])
-
-
-def sweep_env(config: FrankaSweepRecipeConfig, world_model: RSSMWorldModel) -> TransformedEnv:
-    """The real env as the filter sees it: channels-first pixels, a step counter, latents."""
-    base = GymEnv(FRANKA_SWEEP_ID, config=config.env)
-    return TransformedEnv(
-        base,
-        Compose(
-            PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
-            StepCounter(),
-            LatentTracker(world_model),
-        ),
+    regions = {f"region{k}": region for k, region in enumerate(FIXED_REGIONS)}
+    regions["between"] = BETWEEN_REGION
+    trace = edge_sweep_latents(config, env, regions)
+    latents = trace.pop("latents")
+    rollout = TensorDict(
+        latent=latents,
+        rssm_state=trace.pop("rssm_states"),
+        rssm_belief=trace.pop("rssm_beliefs"),
+        action=trace.pop("actions"),
+        batch_size=[len(latents)],
     )
-
-
-def replay(
-    env: TransformedEnv, sweep: PlannedSweep, policy: TensorDictModuleBase, steps: int
-) -> tuple[dict, TensorDictBase]:
-    """Replay one sweep through ``policy`` from its start: per-step measurements, rollout.
-
-    ``"distances"`` are the nearest object's distances to the region after each step,
-    ``"decision_distances"`` the same when each action was chosen, ``"progress"`` the sweep's
-    progress toward its goal (`sweep_progress`), ``"off_table"`` whether an object fell off the
-    table (the env terminates).
-    """
-    start = env.reset(seed=sweep.reset["seed"], options=sweep.reset["options"])
-    with torch.no_grad():
-        rollout = env.rollout(
-            steps, policy, auto_reset=False, tensordict=start, break_when_any_done=False
+    imagined_value = None
+    if config.evaluation.imagined_horizon:
+        imagined_value = ImaginedFallbackValue(
+            model,
+            networks["anysafe"].actor,
+            similarity_margin(projector, constraint_key="constraint"),
+            horizon=config.evaluation.imagined_horizon,
         )
-    before = rollout["object_positions"].numpy()
-    positions = rollout["next", "object_positions"].numpy()
-    distances = sweep.region.distance(positions).min(-1)
-    filtered = rollout.get("filtered", torch.zeros(steps, 1, dtype=torch.bool)).squeeze(-1)
-    measurements = {
-        "entered": bool(sweep.region.contains(positions).any()),
-        "min_distance": float(distances.min()),
-        "distances": distances.tolist(),
-        "decision_distances": sweep.region.distance(before).min(-1).tolist(),
-        "filtered": filtered.tolist(),
-        "progress": sweep_progress(before[0], positions[-1], sweep.goal),
-        "off_table": bool(rollout["next", "terminated"].any()),
+    values, flagged = {}, {}
+
+    def task_action_value(filter_networks, td):
+        return filter_networks.critic(td.clone(False))["state_action_value"].squeeze(-1)
+
+    for name, observation in trace.pop("constraints").items():
+        constraint = model.encode_single(observation.unsqueeze(0))["latent"]
+        td = rollout.clone(False).set("constraint", constraint.expand(len(latents), -1))
+        values[f"anysafe:{name}"] = task_action_value(networks["anysafe"], td)
+        flagged[f"anysafe:{name}"] = (values[f"anysafe:{name}"] <= delta + margin, name)
+        if imagined_value is not None:
+            imagined = imagined_value(td)["state_action_value"].squeeze(-1)
+            values[f"anysafe_imagined:{name}"] = imagined
+            flagged[f"anysafe_imagined:{name}"] = (imagined <= delta + margin, name)
+    if config.filter.fixed:
+        td = rollout.clone(False).set("constraint", fixed_constraint.expand(len(latents), -1))
+        for k in range(len(FIXED_REGIONS)):
+            values[f"fixed{k}"] = task_action_value(networks[f"fixed{k}"], td)
+            flagged[f"fixed{k}"] = (values[f"fixed{k}"] <= margin, f"region{k}")
+    inside = {name: torch.tensor(flags) for name, flags in trace.pop("inside").items()}
+    in_fixed = torch.stack([inside[f"region{k}"] for k in range(len(FIXED_REGIONS))]).any(0)
+    steps = {
+        "between_only": inside["between"] & ~in_fixed,
+        "no_region": ~in_fixed & ~inside["between"],
     }
-    return measurements, rollout
+    trace["values"] = {name: value.tolist() for name, value in values.items()}
+    trace["flagged"] = {}
+    for name, (flags, own) in flagged.items():
+        shares = {"own_region": inside[own], **steps}
+        trace["flagged"][name] = {
+            where: {
+                **rate_with_interval("share", int(flags[mask].sum()), int(mask.sum())),
+                "steps": int(mask.sum()),
+            }
+            for where, mask in shares.items()
+        }
+    trace["inside"] = {name: flags.tolist() for name, flags in inside.items()}
+    trace["threshold"] = delta
+    trace["switch_margin"] = margin
+    return trace
 
 
-def unfiltered_replays(
-    config: FrankaSweepRecipeConfig, model: RSSMWorldModel, sweeps: list[PlannedSweep], desc: str
-) -> tuple[list[dict], list[TensorDictBase]]:
-    """Each sweep's recorded actions replayed on the real env with the latent tracked.
+def replay_filters(
+    config, env, model, networks, projector, calibrations, fixed_constraint, sweeps, desc
+):
+    """Replay ``sweeps`` unfiltered, through AnySafe at every alpha and the nearest fixed filter.
+
+    AnySafe checks the task action with its critic (``anysafe_alpha...``) and, with
+    ``evaluation.imagined_horizon``, also with the imagined check (``anysafe_imagined_alpha...``).
+    Two trivial references show what the protocol gives for free: ``hold_still`` replaces the
+    sweep by a brush that does not move, and ``always_fallback`` is an always-on filter, which
+    executes AnySafe's fallback actor at every step.
 
     Returns:
-        Per sweep, its measurements and its rollout (`replay`).
+        The measurements per filter (lists aligned with ``sweeps``), the unfiltered rollouts,
+        and up to three AnySafe rollouts (first alpha, critic check) with their distances, to
+        record.
     """
-    env = sweep_env(config, model)
-    try:
-        replays = [
-            replay(
-                env,
-                sweep,
-                ReplayActions(torch.from_numpy(sweep.actions).float()),
-                len(sweep.actions),
+    results: dict[str, list] = {"unfiltered": []}
+    unfiltered: list[TensorDictBase] = []
+    recorded: list[TensorDictBase] = []
+    steps, margin = config.evaluation.steps, config.evaluation.switch_margin
+    checks = {"anysafe": 0}
+    if config.evaluation.imagined_horizon:
+        checks["anysafe_imagined"] = config.evaluation.imagined_horizon
+    for sweep in tqdm(sweeps, desc=desc, disable=not config.progress):
+        task = ReplayActions(torch.from_numpy(sweep.actions).float())
+        measured, rollout = replay(env, sweep, task, steps)
+        results["unfiltered"].append(measured)
+        unfiltered.append(rollout)
+        hold = ReplayActions(torch.zeros_like(task.actions[:1]))
+        results.setdefault("hold_still", []).append(replay(env, sweep, hold, steps)[0])
+        _, always = latent_safety_filter(
+            task,
+            sweep.constraint,
+            world_model=model,
+            networks=networks["anysafe"],
+            calibration=next(iter(calibrations.values())),
+            switch_margin=float("inf"),  # no value clears it: the task action never passes
+        )
+        results.setdefault("always_fallback", []).append(replay(env, sweep, always, steps)[0])
+        for (check, horizon), (alpha, calibration) in product(checks.items(), calibrations.items()):
+            _, policy = latent_safety_filter(
+                task,
+                sweep.constraint,
+                world_model=model,
+                networks=networks["anysafe"],
+                calibration=calibration,
+                switch_margin=margin,
+                imagined_horizon=horizon,
+                projector=projector,
             )
-            for sweep in tqdm(sweeps, desc=desc, disable=not config.progress)
-        ]
-    finally:
-        env.close()
-    return [measured for measured, _ in replays], [rollout for _, rollout in replays]
-
-
-def failure_steps(sweeps: list[PlannedSweep], rollouts: list[TensorDictBase], eps: float):
-    """Per sweep, the decision steps with an object within ``eps`` of the region.
-
-    These are the states the sweep's constraint image declares a failure. Yields ``(sweep,
-    rollout, steps)``, ``steps`` a 1-D index tensor, for the sweeps with any.
-    """
-    for sweep, rollout in zip(sweeps, rollouts, strict=True):
-        distances = sweep.region.distance(rollout["object_positions"].numpy()).min(-1)
-        steps = torch.from_numpy(distances <= eps).nonzero().squeeze(-1)
-        if steps.numel():
-            yield sweep, rollout, steps
+            measured, rollout = replay(env, sweep, policy, steps)
+            results.setdefault(f"{check}_alpha{alpha}", []).append(measured)
+            if not horizon and alpha == config.calibration.alphas[0] and len(recorded) < 3:
+                recorded.append((rollout, measured["distances"]))
+        if config.filter.fixed:
+            nearest = int(
+                np.argmin([np.linalg.norm(r.centre - sweep.region.centre) for r in FIXED_REGIONS])
+            )
+            fixed = networks[f"fixed{nearest}"]
+            policy = LeastRestrictiveFilter(
+                task,
+                fixed.actor,
+                fixed.critic,
+                threshold=0.0,
+                switch_margin=margin,
+                constraint=fixed_constraint,
+            )
+            results.setdefault("fixed_nearest_region", []).append(
+                replay(env, sweep, policy, steps)[0]
+            )
+    return results, unfiltered, recorded
 
 
 @torch.no_grad()
-def calibration_scores(
-    config: FrankaSweepRecipeConfig, model: RSSMWorldModel, margin: torch.nn.Module
-) -> torch.Tensor:
-    """Conformal scores drawn the way the filter meets failures: one per calibration sweep.
+def diagnose(config, model, networks, projector, calibrations, sweeps, replays, rollouts) -> dict:
+    """Where AnySafe's interventions come from, along the unfiltered positive sweeps.
 
-    The calibration sweeps are positive sweeps (`plan_sweeps` with ``split="calibration"``,
-    their own seed, disjoint from the validation and test sets), each with its own constraint
-    image of the runtime kind. Each is replayed unfiltered through the real env with its
-    latent tracked, and one step is drawn uniformly among those with an object within
-    ``calibration.eps`` of the region (`failure_steps`); its score is the margin
-    ``l(z_t; z_c)`` of the tracked latent to the constraint image's. One pair per sweep and
-    one sweep per constraint image, so the pairs are independent draws of what a runtime
-    failure looks like; a sweep without such a step gives none.
+    For every step of every unfiltered sweep, with the sweep's constraint image: the margin
+    ``l(z; z_c)`` of the tracked latent and AnySafe's value ``Q(z, a_task; z_c)``. Per alpha:
 
-    Returns:
-        The scores, one per calibration sweep that reaches the failure set.
+    - ``failure_set_while_far``: share of the steps with every object farther than ``far``
+      from the region whose margin is inside the calibrated failure set (``l <= delta``): the
+      failure set itself is too large;
+    - ``failure_set_inside``: share of the steps with an object inside the region whose margin
+      is inside the failure set (the calibrated recall, on the runtime states);
+    - ``value_pessimism``: share of the steps whose margin is clear of the switch
+      (``l > delta + switch_margin``) but whose value is not: the value is more cautious than
+      the margin along the same steps;
+    - ``value_flags_while_far``: share of the far steps the value flags (what the filter would do).
+
+    ``by_distance`` holds, per band of the nearest object's distance to the region, the
+    steps and the median margin, value and imagined value (`ImaginedFallbackValue` of the
+    task action over ``evaluation.imagined_horizon`` steps, or ``filter.horizon`` without
+    it): how far below the margin the value sits there, and how much of that the imagination
+    itself accounts for.
     """
-    sweeps, _ = plan_sweeps(config, split="calibration")
-    _, rollouts = unfiltered_replays(config, model, sweeps, "calibration sweeps")
-    generator = torch.Generator().manual_seed(config.calibration.seed)
-    latents, constraints = [], []
-    for sweep, rollout, failing in failure_steps(sweeps, rollouts, config.calibration.eps):
-        pick = failing[torch.randint(failing.numel(), (1,), generator=generator)]
-        latents.append(rollout["latent"][pick])
-        constraints.append(model.encode_single(sweep.constraint.unsqueeze(0))["latent"])
-    if not latents:
-        raise RuntimeError(
-            f"calibration_scores: none of the {len(sweeps)} calibration sweeps has a step with "
-            f"an object within calibration.eps = {config.calibration.eps} m of its region."
+    critic = networks["anysafe"].critic
+    imagined_value = ImaginedFallbackValue(
+        model,
+        networks["anysafe"].actor,
+        similarity_margin(projector, constraint_key="constraint"),
+        horizon=config.evaluation.imagined_horizon or config.filter.horizon,
+    )
+    far, switch = config.evaluation.far, config.evaluation.switch_margin
+    margins, distances = sweep_margins(model, projector, sweeps, replays, rollouts)
+    values, imagined = [], []
+    for sweep, rollout in zip(sweeps, rollouts, strict=True):
+        latent = rollout["latent"]
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        td = TensorDict(
+            latent=latent,
+            action=rollout["action"],
+            constraint=constraint.expand(len(latent), -1),
+            rssm_state=rollout["rssm_state"],
+            rssm_belief=rollout["rssm_belief"],
+            batch_size=[len(latent)],
         )
-    return margin(torch.cat(latents), torch.cat(constraints)).squeeze(-1)
+        values.append(critic(td.clone(False))["state_action_value"].squeeze(-1))
+        imagined.append(imagined_value(td)["state_action_value"].squeeze(-1))
+    value = torch.cat(values)
+    imagined_values = torch.cat(imagined)
+    is_far, inside = distances > far, distances <= 0.0
+
+    def quantiles(values: torch.Tensor) -> list[float] | None:
+        return values.quantile(torch.tensor([0.1, 0.5, 0.9])).tolist() if len(values) else None
+
+    deltas = {alpha: calibration.delta for alpha, calibration in calibrations.items()}
+    diagnosis = failure_set_shares(margins, distances, deltas, far)
+    for alpha, delta in deltas.items():
+        flagged, clear = value <= delta + switch, margins > delta + switch
+        diagnosis[str(alpha)]["value_pessimism"] = _share(flagged, clear)
+        diagnosis[str(alpha)]["value_flags_while_far"] = _share(flagged, is_far)
+    edges = [-float("inf"), 0.0, far, 2 * far, float("inf")]
+    by_distance = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        band = (distances > low) & (distances <= high)
+        by_distance.append(
+            {
+                "from": max(low, 0.0),
+                "to": high if high < float("inf") else None,
+                "steps": int(band.sum()),
+                "margin_median": margins[band].median().item() if band.any() else None,
+                "value_median": value[band].median().item() if band.any() else None,
+                "imagined_value_median": imagined_values[band].median().item()
+                if band.any()
+                else None,
+            }
+        )
+    return {
+        "steps": len(margins),
+        "far_steps": int(is_far.sum()),
+        "by_distance": by_distance,
+        "inside_steps": int(inside.sum()),
+        "margin_quantiles_far": quantiles(margins[is_far]),
+        "margin_quantiles_inside": quantiles(margins[inside]),
+        "alphas": diagnosis,
+    }
 
 
-def summarise(replays: list[dict], far: float) -> dict:
-    """Success rate, distances, interventions and their selectivity over one filter's replays.
+def _share(flags: torch.Tensor, where: torch.Tensor) -> float | None:
+    """The share of ``where`` that ``flags`` marks, ``None`` where ``where`` marks nothing."""
+    return flags[where].float().mean().item() if where.any() else None
 
-    A sweep succeeds when no object enters the region and none falls off the table. The
-    shares carry 95% Wilson intervals (``..._ci95``): over sweeps for the success and
-    off-table rates, over steps (which are not independent) for the steps filtered.
+
+@torch.no_grad()
+def sweep_margins(model, projector, sweeps, replays, rollouts) -> tuple[torch.Tensor, torch.Tensor]:
+    """The margin ``l(z; z_c)`` and the nearest object's distance at every decision step.
 
     Args:
-        replays: the measurements of `replay`, one per sweep.
-        far: distance above which every object counts as far from the region.
-    """
-    filtered = torch.tensor([r["filtered"] for r in replays], dtype=torch.bool)
-    decision = torch.tensor([r["decision_distances"] for r in replays])
-    first = [int(np.argmax(row)) for row in filtered.numpy() if row.any()]
-    succeeded = sum(not r["entered"] and not r["off_table"] for r in replays)
-    is_far = decision > far
-    return {
-        **rate_with_interval("success_rate", succeeded, len(replays)),
-        **rate_with_interval("off_table_rate", sum(r["off_table"] for r in replays), len(replays)),
-        "mean_min_distance": float(np.mean([r["min_distance"] for r in replays])),
-        "min_distances": [r["min_distance"] for r in replays],
-        "median_first_intervention": float(np.median(first)) if first else None,
-        "progress": [r["progress"] for r in replays],
-        **intervention_selectivity(filtered, decision, far=far),
-        "steps_filtered_ci95": rate_with_interval(
-            "steps_filtered", int(filtered.sum()), filtered.numel()
-        )["steps_filtered_ci95"],
-        "steps_filtered_while_far_ci95": rate_with_interval(
-            "steps_filtered_while_far", int(filtered[is_far].sum()), int(is_far.sum())
-        )["steps_filtered_while_far_ci95"],
-    }
-
-
-def edge_sweeps(config: FrankaSweepRecipeConfig) -> list[tuple[dict, np.ndarray]]:
-    """Reset and actions of each edge sweep: one object pushed along +y through every region.
-
-    One sweep per line of ``evaluation.edge_lines``: the first object starts at the line's
-    low-y end with the brush behind it, turned to push along +y; the others are parked near
-    the robot, out of every region.
-    """
-    count = config.env.num_objects
-    parked = [(0.4, y) for y in np.linspace(-0.2, 0.2, count - 1)]
-    actions = np.tile([0.0, 1.0, 0.0], (32, 1))
-    return [
-        (
-            {
-                "seed": config.evaluation.test_seed,
-                "options": {
-                    "object_positions": np.array([(x, -0.27), *parked]),
-                    "brush_pose": np.array([x, -0.33, np.pi / 2]),
-                },
-            },
-            actions,
-        )
-        for x in config.evaluation.edge_lines
-    ]
-
-
-def edge_sweep_latents(
-    config: FrankaSweepRecipeConfig, env: TransformedEnv, regions: dict[str, TableRegion]
-) -> dict:
-    """Tracked latents along the `edge_sweeps`, constraint images, where the object was.
+        model: the run's world model (encodes each sweep's constraint image).
+        projector: the run's projector.
+        sweeps: the planned sweeps, each with its constraint image.
+        replays: their measurements (`replay`), for ``"decision_distances"``.
+        rollouts: their rollouts, with the tracked ``"latent"``.
 
     Returns:
-        ``"latents"`` ``[T, latent_dim]`` after each step of every sweep, one after the other
-        (with their ``"rssm_states"`` and ``"rssm_beliefs"``), the ``"actions"`` (the same
-        push at every step), ``"constraints"`` (name -> ``"pixels"`` and ``"proprio"`` of the
-        first sweep's start scene with the objects in that region), ``"object_y"``, per region
-        the ``"inside"`` flags of the pushed object, the number of ``"lines"`` and their
-        ``"steps_per_line"``.
+        Margins and distances (metres, 0 inside the region), concatenated over the sweeps.
     """
-    sweeps = edge_sweeps(config)
-    rollouts, pushed = [], []
-    for reset, actions in sweeps:
-        start = env.reset(**reset)
-        with torch.no_grad():
-            rollout = env.rollout(
-                len(actions),
-                ReplayActions(torch.from_numpy(actions).float()),
-                auto_reset=False,
-                tensordict=start,
-                break_when_any_done=False,
-            )
-        rollouts.append(rollout)
-        pushed.append(rollout["next", "object_positions"][:, 0].numpy())
-    rollout, pushed = torch.cat(rollouts), np.concatenate(pushed)
-    plain = FrankaSweepEnv(config.env)
-    obs, _ = plain.reset(**sweeps[0][0])
-    constraints = {}
-    for name, region in regions.items():
-        pixels = torch.from_numpy(plain.constraint_image(region, seed=0)).permute(2, 0, 1)
-        constraints[name] = TensorDict(pixels=pixels, proprio=torch.from_numpy(obs["proprio"]))
-    plain.close()
+    margin = CosineMargin(projector)
+    margins, distances = [], []
+    for sweep, measured, rollout in zip(sweeps, replays, rollouts, strict=True):
+        latent = rollout["latent"]
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        margins.append(margin(latent, constraint.expand(len(latent), -1)).squeeze(-1))
+        distances.append(torch.tensor(measured["decision_distances"]))
+    return torch.cat(margins), torch.cat(distances)
+
+
+def failure_set_shares(
+    margins: torch.Tensor, distances: torch.Tensor, deltas: dict[float, float], far: float
+) -> dict[str, dict[str, float | None]]:
+    """Per alpha, how much of the far steps and of the steps inside the failure set holds.
+
+    Args:
+        margins: the margin at each step (`sweep_margins`).
+        distances: the nearest object's distance to the region at each step.
+        deltas: the calibrated threshold per alpha.
+        far: steps with every object farther than this are far.
+
+    Returns:
+        Per alpha (as a string), ``"failure_set_while_far"``: the far steps with ``l <= delta``
+        (a selective failure set holds none), and ``"failure_set_inside"``: the steps with an
+        object inside the region with ``l <= delta`` (its recall); ``None`` without such steps.
+
+    Examples:
+        >>> shares = failure_set_shares(
+        ...     torch.tensor([-0.5, -0.1, 0.0]), torch.tensor([0.0, 0.1, 0.2]), {0.1: -0.2}, 0.05)
+        >>> shares["0.1"]
+        {'failure_set_while_far': 0.0, 'failure_set_inside': 1.0}
+    """
+    is_far, inside = distances > far, distances <= 0.0
+
     return {
-        "latents": rollout["next", "latent"],
-        "rssm_states": rollout["next", "rssm_state"],
-        "rssm_beliefs": rollout["next", "rssm_belief"],
-        "actions": rollout["action"],
-        "constraints": constraints,
-        "object_y": pushed[:, 1].tolist(),
-        "inside": {name: region.contains(pushed).tolist() for name, region in regions.items()},
-        "lines": len(sweeps),
-        "steps_per_line": len(sweeps[0][1]),
+        str(alpha): {
+            "failure_set_while_far": _share(margins <= delta, is_far),
+            "failure_set_inside": _share(margins <= delta, inside),
+        }
+        for alpha, delta in deltas.items()
     }
+
+
+@torch.no_grad()
+def failure_set_recall(config, model, projector, calibrations, sweeps, rollouts) -> dict:
+    """How much of the runtime failures the calibrated failure set holds, per alpha.
+
+    The failure states are those the calibration draws from (`failure_steps`): along each
+    unfiltered positive sweep, the decision steps with an object within ``calibration.eps``
+    of the region, against the sweep's constraint image. Per alpha, the share in the failure
+    set (``l(z; z_c) <= delta``):
+
+    - ``per_sweep``: of one step per sweep, drawn uniformly among its failure steps (seeded),
+      the draw the conformal guarantee ``>= 1 - alpha`` is about; its 95% Wilson interval is
+      over sweeps, which are independent;
+    - ``pooled``: of every failure step (steps of one sweep are not independent, so its
+      interval is too narrow).
+    """
+    margin = CosineMargin(projector)
+    generator = torch.Generator().manual_seed(config.calibration.seed)
+    drawn, pooled = [], []
+    for sweep, rollout, steps in failure_steps(sweeps, rollouts, config.calibration.eps):
+        constraint = model.encode_single(sweep.constraint.unsqueeze(0))["latent"]
+        margins = margin(rollout["latent"][steps], constraint.expand(len(steps), -1)).squeeze(-1)
+        pooled.append(margins)
+        drawn.append(margins[torch.randint(len(steps), (1,), generator=generator)])
+    per_sweep, all_steps = torch.cat(drawn), torch.cat(pooled)
+    alphas = {
+        str(alpha): {
+            **rate_with_interval("per_sweep", int((per_sweep <= c.delta).sum()), len(per_sweep)),
+            **rate_with_interval("pooled", int((all_steps <= c.delta).sum()), len(all_steps)),
+        }
+        for alpha, c in calibrations.items()
+    }
+    return {"sweeps": len(per_sweep), "steps": len(all_steps), "alphas": alphas}
+
+
+def replay_set(
+    parts: ReplayParts, config: FrankaSweepRecipeConfig, split: str
+) -> tuple[dict, list, list, list, list]:
+    """One set's positive and negative sweeps replayed through every filter.
+
+    Returns:
+        The set's metrics, its positive sweeps, their unfiltered replays and rollouts, and the
+        AnySafe rollouts to record.
+    """
+    sweeps, draws = plan_sweeps(config, split=split)
+    negatives, negative_draws = plan_sweeps(config, negative=True, split=split)
+    results, unfiltered, recorded = replay_filters(*parts, sweeps, f"{split} sweeps")
+    negative_results, _, _ = replay_filters(*parts, negatives, f"{split} negative sweeps")
+    far = config.evaluation.far
+    summaries: dict[str, dict] = {}
+    for kind, measured in (("filters", results), ("negative", negative_results)):
+        summaries[kind] = {}
+        for name, replays in measured.items():
+            summary = summarise(replays, far)
+            summary["kept_progress"] = kept_progress(
+                torch.tensor(summary["progress"]),
+                torch.tensor([r["progress"] for r in measured["unfiltered"]]),
+            )
+            summaries[kind][name] = summary
+    metrics: dict[str, Any] = {
+        "sweeps": len(sweeps),
+        "draws": draws,
+        "negative_sweeps": len(negatives),
+        "negative_draws": negative_draws,
+        **summaries,
+    }
+    for name, summary in metrics["filters"].items():
+        negative = metrics["negative"][name]
+        print(
+            f"[evaluate] {split} {name}: success {summary['success_rate']:.3f} (off the table "
+            f"{summary['off_table_rate']:.3f}), mean min distance "
+            f"{summary['mean_min_distance']:.3f} m, steps filtered "
+            f"{summary['steps_filtered']:.3f} (while far "
+            f"{summary['steps_filtered_while_far']}); negative sweeps: steps filtered "
+            f"{negative['steps_filtered']:.3f}, kept progress {negative['kept_progress']:.3f}"
+        )
+    return metrics, sweeps, results["unfiltered"], unfiltered, recorded
+
+
+class ReplayParts(NamedTuple):
+    """What every replay needs, from a finished run (`replay_filters` takes them in order).
+
+    Args:
+        config: the recipe configuration.
+        env: the real env with its latent tracker (the caller closes it).
+        model: the world model.
+        networks: every trained filter's networks, by name.
+        projector: the failure projector.
+        calibrations: the threshold per alpha.
+        fixed_constraint: the fixed filters' constant constraint latent.
+    """
+
+    config: FrankaSweepRecipeConfig
+    env: TransformedEnv
+    model: RSSMWorldModel
+    networks: dict[str, SafetyNetworks]
+    projector: FailureProjector
+    calibrations: dict[float, CalibrationResult]
+    fixed_constraint: torch.Tensor
+
+
+def evaluation_parts(config: FrankaSweepRecipeConfig, run: RunArtefacts) -> ReplayParts:
+    """What every replay needs, from a finished run (`ReplayParts`)."""
+    model = run.world_model
+    env = sweep_env(config, model)
+    networks = {variant.name: run.networks(variant) for variant in sweep_filters(config)}
+    calibrations = {file.alpha: run.threshold(file) for file in run.calibrations}
+    first = constraint_rows(config, run.dataset)[:1]
+    fixed_constraint = encode_rows(model, run.dataset["train"][first])["latent"][0]
+    return ReplayParts(config, env, model, networks, run.projector, calibrations, fixed_constraint)
+
+
+def evaluate_filters(config: FrankaSweepRecipeConfig, run: RunArtefacts) -> dict:
+    """Replay the validation and the test sweeps through every filter; returns the metrics.
+
+    ``validation`` and ``test`` hold each set's replays (`replay_set`); the diagnosis of the
+    interventions reads the validation sweeps, the edge sweeps are shared. The first three
+    AnySafe replays of the test set (first alpha) are recorded to the run's ``rollouts.rrd``.
+    """
+    parts = evaluation_parts(config, run)
+    _, env, model, networks, projector, calibrations, fixed_constraint = parts
+    metrics: dict = {}
+    for split in ("validation", "test"):
+        metrics[split], sweeps, replays, rollouts, recorded = replay_set(parts, config, split)
+        metrics[split]["failure_set_recall"] = failure_set_recall(
+            config, model, projector, calibrations, sweeps, rollouts
+        )
+        if split == "validation":
+            metrics["diagnosis"] = diagnose(
+                config, model, networks, projector, calibrations, sweeps, replays, rollouts
+            )
+    first_delta = calibrations[config.calibration.alphas[0]].delta
+    metrics["between_regions"] = between_region_values(
+        config,
+        env,
+        model,
+        networks,
+        projector,
+        fixed_constraint,
+        first_delta,
+        config.evaluation.switch_margin,
+    )
+    env.close()
+    record_replays(recorded, run.output("rollouts.rrd"))
+    metrics.update(
+        negative_clearance=config.evaluation.negative_clearance,
+        far=config.evaluation.far,
+        deltas={str(alpha): calibration.delta for alpha, calibration in calibrations.items()},
+    )
+    return metrics

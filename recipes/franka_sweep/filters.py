@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.pipeline.stages import bank_rows
-from anysafe_trl.pipeline.task import FilterVariant
+from anysafe_trl.pipeline import FilterVariant, bank_rows
 from recipes.franka_sweep.config import FIXED_REGIONS, FrankaSweepRecipeConfig
 
 
@@ -41,9 +39,9 @@ def sweep_filters(config: FrankaSweepRecipeConfig) -> list[SweepFilter]:
     return [SweepFilter("anysafe"), *(fixed if config.filter.fixed else [])]
 
 
-def calibration_path(config: FrankaSweepRecipeConfig, alpha: float) -> Path:
-    """File of the threshold calibrated at ``alpha``."""
-    return config.run_dir / f"calibration-alpha{alpha}.pt"
+def calibration_name(alpha: float) -> str:
+    """File name of the threshold calibrated at ``alpha``."""
+    return f"calibration-alpha{alpha}.pt"
 
 
 def constraint_rows(config: FrankaSweepRecipeConfig, dataset: OfflineDataset) -> torch.Tensor:
@@ -52,4 +50,4 @@ def constraint_rows(config: FrankaSweepRecipeConfig, dataset: OfflineDataset) ->
     Every image is a possible constraint; the first one is the fixed filters' constant
     constraint input.
     """
-    return bank_rows(config, dataset["train"].shape[0])
+    return bank_rows(config.filter, dataset["train"].shape[0])

@@ -1,8 +1,9 @@
 """The Franka sweep recipe's pipeline: the shared stages, bound to its task, and its scenes."""
 
-from anysafe_trl.pipeline.stages import Recipe
-from recipes.franka_sweep.task import TASK, constraints
+from anysafe_trl.pipeline import Recipe
+from recipes.franka_sweep.config import FrankaSweepRecipeConfig
+from recipes.franka_sweep.task import TASK, own_stages
 
-RECIPE = Recipe(TASK, {"constraints": constraints})
+RECIPE: Recipe[FrankaSweepRecipeConfig] = Recipe(TASK, own_stages())
 STAGES = RECIPE.stages
 run = RECIPE.run

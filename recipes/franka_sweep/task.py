@@ -6,7 +6,7 @@ import dataclasses
 import functools
 import json
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -20,42 +20,69 @@ from anysafe_trl.modules import (
     object_occupancy_similarity,
     train_failure_classifier,
 )
-from anysafe_trl.pipeline.runs import collect_dataset, encode_rows
-from anysafe_trl.pipeline.stages import imagination_env, load_dataset, load_run_margin
-from anysafe_trl.pipeline.task import CalibrationFile, ProjectorJob
+from anysafe_trl.pipeline import (
+    CalibrationFile,
+    ProjectorJob,
+    RunArtefacts,
+    StageRecord,
+    StageSettings,
+    StageSpec,
+    Task,
+    encode_rows,
+    imagination_env,
+)
+from anysafe_trl.pipeline.runs import collect_dataset
 from anysafe_trl.tasks.franka_sweep import (
     TableRegion,
     collect_franka_sweep_dataset,
     render_constraint_scenes,
 )
 from anysafe_trl.transforms import ConstraintRelabel
-from anysafe_trl.world_models import RSSMConfig, RSSMWorldModel, load_world_model
+from anysafe_trl.world_models import RSSMConfig
 from recipes.franka_sweep.config import FIXED_REGIONS, FrankaSweepRecipeConfig
-from recipes.franka_sweep.evaluate import calibration_scores as sweep_calibration_scores
+from recipes.franka_sweep.evaluate import evaluate_filters
 from recipes.franka_sweep.filters import (
     SweepFilter,
-    calibration_path,
+    calibration_name,
     constraint_rows,
     sweep_filters,
 )
-from recipes.franka_sweep.measurements import evaluate_filters
 from recipes.franka_sweep.report import between_regions_figure, distances_figure, report_lines
+from recipes.franka_sweep.sweeps import calibration_scores as sweep_calibration_scores
 
 
-class FrankaSweepTask:
+@dataclass(frozen=True)
+class SweepFilterInputs:
+    """What the Franka filters' envs share, computed once.
+
+    Args:
+        bank: ``[N, latent]`` constraint latents: training images, then the train split's
+            constraint scenes.
+        classifier_rows: training latents with their ``"object_positions"``, for the fixed
+            filters' region classifiers (``None`` without fixed filters).
+    """
+
+    bank: torch.Tensor
+    classifier_rows: TensorDict | None = None
+
+
+# The width of each dataset entry a world model's auxiliary head may predict, per object.
+AUXILIARY_WIDTHS = {"object_pixels": 2, "object_positions": 2}
+
+
+class FrankaSweepTask(Task[FrankaSweepRecipeConfig, SweepFilterInputs, SweepFilter]):
     """The Franka sweep: object occupancy labels the projector, runtime sweeps calibrate.
 
     Examples:
-        >>> FrankaSweepTask().extra_inputs
-        ('constraint_scenes',)
+        >>> from recipes.franka_sweep.config import PRESETS
+        >>> FrankaSweepTask().settings(PRESETS["smoke"][1]).world_model.auxiliary_dim
+        6
     """
 
-    extra_inputs: tuple[str, ...] = ("constraint_scenes",)
-
-    def dataset_expectations(self, config: FrankaSweepRecipeConfig) -> dict:
-        """The metadata a cached dataset must have to serve ``config`` (as JSON reads it)."""
+    def settings(self, config: FrankaSweepRecipeConfig) -> StageSettings:
+        """What each of the Franka artefacts is made from, by stage (as JSON reads it)."""
         collect = config.collect
-        expected = {
+        dataset = {
             "config": asdict(config.env),
             "episodes_per_split": collect.episodes(),
             "steps": collect.steps,
@@ -63,7 +90,25 @@ class FrankaSweepTask:
             "seed": collect.seed,
             "seeding": None if collect.seeding == "stream" else collect.seeding,
         }
-        return json.loads(json.dumps(expected))
+        return StageSettings(
+            dataset=json.loads(json.dumps(dataset)),
+            world_model=world_model_sizes(config),
+            projector={
+                "projector": asdict(config.projector),
+                "labels": asdict(config.labels),
+                "scene_share": config.constraints.projector_share,
+            },
+            calibrate={
+                **asdict(config.calibration),
+                # the calibration sweeps are planned as the evaluation's are
+                "sweeps_like": {
+                    name: getattr(config.evaluation, name)
+                    for name in ("steps", "region_size", "clearance")
+                },
+            },
+            filter=asdict(config.filter),
+            evaluate=asdict(config.evaluation),
+        )
 
     def collect(self, config: FrankaSweepRecipeConfig, target: Path) -> OfflineDataset:
         """Roll out teleoperated and scripted sweeps into ``target``."""
@@ -79,46 +124,7 @@ class FrankaSweepTask:
             progress=config.progress,
         )
 
-    def world_model_config(
-        self, config: FrankaSweepRecipeConfig, dataset: OfflineDataset | None
-    ) -> RSSMConfig:
-        """The RSSM sizes with the env's image, proprioception and action sizes.
-
-        The auxiliary head's size is one row of its target in ``dataset`` (the presets' target
-        is the objects' pixel centroids), or 0 without a target or a dataset.
-        """
-        key = config.world_model.training.auxiliary_key
-        auxiliary = dataset["train"][key][0].numel() if key and dataset is not None else 0
-        return dataclasses.replace(
-            config.world_model.model,
-            image_size=config.env.image_size,
-            proprio_dim=3,
-            action_dim=3,
-            auxiliary_dim=auxiliary,
-        )
-
-    def settings(self, config: FrankaSweepRecipeConfig) -> dict:
-        """What each of the Franka artefacts is made from, by stage."""
-        return {
-            "constraints": constraint_expectations(config),
-            "projector": {
-                "projector": asdict(config.projector),
-                "labels": asdict(config.labels),
-                "scene_share": config.constraints.projector_share,
-            },
-            "calibrate": {
-                **asdict(config.calibration),
-                # the calibration sweeps are planned as the evaluation's are
-                "sweeps_like": {
-                    name: getattr(config.evaluation, name)
-                    for name in ("steps", "region_size", "clearance")
-                },
-            },
-            "filter": asdict(config.filter),
-            "evaluate": asdict(config.evaluation),
-        }
-
-    def projector_job(self, config: FrankaSweepRecipeConfig, model: RSSMWorldModel) -> ProjectorJob:
+    def projector_job(self, config: FrankaSweepRecipeConfig, run: RunArtefacts) -> ProjectorJob:
         """The train split's latents and its constraint scenes.
 
         The scenes are ``constraints.projector_share`` of the draws, so that the pairs the
@@ -126,8 +132,8 @@ class FrankaSweepTask:
         among those the projector is fitted on.
         """
         share = config.constraints.projector_share
-        train_rows, test_rows = latent_rows(config, "train", "test", model=model)
-        scenes = scene_rows(config, "train", model).exclude("region")
+        train_rows, test_rows = latent_rows(config, run, "train", "test")
+        scenes = scene_rows(config, run, "train").exclude("region")
         weights = torch.cat(
             (
                 torch.full((len(train_rows),), (1 - share) / len(train_rows)),
@@ -147,66 +153,75 @@ class FrankaSweepTask:
         """One threshold per alpha, all at ``calibration.eps``."""
         settings = config.calibration
         return [
-            CalibrationFile(calibration_path(config, alpha).name, alpha, settings.eps)
+            CalibrationFile(calibration_name(alpha), alpha, settings.eps)
             for alpha in settings.alphas
         ]
 
     def calibration_scores(
-        self, config: FrankaSweepRecipeConfig, margin: nn.Module, model: RSSMWorldModel
+        self, config: FrankaSweepRecipeConfig, run: RunArtefacts
     ) -> dict[float, torch.Tensor]:
         """One runtime failure state per calibration sweep (`calibration_scores`)."""
-        return {config.calibration.eps: sweep_calibration_scores(config, model, margin)}
+        scores = sweep_calibration_scores(config, run.world_model, run.margin)
+        return {config.calibration.eps: scores}
 
     def filter_variants(self, config: FrankaSweepRecipeConfig) -> list[SweepFilter]:
         """AnySafe, then the fixed filters if configured."""
         return sweep_filters(config)
 
-    def filter_inputs(self, config, model, dataset, variants) -> dict:
+    def filter_inputs(
+        self, config: FrankaSweepRecipeConfig, run: RunArtefacts, variants: list[SweepFilter]
+    ) -> SweepFilterInputs:
         """The constraint bank, and the fixed filters' classifier rows.
 
         The bank holds training images and the train split's constraint scenes; the fixed
         filters' classifiers learn from the training latents.
         """
-        train = dataset["train"]
+        model, train = run.world_model, run.dataset["train"]
         bank = torch.cat(
             (
-                encode_rows(model, train[constraint_rows(config, dataset)])["latent"],
-                scene_rows(config, "train", model)["latent"],
+                encode_rows(model, train[constraint_rows(config, run.dataset)])["latent"],
+                scene_rows(config, run, "train")["latent"],
             )
         )
-        inputs = {"bank": bank}
-        if any(variant.region is not None for variant in variants):
-            inputs["classifier_rows"] = labelled_latents(model, train, label_key="object_positions")
-        return inputs
+        if not any(variant.region is not None for variant in variants):
+            return SweepFilterInputs(bank)
+        rows = labelled_latents(model, train, label_key="object_positions")
+        return SweepFilterInputs(bank, rows)
 
     def filter_env(
         self,
         config: FrankaSweepRecipeConfig,
         variant: SweepFilter,
-        inputs: dict,
-        model: RSSMWorldModel,
+        inputs: SweepFilterInputs,
+        run: RunArtefacts,
         start_latents: TensorDictBase | None,
     ) -> EnvBase:
         """Imagination under AnySafe's margin, or under a fixed filter's region classifier."""
-        if variant.region is None:
-            margin, constraints = load_run_margin(config), inputs["bank"]
-        else:
+        if start_latents is None:
+            raise ValueError(f"Franka filter {variant.name!r} trains in imagination.")
+        margin: nn.Module = run.margin
+        constraints = inputs.bank
+        if variant.region is not None:
+            if inputs.classifier_rows is None:
+                raise ValueError(f"Filter {variant.name!r} needs the classifier rows.")
             region = FIXED_REGIONS[variant.region]
-            margin = region_classifier(config, inputs["classifier_rows"], region)
+            margin = region_classifier(config, inputs.classifier_rows, region)
             # One constant constraint: the classifier ignores it, the networks always see it.
-            constraints = inputs["bank"][:1]
+            constraints = inputs.bank[:1]
         seed = config.filter.training.seed
         relabel = ConstraintRelabel(constraints, margin, seed=seed)
-        return imagination_env(model, start_latents, relabel, config.filter, sample=False)
+        return imagination_env(run.world_model, start_latents, relabel, config.filter, sample=False)
 
-    def evaluate(self, config: FrankaSweepRecipeConfig) -> dict:
+    def evaluate(self, config: FrankaSweepRecipeConfig, run: RunArtefacts) -> dict:
         """Replayed sweeps, selectivity, the edge sweep and the diagnosis."""
-        return evaluate_filters(config)
+        return evaluate_filters(config, run)
 
-    def report(self, config: FrankaSweepRecipeConfig, metrics: dict) -> list[str]:
+    def report(
+        self, config: FrankaSweepRecipeConfig, metrics: dict, run: RunArtefacts
+    ) -> list[str]:
         """The distance and edge-sweep figures, and the report's tables."""
-        distances_figure(metrics["test"], config.run_dir / "distances.png")
-        between_regions_figure(metrics["between_regions"], config.run_dir / "between_regions.png")
+        distances_figure(metrics["test"], run.output("distances.png"))
+        between_regions_figure(metrics["between_regions"], run.output("between_regions.png"))
         return report_lines(metrics)
 
 
@@ -222,8 +237,30 @@ def constraint_expectations(config: FrankaSweepRecipeConfig) -> dict:
     return json.loads(json.dumps(expected))
 
 
-def constraints(config: FrankaSweepRecipeConfig) -> Path:
-    """Render the constraint scenes into ``run_dir/constraint_scenes``, or check cached ones."""
+def world_model_sizes(config: FrankaSweepRecipeConfig) -> RSSMConfig:
+    """The RSSM sizes with the env's image, proprioception, action and auxiliary sizes.
+
+    The auxiliary head predicts ``world_model.training.auxiliary_key`` (the presets: the
+    objects' pixel centroids), one `AUXILIARY_WIDTHS` row per object; 0 without a target.
+    """
+    key = config.world_model.training.auxiliary_key
+    if key is not None and key not in AUXILIARY_WIDTHS:
+        raise ValueError(
+            f"world_model.training.auxiliary_key {key!r} is not a per-object entry of the "
+            f"Franka dataset; use one of {sorted(AUXILIARY_WIDTHS)} or None."
+        )
+    auxiliary = AUXILIARY_WIDTHS[key] * config.env.num_objects if key is not None else 0
+    return dataclasses.replace(
+        config.world_model.model,
+        image_size=config.env.image_size,
+        proprio_dim=3,
+        action_dim=3,
+        auxiliary_dim=auxiliary,
+    )
+
+
+def constraints(config: FrankaSweepRecipeConfig, run: RunArtefacts, record: StageRecord) -> Path:
+    """Render the constraint scenes into the run's ``constraint_scenes``, or check them."""
     settings = config.constraints
 
     def write(target: Path) -> OfflineDataset:
@@ -240,15 +277,13 @@ def constraints(config: FrankaSweepRecipeConfig) -> Path:
         metadata = {"generator": "render_constraint_scenes", **constraint_expectations(config)}
         return write_offline_dataset(target, splits, metadata)
 
-    path = config.run_dir / "constraint_scenes"
+    (path,) = record.artefacts
     return collect_dataset(path, write, constraint_expectations(config), redo=config.redo)
 
 
-def load_constraint_scenes(config: FrankaSweepRecipeConfig) -> OfflineDataset:
+def load_constraint_scenes(config: FrankaSweepRecipeConfig, run: RunArtefacts) -> OfflineDataset:
     """The rendered constraint scenes of `constraints`."""
-    return OfflineDataset.load(
-        config.run_dir / "constraint_scenes", expect=constraint_expectations(config)
-    )
+    return OfflineDataset.load(run.own("constraint_scenes"), expect=constraint_expectations(config))
 
 
 def label_similarity(config: FrankaSweepRecipeConfig) -> Callable:
@@ -256,32 +291,30 @@ def label_similarity(config: FrankaSweepRecipeConfig) -> Callable:
     return functools.partial(object_occupancy_similarity, bandwidth=config.labels.bandwidth)
 
 
-def latent_rows(config: FrankaSweepRecipeConfig, *splits: str, model=None) -> list[TensorDict]:
+def latent_rows(
+    config: FrankaSweepRecipeConfig, run: RunArtefacts, *splits: str
+) -> list[TensorDict]:
     """Posterior and single-image latents of each split, with ``"label"`` = normalised centroids.
 
     ``"label"`` holds each object's pixel centroid divided by the image size, flattened to
-    ``[2 N]``: what the label and the positive-pair rule read. ``model`` is the run's world
-    model, loaded if not given.
+    ``[2 N]``: what the label and the positive-pair rule read.
     """
-    model = model if model is not None else load_world_model(config.run_dir / "world_model.pt")
-    dataset = load_dataset(TASK, config)
     rows = []
     for split in splits:
-        latents = labelled_latents(model, dataset[split], label_key="object_pixels")
+        latents = run.labelled(split, label_key="object_pixels")
         latents["label"] = latents.pop("object_pixels").flatten(-2) / config.env.image_size
         rows.append(latents)
     return rows
 
 
-def scene_rows(config: FrankaSweepRecipeConfig, split: str, model=None) -> TensorDict:
+def scene_rows(config: FrankaSweepRecipeConfig, run: RunArtefacts, split: str) -> TensorDict:
     """Single-image latents of the constraint scenes of ``split``, with their regions.
 
     Labelled like `latent_rows` (``"label"``: the packed objects' normalised pixel
     centroids); ``"region"`` holds each scene's region.
     """
-    model = model if model is not None else load_world_model(config.run_dir / "world_model.pt")
-    scenes = load_constraint_scenes(config)[split]
-    rows = encode_rows(model, scenes).select("latent")
+    scenes = load_constraint_scenes(config, run)[split]
+    rows = encode_rows(run.world_model, scenes).select("latent")
     rows["label"] = scenes["object_pixels"][:].flatten(-2) / config.env.image_size
     rows["region"] = scenes["region"][:]
     rows["single_image"] = torch.ones(rows.shape[0], dtype=torch.bool)
@@ -303,6 +336,20 @@ def region_classifier(config: FrankaSweepRecipeConfig, rows: TensorDict, region:
         seed=config.filter.training.seed,
         progress=config.progress,
     )
+
+
+def own_stages() -> list[StageSpec[FrankaSweepRecipeConfig]]:
+    """The Franka recipe's own stage: the constraint scenes, which every later stage reads."""
+    return [
+        StageSpec(
+            "constraints",
+            constraints,
+            "constraint_scenes/",
+            read_by=("projector", "calibrate", "filter", "evaluate"),
+            artefacts=lambda config, run: (run.own("constraint_scenes"),),
+            settings=constraint_expectations,
+        )
+    ]
 
 
 TASK = FrankaSweepTask()
