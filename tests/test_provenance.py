@@ -1,3 +1,5 @@
+import pytest
+
 from anysafe_trl.pipeline.provenance import is_current, record_inputs, record_resumable
 
 
@@ -45,7 +47,7 @@ def test_a_resumable_artefact_relies_on_its_own_check(tmp_path):
 
 
 def _trained(tmp_path, settings):
-    from anysafe_trl.pipeline.runs import replacing
+    from anysafe_trl.pipeline.cache import replacing
 
     path, source = tmp_path / "world_model.pt", tmp_path / "dataset.json"
     source.write_text("rows")
@@ -57,7 +59,7 @@ def _trained(tmp_path, settings):
 def test_a_change_that_fails_before_writing_puts_the_finished_artefact_back(tmp_path):
     import pytest
 
-    from anysafe_trl.pipeline.runs import replacing
+    from anysafe_trl.pipeline.cache import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     before = {p.name: p.read_text() for p in tmp_path.iterdir()}
@@ -74,7 +76,7 @@ def test_a_change_that_fails_before_writing_puts_the_finished_artefact_back(tmp_
 def test_an_interrupted_change_keeps_the_old_artefact_until_asked_for_again(tmp_path):
     import pytest
 
-    from anysafe_trl.pipeline.runs import replacing
+    from anysafe_trl.pipeline.cache import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     for steps in (5, 6):  # two interrupted changes: the first artefact set aside is kept
@@ -92,7 +94,7 @@ def test_an_interrupted_change_keeps_the_old_artefact_until_asked_for_again(tmp_
 
 
 def test_a_finished_change_removes_what_it_replaced(tmp_path):
-    from anysafe_trl.pipeline.runs import replacing
+    from anysafe_trl.pipeline.cache import replacing
 
     path, source = _trained(tmp_path, {"steps": 3400})
     with replacing("world_model", [path], [source], {"steps": 5}, redo=False):
@@ -108,3 +110,38 @@ def test_an_artefact_whose_input_is_gone_is_not_current(tmp_path):
     record_inputs(artefact, [source], {})
     source.unlink()
     assert not is_current(artefact, [source], {})  # not FileNotFoundError: remade once it is back
+
+
+def test_a_stage_cache_remakes_a_stale_artefact_and_keeps_the_old_one_if_it_fails(tmp_path):
+    from anysafe_trl.pipeline.cache import StageCache
+    from anysafe_trl.pipeline.graph import StageRecord
+
+    source, path = tmp_path / "source.txt", tmp_path / "scores.txt"
+    source.write_text("inputs")
+    old = StageRecord((path,), (source,), {"pairs": 10})
+    with StageCache("scores", old, redo=False).remaking():
+        path.write_text("old")
+    assert StageCache("scores", old, redo=False).reusable()
+    new = StageCache("scores", StageRecord((path,), (source,), {"pairs": 20}), redo=False)
+    assert not new.reusable()
+    with pytest.raises(RuntimeError), new.remaking():
+        raise RuntimeError("the stage failed before writing")
+    assert path.read_text() == "old" and is_current(path, [source], {"pairs": 10})
+    with new.remaking():
+        path.write_text("new")
+    assert is_current(path, [source], {"pairs": 20}) and new.reusable()
+
+
+def test_a_stage_cache_names_the_unfinished_checkpoints(tmp_path):
+    from anysafe_trl.checkpoints import CheckpointError
+    from anysafe_trl.pipeline.cache import StageCache
+    from anysafe_trl.pipeline.graph import StageRecord
+
+    done, partial = tmp_path / "a.pt", tmp_path / "b.pt"
+
+    def load(path):
+        if path != done:
+            raise CheckpointError(f"{path} is partial")
+
+    cache = StageCache("filter", StageRecord((done, partial), (), None), redo=False)
+    assert cache.unfinished(load) == [partial]

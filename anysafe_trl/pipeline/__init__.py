@@ -11,6 +11,7 @@ built on this module only; a task of your own is built the same way in your own 
 """
 
 from anysafe_trl.pipeline.artefacts import RunArtefacts
+from anysafe_trl.pipeline.cache import StageCache
 from anysafe_trl.pipeline.cli import recipe_config, run_recipe
 from anysafe_trl.pipeline.config import FilterStage, RunOptions, WorldModelStage
 from anysafe_trl.pipeline.defaults import AnySafeConfig, AnySafeDefaults, ConstraintBank
@@ -39,6 +40,7 @@ __all__ = [
     "Recipe",
     "RunArtefacts",
     "RunOptions",
+    "StageCache",
     "StageRecord",
     "StageSettings",
     "StageSpec",

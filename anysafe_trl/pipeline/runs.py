@@ -23,16 +23,11 @@ from tensordict import TensorDict, TensorDictBase
 
 from anysafe_trl._io import remove_staging
 from anysafe_trl.allocator import reuse_freed_memory
-from anysafe_trl.checkpoints import CheckpointError
 from anysafe_trl.data import OfflineDataset
-from anysafe_trl.objectives import ReachAvoidTrainingConfig, load_safety_networks
+from anysafe_trl.objectives import ReachAvoidTrainingConfig
 from anysafe_trl.pipeline.provenance import (
     check_records,
     check_unchanged,
-    has_changed,
-    is_current,
-    record_path,
-    record_resumable,
 )
 from anysafe_trl.threads import usable_cores, use_threads
 from anysafe_trl.world_models import RSSMWorldModel
@@ -54,23 +49,6 @@ SMOKE_REACH_AVOID = ReachAvoidTrainingConfig(
     log_every=5,
     exact_resume=True,
 )
-
-
-def reuse_artefact(
-    stage: str, artefact: Path, inputs: Sequence[Path], settings: Any, *, redo: bool
-) -> bool:
-    """Whether a stage may reuse its artefact; prints why it does not when one exists."""
-    if not redo and is_current(artefact, inputs, settings):
-        print(f"[{stage}] reusing {artefact}")
-        return True
-    if artefact.exists() and not redo:
-        why = (
-            "has changed since it was written (its SHA-256 differs from the recorded one)"
-            if has_changed(artefact)
-            else "was made from other inputs or settings"
-        )
-        print(f"[{stage}] {artefact} {why}: remaking it")
-    return False
 
 
 def load_metrics(run_dir: Path) -> dict:
@@ -293,110 +271,6 @@ def encode_rows(model: RSSMWorldModel, rows: TensorDictBase, chunk: int = 2048) 
         for i in range(0, rows.shape[0], chunk)
     ]
     return torch.cat(pieces)
-
-
-# A stale artefact waits under this prefix until its replacement is finished (not a staging
-# prefix: the cleanup at a run's start leaves it).
-PREVIOUS_PREFIX = ".anysafe-previous."
-
-
-def _move(source: Path, target: Path) -> None:
-    """Rename an artefact and its record of inputs (a missing record leaves none behind)."""
-    os.replace(source, target)
-    if record_path(source).exists():
-        os.replace(record_path(source), record_path(target))
-    else:
-        record_path(target).unlink(missing_ok=True)
-
-
-def _remove(path: Path) -> None:
-    path.unlink(missing_ok=True)
-    record_path(path).unlink(missing_ok=True)
-
-
-@contextmanager
-def replacing(
-    stage: str,
-    paths: Sequence[Path],
-    inputs: Sequence[Path],
-    settings: Any,
-    *,
-    redo: bool,
-    resumable: bool = True,
-) -> Iterator[None]:
-    """Make way for resumable artefacts without losing what was trained before.
-
-    A current artefact (finished or partial) is kept, so that its training resumes. One made
-    from other inputs or settings is set aside as ``.anysafe-previous.NAME`` until the block
-    ends without an error, and what the new one is made from is recorded before its first
-    checkpoint. If the block fails before the new artefact is written, the old one is put
-    back, so that a setting that fails late loses nothing. An artefact set aside earlier that
-    is current for these inputs and settings is put back instead of trained again.
-
-    Args:
-        stage: the stage's name, for the messages.
-        paths: the stage's resumable artefacts.
-        inputs: the files they are made from.
-        settings: the settings they are made with.
-        redo: remake them even when they are current.
-        resumable: record the settings before the first checkpoint, so that an interrupted
-            training resumes; ``False`` for a stage that records them once it has finished
-            (its partial checkpoint is then never taken for a finished one).
-    """
-    set_aside = []
-    for path in paths:
-        previous = path.with_name(PREVIOUS_PREFIX + path.name)
-        if not redo and is_current(path, inputs, settings):
-            continue
-        if not redo and is_current(previous, inputs, settings):
-            print(f"[{stage}] putting back {path}, made from these inputs and settings before")
-            _remove(path)
-            _move(previous, path)
-            continue
-        if path.exists():
-            print(f"[{stage}] {path} was made from other inputs or settings: retraining")
-            if previous.exists():  # the first one set aside is kept: it may be the finished one
-                _remove(path)
-            else:
-                _move(path, previous)
-        if resumable:
-            record_resumable(path, inputs, settings)
-        set_aside.append((path, previous))
-    try:
-        yield
-    except BaseException:
-        for path, previous in set_aside:
-            if previous.exists() and not path.exists():  # nothing of the new one was written
-                _move(previous, path)
-        raise
-    for _, previous in set_aside:
-        _remove(previous)
-
-
-def remove_stale(stage: str, folder: Path, pattern: str, keep: Sequence[Path]) -> None:
-    """Remove the files of ``folder`` matching ``pattern`` that a stage no longer makes.
-
-    After a change of settings (fewer calibration radii, another ground-truth grid) the files
-    of the old settings would stay beside the new ones; they are cheap to remake, so they go,
-    with their records.
-    """
-    kept = {Path(path).name for path in keep}
-    for path in sorted(Path(folder).glob(pattern)):
-        if path.name not in kept and not path.name.endswith(".inputs.json"):
-            print(f"[{stage}] removing {path}, made for other settings")
-            _remove(path)
-
-
-def unfinished_filters(paths: Mapping[str, Path]) -> list[str]:
-    """Names of the filters whose checkpoint is missing or partial (the others are reused)."""
-    todo = []
-    for name, path in paths.items():
-        try:
-            load_safety_networks(path)
-            print(f"[filter] reusing {path}")
-        except CheckpointError:
-            todo.append(name)
-    return todo
 
 
 def _die_with_parent() -> None:

@@ -26,21 +26,18 @@ from anysafe_trl._io import atomic_path, staging_prefix
 from anysafe_trl.calibration import CalibrationResult
 from anysafe_trl.envs import LatentImaginationEnv
 from anysafe_trl.modules import pair_correlation, train_projector
-from anysafe_trl.objectives import train_reach_avoid
+from anysafe_trl.objectives import load_safety_networks, train_reach_avoid
 from anysafe_trl.pipeline.artefacts import RunArtefacts
+from anysafe_trl.pipeline.cache import StageCache
 from anysafe_trl.pipeline.config import FilterStage
 from anysafe_trl.pipeline.graph import StageRecord
-from anysafe_trl.pipeline.provenance import digest, record_inputs
+from anysafe_trl.pipeline.provenance import digest
 from anysafe_trl.pipeline.runs import (
     collect_dataset,
     encode_rows,
     load_metrics,
-    remove_stale,
-    replacing,
-    reuse_artefact,
     run_in_processes,
     training_device,
-    unfinished_filters,
 )
 from anysafe_trl.pipeline.task import FilterVariant, PipelineConfig, Task
 from anysafe_trl.recording import RerunLogger
@@ -67,9 +64,9 @@ def world_model(
     task: AnyTask, config: PipelineConfig, run: RunArtefacts, record: StageRecord
 ) -> Path:
     """Train the world model into ``world_model.pt``, resuming a partial run."""
-    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
+    (path,) = record.artefacts
     start = time.perf_counter()
-    with replacing("world_model", [path], inputs, settings, redo=config.redo):
+    with StageCache("world_model", record, redo=config.redo).remaking(resumable=True):
         train_world_model(
             run.dataset,
             task.settings(config).world_model,
@@ -99,11 +96,12 @@ def projector(
     task: AnyTask, config: PipelineConfig, run: RunArtefacts, record: StageRecord
 ) -> Path:
     """Train the failure projector into ``projector.pt`` on the task's rows."""
-    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
-    if reuse_artefact("projector", path, inputs, settings, redo=config.redo):
+    (path,) = record.artefacts
+    cache = StageCache("projector", record, redo=config.redo)
+    if cache.reusable():
         return path
     job = task.projector_job(config, run)
-    with replacing("projector", [path], inputs, settings, redo=config.redo, resumable=False):
+    with cache.remaking():
         trained = train_projector(
             job.rows,
             job.training,
@@ -113,7 +111,6 @@ def projector(
             row_weights=job.row_weights,
             progress=config.progress,
         )
-    record_inputs(path, inputs, settings)
     single = job.test_rows["single_image"]
     correlations = [
         pair_correlation(trained, rows, similarity=job.similarity, label_key=job.label_key)
@@ -130,27 +127,27 @@ def calibrate(
     task: AnyTask, config: PipelineConfig, run: RunArtefacts, record: StageRecord
 ) -> Path:
     """Calibrate each of the task's thresholds on its pair scores; returns the first one."""
-    paths, inputs, settings = record.artefacts, record.inputs, record.settings
-    remove_stale("calibrate", Path(config.run_dir), "calibration*.pt", paths)
-    if all(reuse_artefact("calibrate", path, inputs, settings, redo=config.redo) for path in paths):
+    paths, cache = record.artefacts, StageCache("calibrate", record, redo=config.redo)
+    cache.remove_others(run.run_dir, "calibration*.pt")
+    if cache.reusable():
         return paths[0]
     # The projector by its contents, not its path, so that a copied run folder stays current.
     projector = f"sha256:{digest(run.projector_path)}"
     scores = task.calibration_scores(config, run)
-    for file, path in zip(run.calibrations, paths, strict=True):
-        result = CalibrationResult.fit(
-            scores[file.eps],
-            alpha=file.alpha,
-            eps=file.eps,
-            split="calibration",
-            projector=projector,
-        )
-        result.save(path)
-        record_inputs(path, inputs, settings)
-        print(
-            f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {file.alpha}, "
-            f"eps {file.eps}, {result.num_scores} pairs)"
-        )
+    with cache.remaking():
+        for file, path in zip(run.calibrations, paths, strict=True):
+            result = CalibrationResult.fit(
+                scores[file.eps],
+                alpha=file.alpha,
+                eps=file.eps,
+                split="calibration",
+                projector=projector,
+            )
+            result.save(path)
+            print(
+                f"[calibrate] wrote {path}: delta {result.delta:.4f} (alpha {file.alpha}, "
+                f"eps {file.eps}, {result.num_scores} pairs)"
+            )
     return paths[0]
 
 
@@ -243,11 +240,10 @@ def train_filters(
     after training (it is only logged during it), so a filter depends on the projector but not
     on the calibration.
     """
-    variants = task.filter_variants(config)
-    paths = {variant.name: run.filter_path(variant) for variant in variants}
-    with replacing("filter", record.artefacts, record.inputs, record.settings, redo=config.redo):
-        unfinished = set(unfinished_filters(paths))
-        todo = [variant for variant in variants if variant.name in unfinished]
+    cache = StageCache("filter", record, redo=config.redo)
+    with cache.remaking(resumable=True):
+        unfinished = set(cache.unfinished(load_safety_networks))
+        todo = [v for v in task.filter_variants(config) if run.filter_path(v) in unfinished]
         if todo:
             _train_variants(task, config, run, todo)
     return run.filters_path
@@ -280,15 +276,15 @@ def _train_variants(
 
 def evaluate(task: AnyTask, config: PipelineConfig, run: RunArtefacts, record: StageRecord) -> Path:
     """Evaluate the trained filters into ``metrics.json`` (the task's protocol)."""
-    (path,), inputs, settings = record.artefacts, record.inputs, record.settings
-    if reuse_artefact("evaluate", path, inputs, settings, redo=config.redo):
+    (path,) = record.artefacts
+    cache = StageCache("evaluate", record, redo=config.redo)
+    if cache.reusable():
         return path
     start = time.perf_counter()
     metrics = task.evaluate(config, run)
     metrics["seconds"] = time.perf_counter() - start
-    with atomic_path(path) as staging:
+    with cache.remaking(), atomic_path(path) as staging:
         staging.write_text(json.dumps(metrics, indent=2))
-    record_inputs(path, inputs, settings)
     print(f"[evaluate] wrote {path} in {metrics['seconds']:.1f} s")
     return path
 

@@ -26,7 +26,7 @@ from anysafe_trl.modules import (
     train_failure_classifier,
 )
 from anysafe_trl.pipeline import FilterVariant, RunArtefacts, StageRecord, imagination_env
-from anysafe_trl.pipeline.provenance import is_current, record_inputs
+from anysafe_trl.pipeline.cache import StageCache
 from anysafe_trl.pipeline.runs import encode_rows
 from anysafe_trl.tasks.dubins import DubinsCarEnv, render_dubins
 from anysafe_trl.transforms import ConstraintRelabel
@@ -295,17 +295,14 @@ def latent_fix_classifier(
     A run without Latent-Fix makes nothing.
     """
     path = run.own(CLASSIFIER)
-    if not record.artefacts:
+    cache = StageCache("latent_fix_classifier", record, redo=config.redo)
+    if not record.artefacts or cache.reusable():
         return path
-    if not config.redo and is_current(path, record.inputs, record.settings):
-        print(f"[latent_fix_classifier] reusing {path}")
-        return path
-    path.unlink(missing_ok=True)
     rows = labelled_latents(run.world_model, run.dataset["train"], label_key="state")
     centre = torch.tensor(FIXED_CENTRE)
     rows["failure"] = (rows["state"][:, :2] - centre).norm(dim=-1) < config.ground_truth.eps
-    train_failure_classifier(rows, path, progress=config.progress)
-    record_inputs(path, record.inputs, record.settings)
+    with cache.remaking():
+        train_failure_classifier(rows, path, progress=config.progress)
     return path
 
 

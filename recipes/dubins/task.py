@@ -24,7 +24,7 @@ from anysafe_trl.pipeline import (
     StageSpec,
     Task,
 )
-from anysafe_trl.pipeline.runs import remove_stale
+from anysafe_trl.pipeline.cache import StageCache
 from anysafe_trl.tasks.dubins import (
     DubinsAvoidSet,
     collect_dubins_dataset,
@@ -224,7 +224,9 @@ def ground_truth(config: DubinsRecipeConfig, run: RunArtefacts, record: StageRec
     solves = [
         DubinsAvoidSet.cache_path(folder, eps, **problem) for eps, problem in problems.items()
     ]
-    remove_stale("ground_truth", folder, "dubins_avoid_*.pt", solves)
+    StageCache("ground_truth", record, redo=config.redo).remove_others(
+        folder, "dubins_avoid_*.pt", keep=solves
+    )
     for eps, problem in problems.items():
         solved = DubinsAvoidSet.cached(folder, eps, **problem, progress=config.progress)
         info = solved.info
