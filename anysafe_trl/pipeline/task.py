@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Generic, Protocol, TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -159,20 +159,20 @@ class StageSettings:
         calibrate: what the calibration pairs are drawn with.
         filter: what the filters are trained with.
         evaluate: what the evaluation measures with.
-        own: the settings of the task's own stages, by stage name.
+
+    The task's own stages declare their settings in their `StageSpec`.
 
     Examples:
-        >>> StageSettings(dataset={"steps": 8}, world_model=RSSMConfig()).own
-        {}
+        >>> StageSettings(dataset={"steps": 8}, world_model=RSSMConfig()).evaluate is None
+        True
     """
 
-    dataset: dict[str, Any]
+    dataset: dict[str, object]
     world_model: RSSMConfig
-    projector: Any = None
-    calibrate: Any = None
-    filter: Any = None
-    evaluate: Any = None
-    own: dict[str, Any] = field(default_factory=dict)
+    projector: object = None
+    calibrate: object = None
+    filter: object = None
+    evaluate: object = None
 
 
 class Task(ABC, Generic[ConfigT, InputsT, VariantT]):
@@ -234,9 +234,9 @@ class Task(ABC, Generic[ConfigT, InputsT, VariantT]):
         """The env ``variant`` trains on; ``start_latents`` is ``None`` for a privileged one."""
 
     @abstractmethod
-    def evaluate(self, config: ConfigT, run: RunArtefacts) -> dict[str, Any]:
+    def evaluate(self, config: ConfigT, run: RunArtefacts) -> dict[str, object]:
         """Evaluate the trained filters; returns the metrics (figures go to ``run.output``)."""
 
     @abstractmethod
-    def report(self, config: ConfigT, metrics: dict[str, Any], run: RunArtefacts) -> list[str]:
+    def report(self, config: ConfigT, metrics: dict[str, object], run: RunArtefacts) -> list[str]:
         """The report's Markdown lines from the metrics; figures go to ``run.output``."""
