@@ -334,13 +334,16 @@ def test_the_validation_and_test_sets_share_no_constraint_and_no_start(finished_
 
 
 def test_the_evaluation_draws_nothing_from_the_global_generator(finished_dubins_smoke, tmp_path):
-    # Each measurement seeds its own generator, so what ran before cannot move a number.
+    # Each measurement seeds its own generator, so what ran before cannot move a number: an
+    # evaluation after another global seed gives the run's own metrics.
+    from conftest import metric_differences
     from recipes.dubins.evaluate import evaluate_filters
 
     shutil.copytree(finished_dubins_smoke, tmp_path / "run")
     config = smoke(tmp_path / "run")
-    metrics = []
-    for seed in (1, 2):
-        torch.manual_seed(seed)
-        metrics.append(evaluate_filters(config, RECIPE.artefacts(config)))
-    assert metrics[0] == metrics[1]
+    recorded = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    torch.manual_seed(12345)
+    measured = evaluate_filters(config, RECIPE.artefacts(config))
+    recorded = {key: value for key, value in recorded.items() if key not in ("seconds", "run_dir")}
+    del measured["run_dir"]
+    assert not metric_differences(measured, recorded)
