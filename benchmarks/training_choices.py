@@ -64,6 +64,12 @@ from recipes.franka_sweep.evaluate import evaluation_parts, replay_set
 from recipes.franka_sweep.pipeline import RECIPE as FRANKA
 
 
+def until_filter(stages) -> tuple[str, ...]:
+    """A recipe's stages up to and including the filter stage, in pipeline order."""
+    names = list(stages)
+    return tuple(names[: names.index("filter") + 1])
+
+
 @dataclasses.dataclass(frozen=True)
 class RecipeChoices:
     """How one recipe's training settings are tried and judged.
@@ -209,7 +215,7 @@ def recipes(target: float) -> dict[str, RecipeChoices]:
                     "defaults": (),
                 },
             },
-            stages=("collect", "ground_truth", "world_model", "projector", "calibrate", "filter"),
+            stages=until_filter(DUBINS.stages),
             finished="filters/anysafe.pt",
             measure=dubins_figures,
             qualify=meets_target(target),
@@ -240,7 +246,7 @@ def recipes(target: float) -> dict[str, RecipeChoices]:
                     "--filter.training.updates", "6000", "12000", "18000"
                 ),
             },
-            stages=("collect", "constraints", "world_model", "projector", "calibrate", "filter"),
+            stages=until_filter(FRANKA.stages),
             finished="filters/anysafe.pt",
             measure=franka_figures,
             qualify=franka_qualify,

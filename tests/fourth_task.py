@@ -46,7 +46,21 @@ def render_gauge(levels: torch.Tensor) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class GaugeConfig(RunOptions):
-    """Keep the gauge ``eps`` away from the reading shown in a constraint image."""
+    """Keep the gauge ``eps`` away from the reading shown in a constraint image.
+
+    Args:
+        run_dir: the run folder.
+        episodes: episodes of the train, calibration and test splits.
+        steps: steps per episode.
+        eps: failure radius around the shown reading.
+        alpha: calibration miscoverage.
+        pairs: calibration pairs.
+        grid: levels of the evaluation grid.
+        world_model: the world model's sizes and training.
+        projector: the projector's training.
+        filter: the filter stage.
+        stages: the stages to run.
+    """
 
     run_dir: Path = Path("runs/gauge")
     episodes: tuple[int, int, int] = (16, 40, 4)

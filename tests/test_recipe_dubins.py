@@ -218,13 +218,16 @@ def test_command_line_reports_a_mismatched_dataset_as_an_error(tmp_path):
         main(["smoke", "--run-dir", str(tmp_path), "--no-progress", "--env.image-size", "32"])
 
 
-def test_every_filter_variant_trains_and_is_reported(finished_dubins_smoke, tmp_path):
+def test_every_filter_variant_trains_and_is_reported(finished_dubins_smoke, tmp_path, capsys):
     shutil.copytree(finished_dubins_smoke, tmp_path, dirs_exist_ok=True)  # the shared stages
     config = smoke(tmp_path)
     config = dataclasses.replace(
         config, filter=dataclasses.replace(config.filter, variants=("all",))
     )
+    capsys.readouterr()
     run(config)
+    # the other variants, Latent-Fix's classifier among their inputs, retrain no AnySafe filter
+    assert f"[filter] reusing {tmp_path / 'filters' / 'anysafe.pt'}" in capsys.readouterr().out
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert set(metrics["test"]["variants"]) == set(config.filter.selected())
     assert set(metrics["validation"]["variants"]) == set(config.filter.selected())

@@ -20,7 +20,23 @@ __all__ = ["AnySafeConfig", "AnySafeDefaults", "ConstraintBank"]
 
 
 class AnySafeConfig(PipelineConfig, Protocol):
-    """A configuration `AnySafeDefaults` serves: the pipeline's fields, ``alpha`` and ``eps``."""
+    """A configuration `AnySafeDefaults` serves: the pipeline's, ``alpha``, ``eps``, ``pairs``.
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> from anysafe_trl.pipeline import FilterStage, RunOptions, WorldModelStage
+        >>> @dataclass(frozen=True)
+        ... class MyConfig(RunOptions):
+        ...     alpha: float = 0.05
+        ...     eps: float = 0.3
+        ...     pairs: int = 150
+        ...     world_model: WorldModelStage = WorldModelStage()
+        ...     filter: FilterStage = FilterStage()
+        ...     stages: tuple[str, ...] = ("collect",)
+        >>> config: AnySafeConfig = MyConfig()  # a type checker accepts it
+        >>> config.alpha, config.eps, config.pairs
+        (0.05, 0.3, 150)
+    """
 
     @property
     def alpha(self) -> float:

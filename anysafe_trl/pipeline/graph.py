@@ -59,8 +59,8 @@ class StageSpec(Generic[ConfigT]):
             default ``run.own(name)``.
         settings: ``settings(config)``: what its artefacts are made from, beside the
             artefacts it reads.
-        recorded: whether it records, beside each artefact, what it was made from; the check
-            before a run then knows when the artefacts are stale.
+        recorded: whether its ``make`` records, beside each artefact, what it was made from
+            (through `StageCache`); the check before a run then knows when they are stale.
 
     Examples:
         >>> def ground_truth(config, run, record):  # a task's own stage: makes its artefact

@@ -1,4 +1,4 @@
-"""Pieces every recipe's stages share: caching decisions, the device, running stages."""
+"""Pieces every recipe's stages share: the run-folder lock, the device, running stages."""
 
 from __future__ import annotations
 

@@ -107,6 +107,18 @@ class PipelineConfig(Protocol):
 
     A frozen dataclass that inherits `RunOptions` and has ``world_model``, ``filter`` and
     ``stages`` fields is one; the recipes' configurations are.
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> from anysafe_trl.pipeline import FilterStage, RunOptions, WorldModelStage
+        >>> @dataclass(frozen=True)
+        ... class MyConfig(RunOptions):
+        ...     world_model: WorldModelStage = WorldModelStage()
+        ...     filter: FilterStage = FilterStage()
+        ...     stages: tuple[str, ...] = ("collect",)
+        >>> config: PipelineConfig = MyConfig()  # a type checker accepts it
+        >>> config.filter.horizon
+        16
     """
 
     @property
@@ -120,6 +132,10 @@ class PipelineConfig(Protocol):
     @property
     def device(self) -> str | None:
         """The training device (``None``: CUDA where there is one)."""
+
+    @property
+    def threads(self) -> int | None:
+        """Torch's intra-op threads (``None``: as many as are free when the run starts)."""
 
     @property
     def progress(self) -> bool:

@@ -156,6 +156,11 @@ class DubinsFilterInputs:
         constraint_centres: the positions of those states (the privileged constraint bank).
         fixed_latent: latent of the image of the fixed constraint (single-constraint variants).
         classifier: the fixed constraint's failure classifier (``latent_fix`` only).
+
+    Examples:
+        >>> inputs = DubinsFilterInputs(torch.zeros(4, 8), torch.zeros(4, 2), torch.zeros(8))
+        >>> inputs.classifier is None
+        True
     """
 
     constraint_latents: torch.Tensor
@@ -265,7 +270,13 @@ def filter_parts(
     fixed_state = torch.tensor([[*FIXED_CENTRE, 0.0]])
     classifier = None
     if "latent_fix" in variants:
-        classifier = load_failure_classifier(run.own(CLASSIFIER))
+        path = run.own(CLASSIFIER)
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{path} is missing: run the latent_fix_classifier stage first "
+                "(--stages latent_fix_classifier filter ...)."
+            )
+        classifier = load_failure_classifier(path)
     return DubinsFilterInputs(
         constraint_latents=encode_rows(model, train[chosen])["latent"],
         constraint_centres=positions[chosen],
@@ -292,7 +303,7 @@ def latent_fix_classifier(
 ) -> Path:
     """Train Latent-Fix's failure classifier for the fixed centre disk, or reuse it.
 
-    A run without Latent-Fix makes nothing.
+    A run without Latent-Fix makes nothing, and returns the path it would write.
     """
     path = run.own(CLASSIFIER)
     cache = StageCache("latent_fix_classifier", record, redo=config.redo)

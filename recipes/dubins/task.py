@@ -244,7 +244,10 @@ def own_stages() -> list[StageSpec[DubinsRecipeConfig]]:
     """The Dubins recipe's own stages: the ground-truth cross-check and Latent-Fix's classifier.
 
     The evaluation labels with the Euler truth, which needs no solve, so nothing reads the
-    ground truth's artefact.
+    ground truth's artefact. Latent-Fix's filter trains on the classifier too, but the filters
+    share one record, so it is not among the filter stage's inputs: a Latent-Fix filter would
+    make every filter stale. The classifier is made from the dataset, the world model and the
+    ground truth's eps, which the filters' record holds already; it runs before them.
     """
     return [
         StageSpec(
@@ -256,9 +259,9 @@ def own_stages() -> list[StageSpec[DubinsRecipeConfig]]:
         StageSpec(
             "latent_fix_classifier",
             latent_fix_classifier,
-            CLASSIFIER + " (with Latent-Fix)",
+            CLASSIFIER + " (with Latent-Fix, whose filter reads it)",
             reads=("collect", "world_model"),
-            read_by=("filter", "evaluate"),
+            read_by=("evaluate",),
             artefacts=classifier_artefacts,
             settings=classifier_settings,
             recorded=True,

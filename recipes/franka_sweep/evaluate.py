@@ -433,6 +433,10 @@ class ReplayParts(NamedTuple):
         projector: the failure projector.
         calibrations: the threshold per alpha.
         fixed_constraint: the fixed filters' constant constraint latent.
+
+    Examples:
+        >>> ReplayParts._fields[:3]
+        ('config', 'env', 'model')
     """
 
     config: FrankaSweepRecipeConfig

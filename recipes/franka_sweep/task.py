@@ -60,14 +60,19 @@ class SweepFilterInputs:
             constraint scenes.
         classifier_rows: training latents with their ``"object_positions"``, for the fixed
             filters' region classifiers (``None`` without fixed filters).
+
+    Examples:
+        >>> SweepFilterInputs(torch.zeros(3, 8)).bank.shape
+        torch.Size([3, 8])
     """
 
     bank: torch.Tensor
     classifier_rows: TensorDict | None = None
 
 
-# The width of each dataset entry a world model's auxiliary head may predict, per object.
-AUXILIARY_WIDTHS = {"object_pixels": 2, "object_positions": 2}
+# The dataset entries a world model's auxiliary head may predict: their size, per object
+# (``True``) or in all.
+AUXILIARY_SIZES = {"object_pixels": (2, True), "object_positions": (2, True), "proprio": (3, False)}
 
 
 class FrankaSweepTask(Task[FrankaSweepRecipeConfig, SweepFilterInputs, SweepFilter]):
@@ -241,15 +246,21 @@ def world_model_sizes(config: FrankaSweepRecipeConfig) -> RSSMConfig:
     """The RSSM sizes with the env's image, proprioception, action and auxiliary sizes.
 
     The auxiliary head predicts ``world_model.training.auxiliary_key`` (the presets: the
-    objects' pixel centroids), one `AUXILIARY_WIDTHS` row per object; 0 without a target.
+    objects' pixel centroids), of the size `AUXILIARY_SIZES` gives; 0 without a target.
+
+    Raises:
+        ValueError: the key is not one of `AUXILIARY_SIZES`.
     """
     key = config.world_model.training.auxiliary_key
-    if key is not None and key not in AUXILIARY_WIDTHS:
-        raise ValueError(
-            f"world_model.training.auxiliary_key {key!r} is not a per-object entry of the "
-            f"Franka dataset; use one of {sorted(AUXILIARY_WIDTHS)} or None."
-        )
-    auxiliary = AUXILIARY_WIDTHS[key] * config.env.num_objects if key is not None else 0
+    auxiliary = 0
+    if key is not None:
+        if key not in AUXILIARY_SIZES:
+            raise ValueError(
+                f"world_model.training.auxiliary_key {key!r} is not a dataset entry the "
+                f"Franka world model can predict; use one of {sorted(AUXILIARY_SIZES)} or None."
+            )
+        size, per_object = AUXILIARY_SIZES[key]
+        auxiliary = size * config.env.num_objects if per_object else size
     return dataclasses.replace(
         config.world_model.model,
         image_size=config.env.image_size,
