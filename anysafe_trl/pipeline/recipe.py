@@ -67,7 +67,7 @@ class Recipe(Generic[ConfigT]):
     def _declare(
         task: Task[ConfigT, Any, Any], own: Sequence[StageSpec[ConfigT]]
     ) -> dict[str, StageSpec[ConfigT]]:
-        """The shared stages bound to ``task``, with ``own`` after collect and their readers."""
+        """The shared stages bound to ``task``, and ``own``, with their readers, in order."""
         settings = lambda name: lambda config: getattr(task.settings(config), name)  # noqa: E731
         bound = lambda stage: functools.partial(stage, task)  # noqa: E731
         first = "collect", "world_model"
@@ -183,19 +183,24 @@ class Recipe(Generic[ConfigT]):
         """What each stage records its artefacts are made from, by stage (inputs aside)."""
         return {name: spec.settings(config) for name, spec in self.specs.items()}
 
+    def record(self, config: ConfigT, name: str, run: RunArtefacts | None = None) -> StageRecord:
+        """One stage's record: its artefacts, the artefacts of the stages it reads, its settings.
+
+        ``run`` is the run's `RunArtefacts` (made from ``config`` if not given).
+        """
+        run = self.artefacts(config) if run is None else run
+        spec = self.specs[name]
+        inputs = tuple(path for read in spec.reads for path in self.specs[read].paths(config, run))
+        return StageRecord(spec.paths(config, run), inputs, spec.settings(config))
+
     def records(self, config: ConfigT) -> dict[str, StageRecord]:
-        """The record of each recorded stage: its artefacts, the inputs it reads, its settings."""
+        """Every stage's `record`, in pipeline order."""
         run = self.artefacts(config)
-        records = {}
-        for name, spec in self.specs.items():
-            inputs = tuple(
-                path for read in spec.reads for path in self.specs[read].paths(config, run)
-            )
-            records[name] = StageRecord(spec.paths(config, run), inputs, spec.settings(config))
-        return records
+        return {name: self.record(config, name, run) for name in self.specs}
 
     def _make(self, name: str, config: ConfigT) -> Path:
-        return self.specs[name].make(config, self.artefacts(config), self.records(config)[name])
+        run = self.artefacts(config)
+        return self.specs[name].make(config, run, self.record(config, name, run))
 
     def check_inputs(self, config: ConfigT) -> None:
         """Refuse a run whose stages would read an artefact that is stale for ``config``.
