@@ -1,5 +1,6 @@
 """Test-session set-up shared by the test suite and the doctests."""
 
+import fcntl
 import json
 import math
 import os
@@ -16,6 +17,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # a refactor makes to what is computed. ABS_TOL covers values that should be zero.
 REL_TOL = 1e-4
 ABS_TOL = 1e-9
+
+# The torch thread count of every test that compares with the recorded smoke metrics. The count
+# changes the last bits, so it is pinned; one thread also keeps the suite's parallel workers
+# (pytest-xdist, one per core) from contending for the cores.
+SMOKE_THREADS = 1
+
+
+def pytest_configure(config):
+    """In a pytest-xdist worker, give torch the worker's share of the cores (at least one)."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        import torch
+
+        from anysafe_trl.threads import usable_cores
+
+        torch.set_num_threads(max(1, usable_cores() // int(workers)))
 
 
 def metric_differences(measured, recorded, path: str = "") -> list[str]:
@@ -55,7 +72,7 @@ def check_smoke_metrics():
     The files in ``tests/data`` hold what the smoke presets measured when they were written
     (timings and the run folder aside), so a refactor that changes a number fails; floats are
     compared with a relative tolerance (``REL_TOL``), so another CPU passes. A change meant to
-    change the numbers rewrites them from ``python -m recipes.RECIPE smoke --threads 2``'s
+    change the numbers rewrites them from ``python -m recipes.RECIPE smoke --threads 1``'s
     ``metrics.json``, without ``seconds`` and ``run_dir``.
     """
 
@@ -75,12 +92,20 @@ def check_smoke_metrics():
 
 @pytest.fixture(scope="session")
 def finished_dubins_smoke(tmp_path_factory):
-    """One finished Dubins smoke run (two torch threads), shared by every test that reads it.
+    """One finished Dubins smoke run (``SMOKE_THREADS``), shared by every test that reads it.
 
-    Tests that change a run work on a copy.
+    The pytest-xdist workers of one session share it too: the first to ask runs it while the
+    others wait on a lock. Tests that change a run work on a copy.
     """
     from recipes.dubins.__main__ import main
 
-    folder = tmp_path_factory.mktemp("dubins-smoke")
-    main(["smoke", "--no-progress", "--threads", "2", "--run-dir", str(folder)])
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's folder, above each worker's own
+    folder = root / "dubins-smoke"
+    with open(root / "dubins-smoke.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder / "metrics.json").exists():  # an unfinished run resumes
+            threads = str(SMOKE_THREADS)
+            main(["smoke", "--no-progress", "--threads", threads, "--run-dir", str(folder)])
     return folder

@@ -12,9 +12,10 @@ import shutil
 import pytest
 import torch
 
+from conftest import SMOKE_THREADS
 from recipes.dubins.__main__ import main
 
-SMOKE = ["smoke", "--no-progress", "--threads", "2"]
+SMOKE = ["smoke", "--no-progress", "--threads", str(SMOKE_THREADS)]
 
 
 @pytest.fixture

@@ -53,7 +53,7 @@ def test_the_gauge_images_grow_with_the_level():
 
 
 def test_the_fourth_task_runs_every_stage_then_reuses_them(tmp_path, capsys):
-    config = dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, threads=2)
+    config = dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, threads=1)
     paths = RECIPE.run(config)
     assert list(paths) == list(RECIPE.stages)
     dataset = OfflineDataset.load(paths["collect"])

@@ -15,14 +15,15 @@ from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.modules import CriticRefinedActor, ImaginedFallbackValue, latent_safety_filter
 from anysafe_trl.tasks.dubins import DubinsAvoidSet, DubinsCarEnv
 from anysafe_trl.world_models import load_world_model
+from conftest import SMOKE_THREADS
 from recipes.dubins import PRESETS, RECIPE, run
 from recipes.dubins.__main__ import main
 
 
 def smoke(tmp_path, **changes):
-    # Two torch threads, as the recorded smoke metrics were measured with: the count changes
-    # the last bits, and the default would depend on how busy the machine is.
-    changes = {"threads": 2, **changes}
+    # The thread count the recorded smoke metrics were measured with: the count changes the
+    # last bits, and the default would depend on how busy the machine is.
+    changes = {"threads": SMOKE_THREADS, **changes}
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 
@@ -78,13 +79,13 @@ def test_command_line_runs_the_smoke_preset(tmp_path, check_smoke_metrics, finis
             str(tmp_path),
             "--no-progress",
             "--threads",
-            "2",  # as the recorded smoke metrics were measured
+            str(SMOKE_THREADS),  # as the recorded smoke metrics were measured
         ],
         capture_output=True,
         text=True,
         check=True,
     )
-    assert "[run] torch uses 2 thread(s)" in result.stdout
+    assert f"[run] torch uses {SMOKE_THREADS} thread(s)" in result.stdout
     assert re.search(r"\[run\] done in \d+ s \(collect \d+ s, ground_truth \d+ s, ", result.stdout)
     assert "[collect] wrote" in result.stdout and "[ground_truth]" in result.stdout
     assert "[world_model]" in result.stdout

@@ -13,6 +13,7 @@ from anysafe_trl.data import DatasetError, OfflineDataset
 from anysafe_trl.modules import load_projector
 from anysafe_trl.tasks.franka_sweep import FrankaSweepConfig, FrankaSweepEnv, TableRegion
 from anysafe_trl.world_models import load_world_model
+from conftest import SMOKE_THREADS
 from recipes.franka_sweep import PRESETS, run
 from recipes.franka_sweep.pipeline import RECIPE
 from recipes.franka_sweep.sweeps import clear_start
@@ -20,9 +21,9 @@ from recipes.franka_sweep.task import latent_rows
 
 
 def smoke(tmp_path, **changes):
-    # Two torch threads, as the recorded smoke metrics were measured with: the count changes
-    # the last bits, and the default would depend on how busy the machine is.
-    changes = {"threads": 2, **changes}
+    # The thread count the recorded smoke metrics were measured with: the count changes the
+    # last bits, and the default would depend on how busy the machine is.
+    changes = {"threads": SMOKE_THREADS, **changes}
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 

@@ -4,13 +4,14 @@ import dataclasses
 import json
 
 from anysafe_trl.data import OfflineDataset
+from conftest import SMOKE_THREADS
 from recipes.point_mass import PRESETS, RECIPE
 
 
 def smoke(tmp_path, **changes):
-    # Two torch threads, as the recorded smoke metrics were measured with: the count changes
-    # the last bits, and the default would depend on how busy the machine is.
-    changes = {"threads": 2, **changes}
+    # The thread count the recorded smoke metrics were measured with: the count changes the
+    # last bits, and the default would depend on how busy the machine is.
+    changes = {"threads": SMOKE_THREADS, **changes}
     return dataclasses.replace(PRESETS["smoke"][1], run_dir=tmp_path, progress=False, **changes)
 
 
