@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -48,37 +48,89 @@ from recipes.dubins.filters import (
 from recipes.dubins.report import calibrated_sets_figure, record_rollouts, trajectories_figure
 
 
+@torch.no_grad()
+def grid_values(
+    variant: DubinsVariant,
+    parts: VariantParts,
+    networks: SafetyNetworks,
+    context: EvaluationContext,
+) -> torch.Tensor:
+    """``[C, G]`` the actor's value ``V(z) = Q(z, pi(z))`` at every grid state, per constraint.
+
+    The values do not depend on the failure radius: each radius's prediction compares them with
+    its own threshold.
+    """
+    _, constraints = variant_constraints(variant, context)
+    values = []
+    for constraint in constraints:
+        inputs = grid_inputs(parts, variant.privileged, context, constraint)
+        values.append(networks.critic(networks.actor(inputs))["state_action_value"].squeeze(-1))
+    return torch.stack(values)
+
+
+@torch.no_grad()
+def deployed_grid_values(
+    variant: DubinsVariant,
+    parts: VariantParts,
+    networks: SafetyNetworks,
+    context: EvaluationContext,
+    values: torch.Tensor,
+    threshold: float,
+    fallback: Callable[[TensorDictBase], TensorDictBase],
+) -> torch.Tensor:
+    """``values`` with the value of the deployed fallback's action where it can matter.
+
+    A [`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor] takes the actor's action
+    or one the critic values higher, so where the actor's value is above ``threshold`` the
+    deployed fallback's is too: only the grid states at or below it (or not finite) are
+    evaluated again, through ``fallback``.
+    """
+    _, constraints = variant_constraints(variant, context)
+    deployed = values.clone()
+    for index, constraint in enumerate(constraints):
+        again = ~(values[index] > threshold)
+        if again.any():
+            inputs = grid_inputs(parts, variant.privileged, context, constraint)[again]
+            value = networks.critic(fallback(inputs))["state_action_value"].squeeze(-1)
+            deployed[index, again] = value
+    return deployed
+
+
+def grid_confusions(
+    variant: DubinsVariant,
+    context: EvaluationContext,
+    eps: float,
+    predicted_safe: Sequence[torch.Tensor],
+) -> list[SafetyConfusion]:
+    """Each ``[C, G]`` prediction against the ground truth at ``eps``, summed over constraints.
+
+    The truth of each constraint's grid is solved once for all the predictions.
+    """
+    truth = context.truths[eps]
+    centres, _ = variant_constraints(variant, context)
+    totals: list[SafetyConfusion | None] = [None] * len(predicted_safe)
+    for index, centre in enumerate(centres):
+        safe = truth.is_safe(context.grid_states, centre)
+        for which, prediction in enumerate(predicted_safe):
+            confusion = SafetyConfusion.from_labels(prediction[index], safe)
+            total = totals[which]
+            totals[which] = confusion if total is None else total + confusion
+    if any(total is None for total in totals):
+        raise ValueError("grid_confusions: there is no constraint to evaluate.")
+    return [total for total in totals if total is not None]
+
+
 def grid_confusion(
     variant: DubinsVariant,
     parts: VariantParts,
     networks: SafetyNetworks,
     context: EvaluationContext,
     eps: float,
-    fallback: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> SafetyConfusion:
-    """Predicted against true safety, summed over the constraints and the grid.
-
-    The prediction is ``Q(z, a) > delta`` at the action ``a`` the fallback takes: the actor's
-    by default (``V(z) = Q(z, pi(z))``, the paper's grid), or that of a deployed fallback
-    such as a [`CriticRefinedActor`][anysafe_trl.modules.CriticRefinedActor].
-    """
-    privileged = variant.privileged
+    """Predicted against true safety, ``V(z) > delta`` on the grid, summed over the constraints."""
+    values = grid_values(variant, parts, networks, context)
     threshold = variant_threshold(variant, context, eps)
-    truth = context.truths[eps]
-    centres, constraints = variant_constraints(variant, context)
-    choose = fallback if fallback is not None else networks.actor
-    total = None
-    for centre, constraint in zip(centres, constraints, strict=True):
-        inputs = grid_inputs(parts, privileged, context, constraint)
-        with torch.no_grad():
-            value = networks.critic(choose(inputs.clone(False)))["state_action_value"]
-        confusion = SafetyConfusion.from_labels(
-            value.squeeze(-1) > threshold, truth.is_safe(context.grid_states, centre)
-        )
-        total = confusion if total is None else total + confusion
-    if total is None:
-        raise ValueError("grid_confusion: there is no constraint to evaluate.")
-    return total
+    return grid_confusions(variant, context, eps, [values > threshold])[0]
 
 
 @torch.no_grad()
@@ -135,9 +187,19 @@ def evaluate_set(
     oracles = {radius: oracle_loop(config, context, radius) for radius in truth_radii(config)}
     metrics["oracle"] = with_rescue(*oracles[eps], alone)
     refined = bool(config.evaluation.fallback_candidates)
+    values = {}
     for name, (parts, networks) in loaded.items():
         variant = VARIANTS[name]
-        confusion = grid_confusion(variant, parts, networks, context, eps)
+        values[name] = grid_values(variant, parts, networks, context)
+        threshold = variant_threshold(variant, context, eps)
+        predicted = [values[name] > threshold]
+        if refined:
+            fallback = refined_fallback(config, networks)
+            deployed = deployed_grid_values(
+                variant, parts, networks, context, values[name], threshold, fallback
+            )
+            predicted.append(deployed > threshold)
+        confusion, *deployed_confusion = grid_confusions(variant, context, eps, predicted)
         rollouts, results = closed_loop(config, variant, parts, networks, context, eps)
         own_alone = alone
         if name != "anysafe":  # a variant with its own constraints has its own reference
@@ -148,9 +210,7 @@ def evaluate_set(
             **with_rescue(rollouts, results, own_alone),
         }
         if refined:
-            fallback = refined_fallback(config, networks)
-            deployed = grid_confusion(variant, parts, networks, context, eps, fallback=fallback)
-            measured["deployed_grid"] = deployed.summary()
+            measured["deployed_grid"] = deployed_confusion[0].summary()
         metrics["variants"][name] = measured
         print(f"[evaluate] {context.split} {name}: {measured}")
     if "anysafe" in loaded:
@@ -161,7 +221,10 @@ def evaluate_set(
             if radius == eps:  # the main threshold: measured above
                 measured = metrics["variants"]["anysafe"]
             else:
-                confusion = grid_confusion(anysafe, parts, networks, context, radius)
+                threshold = variant_threshold(anysafe, context, radius)
+                [confusion] = grid_confusions(
+                    anysafe, context, radius, [values["anysafe"] > threshold]
+                )
                 rollouts, _ = closed_loop(config, anysafe, parts, networks, context, radius)
                 measured = {**confusion.summary(), **rollouts}
             metrics["calibration"][str(radius)] = {

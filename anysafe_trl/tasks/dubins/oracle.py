@@ -90,18 +90,18 @@ class GroundTruthFilter(TensorDictModuleBase):
         """Write the task action where it keeps the car safe, the best candidate elsewhere."""
         task = self.task_policy(tensordict).get(self.action_key)
         state = tensordict.get(self.state_key)
-        count = len(self.turns)
-        # the task action and every candidate in one batch: [num_envs, 1 + K]
-        actions = torch.cat((task[:, None], self.turns[None].expand(len(state), -1, -1)), 1)
-        next_states = dubins_step(state[:, None].expand(-1, count + 1, -1), actions, self.params)
-        values = self.truth.value(next_states, self.centres[:, None].expand(-1, count + 1, -1))
-        best = values[:, 1:].argmax(-1)
-        filtered = values[:, 0] <= self.switch_margin
-        action = torch.where(filtered[:, None], self.turns[best], task)
+        value = self.truth.value(dubins_step(state, task, self.params), self.centres)
+        filtered = value <= self.switch_margin
+        action = task.clone()
+        if filtered.any():  # the candidates, only for the cars whose task action is unsafe
+            count = len(self.turns)
+            turns = self.turns[None].expand(int(filtered.sum()), -1, -1)
+            next_states = dubins_step(
+                state[filtered, None].expand(-1, count, -1), turns, self.params
+            )
+            centres = self.centres[filtered, None].expand(-1, count, -1)
+            best = self.truth.value(next_states, centres).argmax(-1)
+            action[filtered] = self.turns[best].to(action.dtype)
         return tensordict.update(
-            {
-                self.action_key: action,
-                "filtered": filtered[:, None],
-                "safety_value": values[:, :1],
-            }
+            {self.action_key: action, "filtered": filtered[:, None], "safety_value": value[:, None]}
         )
