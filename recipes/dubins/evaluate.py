@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import reduce
+from operator import add
 
 import torch
 from tensordict import TensorDictBase
@@ -108,16 +110,13 @@ def grid_confusions(
     """
     truth = context.truths[eps]
     centres, _ = variant_constraints(variant, context)
-    totals: list[SafetyConfusion | None] = [None] * len(predicted_safe)
-    for index, centre in enumerate(centres):
-        safe = truth.is_safe(context.grid_states, centre)
-        for which, prediction in enumerate(predicted_safe):
-            confusion = SafetyConfusion.from_labels(prediction[index], safe)
-            total = totals[which]
-            totals[which] = confusion if total is None else total + confusion
-    if any(total is None for total in totals):
+    if len(centres) == 0:
         raise ValueError("grid_confusions: there is no constraint to evaluate.")
-    return [total for total in totals if total is not None]
+    labels = [truth.is_safe(context.grid_states, centre) for centre in centres]
+    return [
+        reduce(add, map(SafetyConfusion.from_labels, prediction, labels))
+        for prediction in predicted_safe
+    ]
 
 
 def grid_confusion(
